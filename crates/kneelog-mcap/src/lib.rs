@@ -1,1 +1,220 @@
-//! kneelog-mcap
+//! kneelog session I/O over MCAP.
+//!
+//! - [`SessionWriter`]: zstd-chunked MCAP with every index on, chunks closed at least every
+//!   second of data, byte-for-byte deterministic output.
+//! - [`SessionReader`]: reads any valid MCAP through a `File` (pread), with memory bounded by
+//!   about one chunk; indexed (summary chunk indexes) when possible, a linear scan otherwise
+//!   (crashed recordings, files without a summary); messages come out in log-time order.
+//! - [`Sample`]: typed decoding of the kneelog channels; [`Aligner`]: streaming alignment of
+//!   every stream onto the goniometer clock.
+//!
+//! The file format (channels, metadata keys, evolution rule) is documented in docs/format.md.
+
+mod align;
+mod error;
+mod info;
+mod parse;
+mod reader;
+mod sample;
+mod writer;
+
+pub mod copy;
+pub mod doctor;
+pub mod dynamic;
+pub mod records;
+pub mod recover;
+pub mod scan;
+
+pub use align::{AlignOptions, AlignReport, Aligner, Frame, StreamReport};
+pub use error::{Error, Result};
+pub use info::{AttachmentSummary, ChannelSummary, MetadataSummary, SchemaSummary, SessionInfo};
+pub use reader::{
+    AttachmentInfo, ChannelSpec, Filter, MessageIter, OpenOptions, RawMessage, ReadMode,
+    SessionReader,
+};
+pub use sample::{Event, EventKind, Sample, SampleIter, Segment, decode_sample, events};
+pub use writer::{Compression, SessionWriter, WriteStats, WriterOptions};
+
+/// The `library` string written into every file's MCAP header (no build or time details, so
+/// the output stays deterministic).
+pub const LIBRARY: &str = concat!("kneelog ", env!("CARGO_PKG_VERSION"));
+
+/// Topic names of the kneelog channel contract (docs/format.md, "Channels").
+pub mod topics {
+    /// Goniometer resistance difference (`kneelog.v1.GoniometerSample`).
+    pub const GONIOMETER: &str = "/goniometer";
+    /// Thigh accelerometer (`kneelog.v1.Acceleration`).
+    pub const THIGH_ACCEL: &str = "/thigh/accel";
+    /// Shank accelerometer (`kneelog.v1.Acceleration`).
+    pub const SHANK_ACCEL: &str = "/shank/accel";
+    /// Thigh gyroscope, optional (`kneelog.v1.AngularVelocity`).
+    pub const THIGH_GYRO: &str = "/thigh/gyro";
+    /// Shank gyroscope, optional (`kneelog.v1.AngularVelocity`).
+    pub const SHANK_GYRO: &str = "/shank/gyro";
+    /// Thigh reference IMU orientation, optional (`foxglove.FrameTransform`).
+    pub const THIGH_ORIENTATION: &str = "/thigh/orientation";
+    /// Shank reference IMU orientation, optional (`foxglove.FrameTransform`).
+    pub const SHANK_ORIENTATION: &str = "/shank/orientation";
+    /// External reference knee angle, optional (`kneelog.v1.KneeAngle`).
+    pub const REFERENCE_KNEE_ANGLE: &str = "/reference/knee_angle";
+    /// Simulator ground truth (`kneelog.v1.KneeAngle`).
+    pub const TRUTH_KNEE_ANGLE: &str = "/truth/knee_angle";
+    /// Session annotations (`kneelog.v1.SessionEvent`).
+    pub const EVENTS: &str = "/events";
+    /// Fused angle, hybrid (Kalman) estimate (`kneelog.v1.KneeAngle`).
+    pub const FUSION_THETA_HY: &str = "/fusion/theta_hy";
+    /// Goniometer-only angle (`kneelog.v1.KneeAngle`).
+    pub const FUSION_THETA_G: &str = "/fusion/theta_g";
+    /// Accelerometer-only angle (`kneelog.v1.KneeAngle`).
+    pub const FUSION_THETA_ACC: &str = "/fusion/theta_acc";
+    /// Reference angle computed from the reference IMUs (`kneelog.v1.KneeAngle`).
+    pub const REFERENCE_THETA_R: &str = "/reference/theta_r";
+    /// Goniometer calibration estimates (`kneelog.v1.Calibration`).
+    pub const FUSION_CALIBRATION: &str = "/fusion/calibration";
+    /// Filter innovations (`kneelog.v1.Innovation`).
+    pub const FUSION_INNOVATION: &str = "/fusion/innovation";
+    /// Accelerometer alignment result (`kneelog.v1.Alignment`).
+    pub const FUSION_ALIGNMENT: &str = "/fusion/alignment";
+    /// Alignment health over time (`kneelog.v1.Misalignment`).
+    pub const FUSION_MISALIGNMENT: &str = "/fusion/misalignment";
+    /// Segment frames (`foxglove.FrameTransform`).
+    pub const FUSION_SEGMENTS: &str = "/fusion/segments";
+
+    /// Parent frame id of the orientation channels.
+    pub const WORLD_FRAME: &str = "world";
+    /// Child frame id of `/thigh/orientation`.
+    pub const THIGH_IMU_FRAME: &str = "thigh_imu";
+    /// Child frame id of `/shank/orientation`.
+    pub const SHANK_IMU_FRAME: &str = "shank_imu";
+
+    /// Every topic of the contract with its schema name, in documentation order.
+    pub const ALL: &[(&str, &str)] = &[
+        (GONIOMETER, "kneelog.v1.GoniometerSample"),
+        (THIGH_ACCEL, "kneelog.v1.Acceleration"),
+        (SHANK_ACCEL, "kneelog.v1.Acceleration"),
+        (THIGH_GYRO, "kneelog.v1.AngularVelocity"),
+        (SHANK_GYRO, "kneelog.v1.AngularVelocity"),
+        (THIGH_ORIENTATION, "foxglove.FrameTransform"),
+        (SHANK_ORIENTATION, "foxglove.FrameTransform"),
+        (REFERENCE_KNEE_ANGLE, "kneelog.v1.KneeAngle"),
+        (TRUTH_KNEE_ANGLE, "kneelog.v1.KneeAngle"),
+        (EVENTS, "kneelog.v1.SessionEvent"),
+        (FUSION_THETA_HY, "kneelog.v1.KneeAngle"),
+        (FUSION_THETA_G, "kneelog.v1.KneeAngle"),
+        (FUSION_THETA_ACC, "kneelog.v1.KneeAngle"),
+        (REFERENCE_THETA_R, "kneelog.v1.KneeAngle"),
+        (FUSION_CALIBRATION, "kneelog.v1.Calibration"),
+        (FUSION_INNOVATION, "kneelog.v1.Innovation"),
+        (FUSION_ALIGNMENT, "kneelog.v1.Alignment"),
+        (FUSION_MISALIGNMENT, "kneelog.v1.Misalignment"),
+        (FUSION_SEGMENTS, "foxglove.FrameTransform"),
+    ];
+
+    /// The schema name the contract assigns to `topic`, if it is one of kneelog's topics.
+    pub fn schema_for(topic: &str) -> Option<&'static str> {
+        ALL.iter().find(|(t, _)| *t == topic).map(|(_, s)| *s)
+    }
+}
+
+/// Names and keys of the MCAP Metadata records kneelog writes (docs/format.md, "Metadata").
+pub mod meta {
+    /// Session description record.
+    pub const SESSION: &str = "kneelog.session";
+    /// Two-point goniometer calibration (paper Eq. 4).
+    pub const GONIOMETER_CALIBRATION: &str = "kneelog.goniometer_calibration";
+    /// Sensor-to-segment rotations of the reference IMUs.
+    pub const REFERENCE_ALIGNMENT: &str = "kneelog.reference_alignment";
+    /// Simulator ground truth parameters (free keys).
+    pub const TRUTH: &str = "kneelog.truth";
+    /// Parameters and results of `kneelog fuse` (free keys).
+    pub const FUSION: &str = "kneelog.fusion";
+
+    /// Keys of [`SESSION`].
+    pub mod session {
+        /// Subject identifier.
+        pub const SUBJECT: &str = "subject";
+        /// `left` or `right`.
+        pub const SIDE: &str = "side";
+        /// Protocol name.
+        pub const PROTOCOL: &str = "protocol";
+        /// Nominal sampling rate, Hz.
+        pub const NOMINAL_RATE_HZ: &str = "nominal_rate_hz";
+        /// Version of the software that recorded the session.
+        pub const SOFTWARE_VERSION: &str = "software_version";
+        /// Where the data came from: `sim`, `udp`, `xsens`, `csv`, ...
+        pub const SOURCE: &str = "source";
+        /// Subject height, m (optional).
+        pub const HEIGHT_M: &str = "height_m";
+        /// Thigh length, m (optional).
+        pub const THIGH_LENGTH_M: &str = "thigh_length_m";
+        /// Shank length, m (optional).
+        pub const SHANK_LENGTH_M: &str = "shank_length_m";
+        /// `true` when the goniometer channel was synthesised (optional).
+        pub const SYNTHETIC_GONIOMETER: &str = "synthetic_goniometer";
+    }
+
+    /// Keys of [`GONIOMETER_CALIBRATION`].
+    pub mod goniometer_calibration {
+        /// First calibration angle, degrees.
+        pub const THETA1_DEG: &str = "theta1_deg";
+        /// Resistance difference at the first angle, ohm.
+        pub const DELTA_R1: &str = "delta_r1";
+        /// Second calibration angle, degrees.
+        pub const THETA2_DEG: &str = "theta2_deg";
+        /// Resistance difference at the second angle, ohm.
+        pub const DELTA_R2: &str = "delta_r2";
+    }
+
+    /// Keys of [`REFERENCE_ALIGNMENT`].
+    pub mod reference_alignment {
+        /// Thigh IMU sensor-to-segment rotation, 9 comma-separated numbers, row-major.
+        pub const THIGH_S: &str = "thigh_s";
+        /// Shank IMU sensor-to-segment rotation, 9 comma-separated numbers, row-major.
+        pub const SHANK_S: &str = "shank_s";
+    }
+
+    /// Formats a 3x3 matrix as the 9 comma-separated row-major numbers the metadata uses
+    /// (shortest round-trip representation, so parse(format(m)) == m).
+    pub fn format_matrix(m: &[[f64; 3]; 3]) -> String {
+        m.iter()
+            .flatten()
+            .map(|v| format!("{v:?}"))
+            .collect::<Vec<_>>()
+            .join(",")
+    }
+
+    /// Parses 9 comma-separated row-major numbers; `None` unless exactly 9 finite numbers.
+    pub fn parse_matrix(s: &str) -> Option<[[f64; 3]; 3]> {
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|p| p.trim().parse::<f64>().ok().filter(|x| x.is_finite()))
+            .collect::<Option<Vec<_>>>()?;
+        if v.len() != 9 {
+            return None;
+        }
+        Some([[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matrix_metadata_round_trip() {
+        let m = [[1.0, 0.1, -0.2], [0.0, 1.0 / 3.0, 2.5e-9], [7.0, 8.0, 9.0]];
+        assert_eq!(meta::parse_matrix(&meta::format_matrix(&m)), Some(m));
+        assert_eq!(meta::parse_matrix("1,2,3"), None);
+        assert_eq!(meta::parse_matrix("1,2,3,4,5,6,7,8,nan"), None);
+    }
+
+    #[test]
+    fn every_contract_schema_has_a_descriptor() {
+        for (topic, schema) in topics::ALL {
+            assert!(
+                kneelog_schema::descriptor_set(schema).is_some(),
+                "{topic}: {schema}"
+            );
+        }
+    }
+}

@@ -1,0 +1,1214 @@
+//! `kneelog doctor`: checks a file's structure (magic, record lengths, CRCs, indexes,
+//! summary) and meaning (per-channel rate, gaps, time order, NaN, messages that do not decode
+//! with their schema, channels the fusion needs), in one pass of the damage-tolerant
+//! [`Scanner`], so memory stays at about one chunk however damaged the file is.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use crate::dynamic::{DynamicDecoder, count_non_finite, is_protobuf};
+use crate::error::Result;
+use crate::info::Intervals;
+use crate::parse::{self, op};
+use crate::reader::ChannelSpec;
+use crate::records::decode_record;
+use crate::scan::{
+    MESSAGE_INDEX, ReadAt, SUMMARY_OFFSET, ScanEvent, ScanOptions, ScanStats, Scanner,
+    chunk_records, parse_message_index,
+};
+use crate::{meta, topics};
+
+/// How bad a finding is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Severity {
+    /// Damage or a broken promise of the format: `doctor` exits non-zero.
+    Error,
+    /// Legal but suspicious (gaps, time going backwards, NaN, a channel fusion needs).
+    Warning,
+}
+
+/// One finding.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Issue {
+    /// Error or warning.
+    pub severity: Severity,
+    /// Stable short code (`crc`, `damaged`, `index`, `decode`, `gap`, ...).
+    pub code: &'static str,
+    /// File offset concerned, when there is one.
+    pub offset: Option<u64>,
+    /// Topic concerned, when there is one.
+    pub topic: Option<String>,
+    /// What is wrong, for people.
+    pub message: String,
+}
+
+/// Per-channel findings.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ChannelHealth {
+    /// Channel id.
+    pub id: u16,
+    /// Topic.
+    pub topic: String,
+    /// Schema name (`null`: schemaless).
+    pub schema: Option<String>,
+    /// Message encoding.
+    pub message_encoding: String,
+    /// Messages read (from intact chunks and records).
+    pub message_count: u64,
+    /// First log time, ns.
+    pub start_ns: Option<u64>,
+    /// Last log time, ns.
+    pub end_ns: Option<u64>,
+    /// (count - 1) / span, Hz.
+    pub rate_hz: Option<f64>,
+    /// Median interval, ns (file order).
+    pub median_interval_ns: Option<u64>,
+    /// Largest interval, ns.
+    pub max_interval_ns: Option<u64>,
+    /// Intervals over 3x the median.
+    pub gaps_over_3x_median: u64,
+    /// Messages whose log time is earlier than the previous one on the channel.
+    pub non_monotonic: u64,
+    /// Messages whose log time repeats the previous one.
+    pub duplicates: u64,
+    /// NaN or infinite float values.
+    pub non_finite_values: u64,
+    /// Messages that do not decode with the channel's schema.
+    pub undecodable: u64,
+}
+
+/// The structure part of the report.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct Structure {
+    /// Leading magic present.
+    pub magic: bool,
+    /// Trailing magic present.
+    pub trailing_magic: bool,
+    /// Header record at offset 8.
+    pub header: bool,
+    /// Header profile.
+    pub profile: String,
+    /// Header library.
+    pub library: String,
+    /// Records found (chunks counted once).
+    pub records: u64,
+    /// Chunks whose header parsed.
+    pub chunks: u64,
+    /// Chunks that decompressed with a matching CRC.
+    pub chunks_ok: u64,
+    /// Chunks that could not be read.
+    pub chunks_damaged: u64,
+    /// Message index records.
+    pub message_indexes: u64,
+    /// A DataEnd record was found.
+    pub data_end: bool,
+    /// A summary section (records after DataEnd) was found.
+    pub summary: bool,
+    /// A footer was found.
+    pub footer: bool,
+    /// Damaged regions: `[start, end)` and why.
+    pub damaged_regions: Vec<(u64, u64, String)>,
+}
+
+/// Everything `kneelog doctor --json` prints.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DoctorReport {
+    /// File size, bytes.
+    pub file_size: u64,
+    /// Errors found (all of them, also those past `max_issues`).
+    pub errors: u64,
+    /// Warnings found.
+    pub warnings: u64,
+    /// Structure.
+    pub structure: Structure,
+    /// Channels by id.
+    pub channels: Vec<ChannelHealth>,
+    /// Metadata record names in file order.
+    pub metadata: Vec<String>,
+    /// Attachments found.
+    pub attachments: u64,
+    /// Findings (the first `max_issues`).
+    pub issues: Vec<Issue>,
+    /// Findings not listed because of `max_issues`.
+    pub issues_not_listed: u64,
+    /// Scanner costs (largest buffer held: the memory bound in practice).
+    pub scan: ScanStats,
+}
+
+impl DoctorReport {
+    /// True when no error was found.
+    pub fn is_ok(&self) -> bool {
+        self.errors == 0
+    }
+}
+
+/// Options of [`doctor`].
+#[derive(Debug, Clone)]
+pub struct DoctorOptions {
+    /// Scanner limits.
+    pub scan: ScanOptions,
+    /// Decode every protobuf/JSON message with its schema (default true).
+    pub decode: bool,
+    /// Findings kept in the report (the rest are counted). Default 200.
+    pub max_issues: usize,
+}
+
+impl Default for DoctorOptions {
+    fn default() -> Self {
+        Self {
+            scan: ScanOptions::default(),
+            decode: true,
+            max_issues: 200,
+        }
+    }
+}
+
+#[derive(Default)]
+struct Chan {
+    count: u64,
+    first: Option<u64>,
+    last: Option<u64>,
+    iv: Option<Intervals>,
+    non_monotonic: u64,
+    duplicates: u64,
+    non_finite: u64,
+    undecodable: u64,
+}
+
+struct ChunkSeen {
+    offset: u64,
+    length: u64,
+    start: u64,
+    end: u64,
+    compression: String,
+    compressed_size: u64,
+    uncompressed_size: u64,
+}
+
+#[derive(Default)]
+struct Summary {
+    stats: Option<crate::records::Record>,
+    chunk_indexes: Vec<(u64, crate::records::Record)>,
+    metadata_indexes: Vec<(u64, u64, String)>,
+    attachment_indexes: Vec<(u64, u64)>,
+    groups: BTreeMap<u8, (u64, u64)>,
+    offsets: Vec<(u8, u64, u64)>,
+    schemas: u64,
+    channels: u64,
+}
+
+struct Doc {
+    opts: DoctorOptions,
+    issues: Vec<Issue>,
+    errors: u64,
+    warnings: u64,
+    not_listed: u64,
+    st: Structure,
+    schemas: BTreeMap<u16, (String, String, Arc<[u8]>)>,
+    channels: BTreeMap<u16, (u16, Arc<ChannelSpec>)>,
+    chans: BTreeMap<u16, Chan>,
+    unknown_channel_msgs: BTreeMap<u16, u64>,
+    decoder: DynamicDecoder,
+    chunks: Vec<ChunkSeen>,
+    /// Messages of the last chunk: (offset in its records, channel, log time).
+    last_chunk_msgs: Vec<(u64, u16, u64)>,
+    last_chunk_ok: bool,
+    last_chunk_offset: Option<u64>,
+    metadata: Vec<(u64, String)>,
+    attachments: Vec<u64>,
+    data_end_at: Option<(u64, u32)>,
+    summary: Summary,
+    footer: Option<(u64, u64, u64, u32)>,
+    first_summary_record: Option<u64>,
+    in_summary: bool,
+    total_messages: u64,
+    min_t: Option<u64>,
+    max_t: Option<u64>,
+}
+
+impl Doc {
+    fn issue(
+        &mut self,
+        severity: Severity,
+        code: &'static str,
+        offset: Option<u64>,
+        topic: Option<&str>,
+        message: String,
+    ) {
+        match severity {
+            Severity::Error => self.errors += 1,
+            Severity::Warning => self.warnings += 1,
+        }
+        if self.issues.len() < self.opts.max_issues {
+            self.issues.push(Issue {
+                severity,
+                code,
+                offset,
+                topic: topic.map(str::to_string),
+                message,
+            });
+        } else {
+            self.not_listed += 1;
+        }
+    }
+
+    fn err(&mut self, code: &'static str, offset: u64, message: String) {
+        self.issue(Severity::Error, code, Some(offset), None, message);
+    }
+
+    fn schema(&mut self, b: &[u8], off: u64) {
+        match parse::schema(b, off) {
+            Ok(s) => {
+                let entry = (s.name, s.encoding, Arc::from(s.data));
+                match self.schemas.get(&s.id) {
+                    Some(old) if *old != entry => self.err(
+                        "conflict",
+                        off,
+                        format!("schema id {} redefined with different content", s.id),
+                    ),
+                    Some(_) => {}
+                    None => {
+                        if s.id == 0 {
+                            self.err("malformed", off, "schema id 0 is reserved".into());
+                        }
+                        self.schemas.insert(s.id, entry);
+                    }
+                }
+            }
+            Err(e) => self.err("malformed", off, e.to_string()),
+        }
+    }
+
+    fn channel(&mut self, b: &[u8], off: u64) {
+        let c = match parse::channel(b, off) {
+            Ok(c) => c,
+            Err(e) => return self.err("malformed", off, e.to_string()),
+        };
+        let (schema_name, schema_encoding, schema_data) = if c.schema_id == 0 {
+            (String::new(), String::new(), Arc::from(&[][..]))
+        } else if let Some(s) = self.schemas.get(&c.schema_id) {
+            s.clone()
+        } else {
+            return self.err(
+                "reference",
+                off,
+                format!(
+                    "channel {} ({}) references schema id {} that no earlier Schema record defines",
+                    c.id, c.topic, c.schema_id
+                ),
+            );
+        };
+        let spec = Arc::new(ChannelSpec {
+            topic: c.topic,
+            message_encoding: c.message_encoding,
+            schema_name,
+            schema_encoding,
+            schema_data,
+            metadata: c.metadata,
+        });
+        match self.channels.get(&c.id) {
+            Some((sid, old)) if *sid != c.schema_id || **old != *spec => self.err(
+                "conflict",
+                off,
+                format!("channel id {} redefined with different content", c.id),
+            ),
+            Some(_) => {}
+            None => {
+                if let Some(expected) = topics::schema_for(&spec.topic)
+                    && spec.schema_name != expected
+                {
+                    self.issue(
+                        Severity::Error,
+                        "schema",
+                        Some(off),
+                        Some(&spec.topic.clone()),
+                        format!(
+                            "kneelog topic carries schema {:?}, the contract says {expected}",
+                            spec.schema_name
+                        ),
+                    );
+                }
+                self.channels.insert(c.id, (c.schema_id, spec));
+            }
+        }
+    }
+
+    fn message(&mut self, b: &[u8], off: u64) -> Option<(u16, u64)> {
+        let h = match parse::message_header(b, off) {
+            Ok(h) => h,
+            Err(e) => {
+                self.err("malformed", off, e.to_string());
+                return None;
+            }
+        };
+        self.total_messages += 1;
+        let t = h.log_time;
+        self.min_t = Some(self.min_t.map_or(t, |m| m.min(t)));
+        self.max_t = Some(self.max_t.map_or(t, |m| m.max(t)));
+        let Some((_, spec)) = self.channels.get(&h.channel_id).cloned() else {
+            *self.unknown_channel_msgs.entry(h.channel_id).or_insert(0) += 1;
+            return Some((h.channel_id, t));
+        };
+        let c = self.chans.entry(h.channel_id).or_default();
+        c.count += 1;
+        if let Some(prev) = c.last {
+            if t < prev {
+                c.non_monotonic += 1;
+            } else if t == prev {
+                c.duplicates += 1;
+            } else {
+                c.iv.get_or_insert_with(Intervals::new).add(t - prev);
+            }
+        }
+        c.first.get_or_insert(t);
+        c.last = Some(c.last.map_or(t, |p| p.max(t)));
+        if self.opts.decode {
+            let data = &b[parse::MESSAGE_HEADER_LEN..];
+            let r = if is_protobuf(&spec) {
+                self.decoder
+                    .decode_message(&spec, data)
+                    .map(|m| count_non_finite(&m))
+            } else {
+                self.decoder.decode(&spec, data).map(|_| 0)
+            };
+            match r {
+                Ok(n) => {
+                    if let Some(c) = self.chans.get_mut(&h.channel_id) {
+                        c.non_finite += n;
+                    }
+                }
+                Err(e) => {
+                    let first = self
+                        .chans
+                        .get_mut(&h.channel_id)
+                        .map(|c| {
+                            c.undecodable += 1;
+                            c.undecodable <= 3
+                        })
+                        .unwrap_or(false);
+                    if first {
+                        self.issue(
+                            Severity::Error,
+                            "decode",
+                            Some(off),
+                            Some(&spec.topic.clone()),
+                            format!("message at log time {t} ns: {e}"),
+                        );
+                    } else {
+                        self.errors += 1;
+                    }
+                }
+            }
+        }
+        Some((h.channel_id, t))
+    }
+
+    fn chunk_body(&mut self, offset: u64, head: &crate::scan::ChunkHead, buf: &[u8]) {
+        let mut msgs = Vec::new();
+        let (mut lo, mut hi) = (u64::MAX, 0u64);
+        for rec in chunk_records(buf, offset) {
+            let (o, pos, b) = match rec {
+                Ok(r) => r,
+                Err(e) => {
+                    self.err("malformed", offset, format!("inside chunk: {e}"));
+                    break;
+                }
+            };
+            match o {
+                op::SCHEMA => self.schema(b, offset),
+                op::CHANNEL => self.channel(b, offset),
+                op::MESSAGE => {
+                    if let Some((ch, t)) = self.message(b, offset) {
+                        msgs.push((pos as u64 - 9, ch, t));
+                        lo = lo.min(t);
+                        hi = hi.max(t);
+                    }
+                }
+                _ => {}
+            }
+        }
+        if !msgs.is_empty() && (lo < head.message_start_time || hi > head.message_end_time) {
+            self.err(
+                "chunk_times",
+                offset,
+                format!(
+                    "messages span {lo}..{hi} ns, the chunk header claims {}..{}",
+                    head.message_start_time, head.message_end_time
+                ),
+            );
+        }
+        self.last_chunk_msgs = msgs;
+    }
+
+    fn message_index(&mut self, b: &[u8], off: u64) {
+        self.st.message_indexes += 1;
+        let (ch, entries) = match parse_message_index(b, off) {
+            Ok(x) => x,
+            Err(e) => return self.err("index", off, e.to_string()),
+        };
+        if self.last_chunk_offset.is_none() {
+            return self.err(
+                "index",
+                off,
+                "message index without a chunk before it".into(),
+            );
+        }
+        if !self.last_chunk_ok {
+            return;
+        }
+        let actual: Vec<(u64, u64)> = self
+            .last_chunk_msgs
+            .iter()
+            .filter(|m| m.1 == ch)
+            .map(|m| (m.2, m.0))
+            .collect();
+        let mut want = entries.clone();
+        want.sort();
+        let mut got = actual;
+        got.sort();
+        if want != got {
+            self.err(
+                "index",
+                off,
+                format!(
+                    "message index of channel {ch} lists {} messages that do not match the chunk's {}",
+                    want.len(),
+                    got.len()
+                ),
+            );
+        }
+    }
+
+    fn summary_record(&mut self, opcode: u8, b: &[u8], off: u64, total: u64) {
+        self.st.summary = true;
+        self.first_summary_record.get_or_insert(off);
+        let g = self.summary.groups.entry(opcode).or_insert((off, off));
+        g.1 = off + total;
+        let rec = match decode_record(opcode, b, off) {
+            Ok(r) => r,
+            Err(e) => return self.err("malformed", off, format!("summary: {e}")),
+        };
+        match opcode {
+            op::SCHEMA => {
+                self.summary.schemas += 1;
+                self.schema(b, off);
+            }
+            op::CHANNEL => {
+                self.summary.channels += 1;
+                self.channel(b, off);
+            }
+            op::STATISTICS => self.summary.stats = rec,
+            op::CHUNK_INDEX => {
+                if let Some(r) = rec {
+                    self.summary.chunk_indexes.push((off, r));
+                }
+            }
+            op::METADATA_INDEX => {
+                if let Ok(m) = parse::metadata_index(b, off) {
+                    self.summary
+                        .metadata_indexes
+                        .push((m.offset, m.length, m.name));
+                }
+            }
+            op::ATTACHMENT_INDEX => {
+                if let Ok(a) = parse::attachment_index(b, off) {
+                    self.summary.attachment_indexes.push((a.offset, a.length));
+                }
+            }
+            SUMMARY_OFFSET if b.len() >= 17 => {
+                let g = b[0];
+                let s = u64::from_le_bytes(b[1..9].try_into().unwrap_or([0; 8]));
+                let l = u64::from_le_bytes(b[9..17].try_into().unwrap_or([0; 8]));
+                self.summary.offsets.push((g, s, l));
+            }
+            _ => {}
+        }
+    }
+}
+
+fn uint(r: &crate::records::Record, name: &str) -> Option<u64> {
+    r.fields
+        .iter()
+        .find(|(k, _)| *k == name)
+        .and_then(|(_, v)| match v {
+            crate::records::Field::Uint(x) => Some(*x),
+            _ => None,
+        })
+}
+
+fn uint_map(r: &crate::records::Record, name: &str) -> BTreeMap<u64, u64> {
+    r.fields
+        .iter()
+        .find(|(k, _)| *k == name)
+        .and_then(|(_, v)| match v {
+            crate::records::Field::UintMap(m) => Some(m.clone()),
+            _ => None,
+        })
+        .unwrap_or_default()
+}
+
+fn string(r: &crate::records::Record, name: &str) -> String {
+    r.fields
+        .iter()
+        .find(|(k, _)| *k == name)
+        .and_then(|(_, v)| match v {
+            crate::records::Field::Str(s) => Some(s.clone()),
+            _ => None,
+        })
+        .unwrap_or_default()
+}
+
+/// Checks the file at `path`.
+pub fn doctor(path: &Path, opts: &DoctorOptions) -> Result<DoctorReport> {
+    let sc = Scanner::open(path, opts.scan.clone())?;
+    let f = std::fs::File::open(path).map_err(|source| crate::Error::Open {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    doctor_scan(sc, &f, opts)
+}
+
+/// Checks bytes in memory (fuzzing, tests).
+pub fn doctor_bytes(data: &[u8], opts: &DoctorOptions) -> Result<DoctorReport> {
+    doctor_scan(Scanner::new(data, opts.scan.clone()), data, opts)
+}
+
+fn crc_range<R: ReadAt + ?Sized>(src: &R, start: u64, end: u64) -> Result<u32> {
+    let mut h = crc32fast::Hasher::new();
+    let mut buf = vec![0u8; end.saturating_sub(start).min(1 << 20) as usize];
+    let mut p = start;
+    while p < end {
+        let n = (end - p).min(buf.len() as u64) as usize;
+        src.read_exact_at(&mut buf[..n], p)?;
+        h.update(&buf[..n]);
+        p += n as u64;
+    }
+    Ok(h.finalize())
+}
+
+fn doctor_scan<R: ReadAt, S: ReadAt + ?Sized>(
+    mut sc: Scanner<R>,
+    src: &S,
+    opts: &DoctorOptions,
+) -> Result<DoctorReport> {
+    let mut d = Doc {
+        opts: opts.clone(),
+        issues: Vec::new(),
+        errors: 0,
+        warnings: 0,
+        not_listed: 0,
+        st: Structure::default(),
+        schemas: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        chans: BTreeMap::new(),
+        unknown_channel_msgs: BTreeMap::new(),
+        decoder: DynamicDecoder::new(),
+        chunks: Vec::new(),
+        last_chunk_msgs: Vec::new(),
+        last_chunk_ok: false,
+        last_chunk_offset: None,
+        metadata: Vec::new(),
+        attachments: Vec::new(),
+        data_end_at: None,
+        summary: Summary::default(),
+        footer: None,
+        first_summary_record: None,
+        in_summary: false,
+        total_messages: 0,
+        min_t: None,
+        max_t: None,
+    };
+    let file_size = sc.file_len();
+    let mut first_record = true;
+    while let Some(ev) = sc.next_event()? {
+        match ev {
+            ScanEvent::Magic { ok } => {
+                d.st.magic = ok;
+                if !ok {
+                    d.err(
+                        "magic",
+                        0,
+                        "the file does not start with the MCAP magic".into(),
+                    );
+                }
+            }
+            ScanEvent::TrailingMagic { .. } => d.st.trailing_magic = true,
+            ScanEvent::Damaged { start, end, reason } => {
+                d.err(
+                    "damaged",
+                    start,
+                    format!("bytes {start}..{end} ({} bytes): {reason}", end - start),
+                );
+                if d.st.damaged_regions.len() < 1000 {
+                    d.st.damaged_regions.push((start, end, reason));
+                }
+                first_record = false;
+            }
+            ScanEvent::Oversized {
+                offset,
+                opcode,
+                length,
+            } => {
+                d.st.records += 1;
+                d.err(
+                    "too_large",
+                    offset,
+                    format!(
+                        "record (opcode {opcode:#04x}) of {length} bytes is over the {}-byte cap; not checked",
+                        opts.scan.max_record_bytes
+                    ),
+                );
+            }
+            ScanEvent::Chunk {
+                offset,
+                length,
+                head,
+                records,
+                notes,
+            } => {
+                d.st.records += 1;
+                d.st.chunks += 1;
+                first_record = false;
+                if d.in_summary {
+                    d.err("layout", offset, "chunk after the data end record".into());
+                }
+                for n in notes {
+                    d.err("chunk_header", offset, n);
+                }
+                d.last_chunk_offset = Some(offset);
+                d.chunks.push(ChunkSeen {
+                    offset,
+                    length,
+                    start: head.message_start_time,
+                    end: head.message_end_time,
+                    compression: head.compression.clone(),
+                    compressed_size: head.compressed_size,
+                    uncompressed_size: head.uncompressed_size,
+                });
+                match records {
+                    Ok(buf) => {
+                        d.st.chunks_ok += 1;
+                        d.last_chunk_ok = true;
+                        let buf = buf.to_vec();
+                        d.chunk_body(offset, &head, &buf);
+                    }
+                    Err(e) => {
+                        d.st.chunks_damaged += 1;
+                        d.last_chunk_ok = false;
+                        d.last_chunk_msgs.clear();
+                        d.err("chunk", offset, e.to_string());
+                    }
+                }
+            }
+            ScanEvent::Record {
+                offset,
+                opcode,
+                body,
+            } => {
+                d.st.records += 1;
+                let total = body.len() as u64 + 9;
+                if first_record {
+                    first_record = false;
+                    if opcode == op::HEADER && offset == 8 {
+                        d.st.header = true;
+                        if let Ok(h) = parse::header(body, offset) {
+                            d.st.profile = h.profile;
+                            d.st.library = h.library;
+                        }
+                        continue;
+                    }
+                    d.err("header", offset, "the first record is not a header".into());
+                }
+                let body = body.to_vec();
+                if opcode == op::FOOTER {
+                    d.st.footer = true;
+                    if let Ok(f) = parse::footer(&body, offset) {
+                        let so = u64::from_le_bytes(body[8..16].try_into().unwrap_or([0; 8]));
+                        d.footer = Some((offset, f.summary_start, so, f.summary_crc));
+                    }
+                    continue;
+                }
+                if opcode == op::DATA_END {
+                    d.st.data_end = true;
+                    d.in_summary = true;
+                    let crc = u32::from_le_bytes(body[..4].try_into().unwrap_or([0; 4]));
+                    d.data_end_at = Some((offset, crc));
+                    continue;
+                }
+                if d.in_summary {
+                    d.summary_record(opcode, &body, offset, total);
+                    continue;
+                }
+                match opcode {
+                    op::HEADER => d.err("layout", offset, "a second header record".into()),
+                    op::SCHEMA => d.schema(&body, offset),
+                    op::CHANNEL => d.channel(&body, offset),
+                    op::MESSAGE => {
+                        d.message(&body, offset);
+                    }
+                    MESSAGE_INDEX => d.message_index(&body, offset),
+                    op::METADATA => match parse::metadata(&body, offset) {
+                        Ok(m) => d.metadata.push((offset, m.name)),
+                        Err(e) => d.err("malformed", offset, e.to_string()),
+                    },
+                    op::ATTACHMENT => {
+                        d.attachments.push(offset);
+                        if let Err(e) = check_attachment(&body, offset) {
+                            d.err("crc", offset, e);
+                        }
+                    }
+                    op::CHUNK_INDEX
+                    | op::ATTACHMENT_INDEX
+                    | op::STATISTICS
+                    | op::METADATA_INDEX
+                    | SUMMARY_OFFSET => d.err(
+                        "layout",
+                        offset,
+                        format!("summary record (opcode {opcode:#04x}) in the data section"),
+                    ),
+                    o if !crate::recover::KNOWN_OPCODES.contains(&o) => d.issue(
+                        Severity::Warning,
+                        "unknown_record",
+                        Some(offset),
+                        None,
+                        format!("record with unknown opcode {o:#04x} ({total} bytes) skipped"),
+                    ),
+                    _ => {}
+                }
+            }
+        }
+    }
+    finish_structure(&mut d, src, file_size)?;
+    let channels = finish_meaning(&mut d);
+    Ok(DoctorReport {
+        file_size,
+        errors: d.errors,
+        warnings: d.warnings,
+        structure: d.st,
+        channels,
+        metadata: d.metadata.into_iter().map(|(_, n)| n).collect(),
+        attachments: d.attachments.len() as u64,
+        issues: d.issues,
+        issues_not_listed: d.not_listed,
+        scan: sc.stats().clone(),
+    })
+}
+
+fn check_attachment(b: &[u8], off: u64) -> std::result::Result<(), String> {
+    let h = parse::attachment_header(b, off).map_err(|e| e.to_string())?;
+    let end = (h.data_pos as u64)
+        .checked_add(h.data_len)
+        .filter(|e| e.saturating_add(4) <= b.len() as u64)
+        .ok_or("attachment data does not fit its record")? as usize;
+    let stored = u32::from_le_bytes([b[end], b[end + 1], b[end + 2], b[end + 3]]);
+    let computed = crc32fast::hash(&b[..end]);
+    if stored != 0 && stored != computed {
+        return Err(format!(
+            "attachment {:?}: CRC stored {stored:08x}, computed {computed:08x}",
+            h.name
+        ));
+    }
+    Ok(())
+}
+
+fn finish_structure<S: ReadAt + ?Sized>(d: &mut Doc, src: &S, file_size: u64) -> Result<()> {
+    if !d.st.header {
+        // Already reported when the first record was something else; report absence too.
+        if d.st.records == 0 {
+            d.err("header", 8, "no header record".into());
+        }
+    }
+    match d.data_end_at {
+        None => d.err(
+            "truncated",
+            file_size,
+            "no data end record: the file was cut or never finished".into(),
+        ),
+        Some((off, crc)) => {
+            if crc != 0 && d.st.damaged_regions.is_empty() {
+                let computed = crc_range(src, 0, off)?;
+                if computed != crc {
+                    d.err(
+                        "crc",
+                        off,
+                        format!("data section CRC stored {crc:08x}, computed {computed:08x}"),
+                    );
+                }
+            }
+        }
+    }
+    if !d.st.footer {
+        d.err("truncated", file_size, "no footer record".into());
+    }
+    if !d.st.trailing_magic {
+        d.err("magic", file_size, "no MCAP magic at the end".into());
+    }
+    if let Some((foff, summary_start, summary_offset_start, crc)) = d.footer {
+        if summary_start != 0 && Some(summary_start) != d.first_summary_record {
+            d.err(
+                "footer",
+                foff,
+                format!(
+                    "footer summary start {summary_start} is not where the summary begins ({:?})",
+                    d.first_summary_record
+                ),
+            );
+        } else if summary_start == 0 && d.first_summary_record.is_some() {
+            d.issue(
+                Severity::Warning,
+                "footer",
+                Some(foff),
+                None,
+                "a summary section exists but the footer does not point at it".into(),
+            );
+        }
+        if summary_offset_start != 0
+            && d.summary
+                .groups
+                .get(&SUMMARY_OFFSET)
+                .is_none_or(|g| g.0 != summary_offset_start)
+        {
+            d.err(
+                "footer",
+                foff,
+                format!("summary offset start {summary_offset_start} does not point at the summary offsets"),
+            );
+        }
+        if crc != 0 && summary_start != 0 && summary_start <= foff {
+            let mut h = crc32fast::Hasher::new();
+            let body = crc_range_bytes(src, summary_start, foff + 25)?;
+            h.update(&body);
+            let computed = h.finalize();
+            if computed != crc {
+                d.err(
+                    "crc",
+                    summary_start,
+                    format!("summary CRC stored {crc:08x}, computed {computed:08x}"),
+                );
+            }
+        }
+    }
+    // Summary offsets point at their groups.
+    for (g, s, l) in d.summary.offsets.clone() {
+        match d.summary.groups.get(&g) {
+            Some((gs, ge)) if *gs == s && ge - gs == l => {}
+            _ => d.err(
+                "index",
+                s,
+                format!(
+                    "summary offset for opcode {g:#04x} ({s}, {l} bytes) does not match its group"
+                ),
+            ),
+        }
+    }
+    // Chunk indexes against the chunks found.
+    let by_off: BTreeMap<u64, usize> = d
+        .chunks
+        .iter()
+        .enumerate()
+        .map(|(i, c)| (c.offset, i))
+        .collect();
+    let mut indexed = BTreeSet::new();
+    for (ioff, r) in std::mem::take(&mut d.summary.chunk_indexes) {
+        let off = uint(&r, "chunk_start_offset").unwrap_or(0);
+        indexed.insert(off);
+        let Some(&i) = by_off.get(&off) else {
+            d.err(
+                "index",
+                ioff,
+                format!("chunk index points at offset {off}, where no chunk was found"),
+            );
+            continue;
+        };
+        let c = &d.chunks[i];
+        let c_length = c.length;
+        let same = uint(&r, "chunk_length") == Some(c.length)
+            && uint(&r, "message_start_time") == Some(c.start)
+            && uint(&r, "message_end_time") == Some(c.end)
+            && uint(&r, "compressed_size") == Some(c.compressed_size)
+            && uint(&r, "uncompressed_size") == Some(c.uncompressed_size)
+            && string(&r, "compression") == c.compression;
+        if !same {
+            d.err(
+                "index",
+                ioff,
+                format!("chunk index for the chunk at {off} disagrees with its header"),
+            );
+        }
+        for mi in uint_map(&r, "message_index_offsets").values() {
+            if *mi < off + c_length || *mi >= file_size {
+                d.err(
+                    "index",
+                    ioff,
+                    format!("message index offset {mi} of the chunk at {off} is outside the file's message indexes"),
+                );
+                break;
+            }
+        }
+    }
+    // Chunk indexes are optional; when there are some, they must list every chunk.
+    if !indexed.is_empty() {
+        let missing: Vec<u64> = d
+            .chunks
+            .iter()
+            .map(|c| c.offset)
+            .filter(|o| !indexed.contains(o))
+            .collect();
+        if !missing.is_empty() {
+            d.err(
+                "index",
+                missing[0],
+                format!(
+                    "{} chunks are not in the summary's chunk indexes",
+                    missing.len()
+                ),
+            );
+        }
+    }
+    let md: BTreeSet<u64> = d.metadata.iter().map(|m| m.0).collect();
+    for (o, _, name) in std::mem::take(&mut d.summary.metadata_indexes) {
+        if !md.contains(&o) {
+            d.err(
+                "index",
+                o,
+                format!(
+                    "metadata index {name:?} points at {o}, where no metadata record was found"
+                ),
+            );
+        }
+    }
+    let at: BTreeSet<u64> = d.attachments.iter().copied().collect();
+    for (o, _) in std::mem::take(&mut d.summary.attachment_indexes) {
+        if !at.contains(&o) {
+            d.err(
+                "index",
+                o,
+                format!("attachment index points at {o}, where no attachment was found"),
+            );
+        }
+    }
+    if let Some(s) = d.summary.stats.clone()
+        && d.st.damaged_regions.is_empty()
+        && d.st.chunks_damaged == 0
+    {
+        let check = |d: &mut Doc, what: &str, stored: Option<u64>, found: u64| {
+            if stored != Some(found) {
+                d.err(
+                    "statistics",
+                    d.footer.map_or(0, |f| f.1),
+                    format!("statistics say {what} = {stored:?}, the file has {found}"),
+                );
+            }
+        };
+        let total = d.total_messages;
+        check(d, "message_count", uint(&s, "message_count"), total);
+        check(
+            d,
+            "schema_count",
+            uint(&s, "schema_count"),
+            d.schemas.len() as u64,
+        );
+        check(
+            d,
+            "channel_count",
+            uint(&s, "channel_count"),
+            d.channels.len() as u64,
+        );
+        check(
+            d,
+            "chunk_count",
+            uint(&s, "chunk_count"),
+            d.chunks.len() as u64,
+        );
+        check(
+            d,
+            "metadata_count",
+            uint(&s, "metadata_count"),
+            d.metadata.len() as u64,
+        );
+        check(
+            d,
+            "attachment_count",
+            uint(&s, "attachment_count"),
+            d.attachments.len() as u64,
+        );
+        if total > 0 {
+            check(
+                d,
+                "message_start_time",
+                uint(&s, "message_start_time"),
+                d.min_t.unwrap_or(0),
+            );
+            check(
+                d,
+                "message_end_time",
+                uint(&s, "message_end_time"),
+                d.max_t.unwrap_or(0),
+            );
+        }
+        let counts = uint_map(&s, "channel_message_counts");
+        if !counts.is_empty() {
+            let found: BTreeMap<u64, u64> = d
+                .chans
+                .iter()
+                .filter(|(_, c)| c.count > 0)
+                .map(|(id, c)| (u64::from(*id), c.count))
+                .collect();
+            let stored: BTreeMap<u64, u64> = counts.into_iter().filter(|(_, n)| *n > 0).collect();
+            if stored != found {
+                d.err(
+                    "statistics",
+                    0,
+                    "statistics' per-channel message counts disagree with the messages".into(),
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn crc_range_bytes<S: ReadAt + ?Sized>(src: &S, start: u64, end: u64) -> Result<Vec<u8>> {
+    let len = end
+        .saturating_sub(start)
+        .min(src.size().saturating_sub(start));
+    // The summary is small next to a chunk; still, read it in pieces under the scan cap.
+    let mut out = Vec::new();
+    let mut p = start;
+    let mut buf = vec![0u8; 1 << 16];
+    while p < start + len {
+        let n = (start + len - p).min(buf.len() as u64) as usize;
+        src.read_exact_at(&mut buf[..n], p)?;
+        out.extend_from_slice(&buf[..n]);
+        p += n as u64;
+    }
+    Ok(out)
+}
+
+fn finish_meaning(d: &mut Doc) -> Vec<ChannelHealth> {
+    for (id, n) in std::mem::take(&mut d.unknown_channel_msgs) {
+        d.err(
+            "reference",
+            0,
+            format!("{n} messages reference channel id {id}, which no Channel record defines"),
+        );
+    }
+    let mut out = Vec::new();
+    let channels: Vec<(u16, Arc<ChannelSpec>, bool)> = d
+        .channels
+        .iter()
+        .map(|(id, (sid, s))| (*id, s.clone(), *sid == 0))
+        .collect();
+    for (id, spec, schemaless) in channels {
+        let c = d.chans.remove(&id).unwrap_or_default();
+        let median = c.iv.as_ref().and_then(Intervals::median);
+        let gaps = match (&c.iv, median) {
+            (Some(iv), Some(m)) => iv.over(m.saturating_mul(3)),
+            _ => 0,
+        };
+        let topic = Some(spec.topic.as_str());
+        if c.non_monotonic > 0 {
+            d.issue(
+                Severity::Warning,
+                "time_order",
+                None,
+                topic,
+                format!("{} messages go back in log time", c.non_monotonic),
+            );
+        }
+        if c.duplicates > 0 {
+            d.issue(
+                Severity::Warning,
+                "duplicate_time",
+                None,
+                topic,
+                format!("{} messages repeat the previous log time", c.duplicates),
+            );
+        }
+        if gaps > 0 {
+            d.issue(
+                Severity::Warning,
+                "gap",
+                None,
+                topic,
+                format!(
+                    "{gaps} intervals over 3x the median ({:.1} ms); longest {:.1} ms",
+                    median.unwrap_or(0) as f64 * 1e-6,
+                    c.iv.as_ref().map_or(0, |i| i.max) as f64 * 1e-6
+                ),
+            );
+        }
+        if c.non_finite > 0 {
+            d.issue(
+                Severity::Warning,
+                "non_finite",
+                None,
+                topic,
+                format!("{} NaN or infinite values", c.non_finite),
+            );
+        }
+        let rate_hz = match (c.first, c.last) {
+            (Some(f), Some(l)) if l > f && c.count >= 2 => {
+                Some((c.count - 1) as f64 / ((l - f) as f64 * 1e-9))
+            }
+            _ => None,
+        };
+        out.push(ChannelHealth {
+            id,
+            topic: spec.topic.clone(),
+            schema: (!schemaless).then(|| spec.schema_name.clone()),
+            message_encoding: spec.message_encoding.clone(),
+            message_count: c.count,
+            start_ns: c.first,
+            end_ns: c.last,
+            rate_hz,
+            median_interval_ns: median,
+            max_interval_ns: c.iv.as_ref().map(|i| i.max),
+            gaps_over_3x_median: gaps,
+            non_monotonic: c.non_monotonic,
+            duplicates: c.duplicates,
+            non_finite_values: c.non_finite,
+            undecodable: c.undecodable,
+        });
+    }
+    // A kneelog session (by its metadata or its topics) must carry what fusion needs.
+    let is_session = d.metadata.iter().any(|(_, n)| n.starts_with("kneelog."))
+        || out.iter().any(|c| {
+            c.schema
+                .as_deref()
+                .is_some_and(|s| s.starts_with("kneelog.v1."))
+        });
+    if is_session {
+        for t in [topics::GONIOMETER, topics::THIGH_ACCEL, topics::SHANK_ACCEL] {
+            if !out.iter().any(|c| c.topic == t && c.message_count > 0) {
+                d.issue(
+                    Severity::Warning,
+                    "missing_channel",
+                    None,
+                    Some(t),
+                    "fusion needs this channel and the file has no messages on it".into(),
+                );
+            }
+        }
+        if !d
+            .metadata
+            .iter()
+            .any(|(_, n)| n == meta::GONIOMETER_CALIBRATION)
+        {
+            d.issue(
+                Severity::Warning,
+                "missing_metadata",
+                None,
+                None,
+                format!(
+                    "no {} record: fusion needs the goniometer calibration",
+                    meta::GONIOMETER_CALIBRATION
+                ),
+            );
+        }
+    }
+    out
+}

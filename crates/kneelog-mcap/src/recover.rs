@@ -1,0 +1,448 @@
+//! `kneelog recover`: every intact chunk and message of a damaged file, also those after the
+//! damage, into a new valid MCAP, with an exact account of what was lost.
+//!
+//! Two passes of the damage-tolerant [`Scanner`]: the first collects every schema and channel
+//! definition wherever it survives (inside chunks, between them, repeated in the summary) and
+//! what the indexes say about the damaged parts; the second copies every message of every
+//! intact chunk (and un-chunked message records), the metadata and the attachments, with
+//! their original channel ids, schema ids and sequence numbers. Memory: about one chunk.
+
+use std::collections::BTreeMap;
+use std::io::{Seek, Write};
+use std::path::Path;
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use crate::copy::{CopyStats, CopyWriter};
+use crate::error::Result;
+use crate::parse::{self, op};
+use crate::reader::ChannelSpec;
+use crate::scan::{
+    MESSAGE_INDEX, ReadAt, ScanEvent, ScanOptions, Scanner, chunk_records, parse_message_index,
+};
+
+/// Every opcode the MCAP specification defines.
+pub(crate) const KNOWN_OPCODES: [u8; 15] = [
+    0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07, 0x08, 0x09, 0x0A, 0x0B, 0x0C, 0x0D, 0x0E, 0x0F,
+];
+
+/// A chunk that could not be saved.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct LostChunk {
+    /// File offset of the chunk record.
+    pub offset: u64,
+    /// Record length.
+    pub length: u64,
+    /// Log-time range its header (or chunk index) claims, ns.
+    pub start_ns: Option<u64>,
+    /// See `start_ns`.
+    pub end_ns: Option<u64>,
+    /// Messages it held, per topic, when its message indexes survived.
+    pub messages_by_topic: BTreeMap<String, u64>,
+    /// Total messages it held, when known.
+    pub messages: Option<u64>,
+    /// Topics it held, when its message indexes or the summary's chunk index survived.
+    pub topics: Vec<String>,
+    /// Why it was lost.
+    pub reason: String,
+}
+
+/// What `recover` saved and lost (`kneelog recover --json`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct RecoverReport {
+    /// Input size, bytes.
+    pub input_bytes: u64,
+    /// Chunks found (header readable).
+    pub chunks_found: u64,
+    /// Chunks whose messages were all saved.
+    pub chunks_saved: u64,
+    /// Chunks lost, with what they held where known.
+    pub chunks_lost: Vec<LostChunk>,
+    /// Messages saved.
+    pub messages_saved: u64,
+    /// Messages saved per topic.
+    pub messages_saved_by_topic: BTreeMap<String, u64>,
+    /// Messages known to be lost (from the message indexes of lost chunks).
+    pub messages_lost_known: u64,
+    /// What the summary statistics say the file held, when they survived.
+    pub summary_message_count: Option<u64>,
+    /// Messages read intact whose channel is defined nowhere in the file (not saved).
+    pub messages_orphaned: u64,
+    /// Channels saved; `channels_from_summary` of them were only defined in the summary.
+    pub channels: u64,
+    /// See `channels`.
+    pub channels_from_summary: u64,
+    /// Metadata records saved.
+    pub metadata_saved: u64,
+    /// Attachments saved.
+    pub attachments_saved: u64,
+    /// Attachments lost (CRC mismatch, or too large).
+    pub attachments_lost: u64,
+    /// Byte ranges `[start, end)` that held no usable record, and why.
+    pub damaged_regions: Vec<(u64, u64, String)>,
+    /// Total bytes in damaged regions and lost chunks.
+    pub bytes_lost: u64,
+    /// Records with an opcode this reader does not know, skipped: `(offset, opcode, length)`
+    /// (legal MCAP extensions, or a damaged opcode byte).
+    pub unknown_records: Vec<(u64, u8, u64)>,
+    /// Chunks saved although a header field was wrong (noted).
+    pub repairs: Vec<(u64, String)>,
+    /// Largest buffer the scanner held, bytes.
+    pub max_buffer_bytes: u64,
+    /// The output's chunk count.
+    pub output_chunks: u64,
+}
+
+#[derive(Default)]
+struct Defs {
+    schemas: BTreeMap<u16, (String, String, Arc<[u8]>)>,
+    /// Channel id -> (schema id, topic, encoding, metadata, from summary only).
+    channels: BTreeMap<u16, (u16, parse::Channel, bool)>,
+}
+
+impl Defs {
+    fn schema(&mut self, b: &[u8], off: u64) {
+        if let Ok(s) = parse::schema(b, off)
+            && s.id != 0
+        {
+            self.schemas
+                .entry(s.id)
+                .or_insert((s.name, s.encoding, Arc::from(s.data)));
+        }
+    }
+
+    fn channel(&mut self, b: &[u8], off: u64, in_summary: bool) {
+        if let Ok(c) = parse::channel(b, off) {
+            match self.channels.get_mut(&c.id) {
+                // A definition from the data section wins over the summary's copy.
+                Some(e) if e.2 && !in_summary => *e = (c.schema_id, c, false),
+                Some(_) => {}
+                None => {
+                    self.channels.insert(c.id, (c.schema_id, c, in_summary));
+                }
+            }
+        }
+    }
+
+    fn specs(&self) -> BTreeMap<u16, (u16, Arc<ChannelSpec>, bool)> {
+        let mut out = BTreeMap::new();
+        for (id, (sid, c, from_summary)) in &self.channels {
+            let (name, enc, data) = if *sid == 0 {
+                (String::new(), String::new(), Arc::from(&[][..]))
+            } else if let Some(s) = self.schemas.get(sid) {
+                s.clone()
+            } else {
+                continue;
+            };
+            out.insert(
+                *id,
+                (
+                    *sid,
+                    Arc::new(ChannelSpec {
+                        topic: c.topic.clone(),
+                        message_encoding: c.message_encoding.clone(),
+                        schema_name: name,
+                        schema_encoding: enc,
+                        schema_data: data,
+                        metadata: c.metadata.clone(),
+                    }),
+                    *from_summary,
+                ),
+            );
+        }
+        out
+    }
+}
+
+/// Recovers `input` into `output` (created or truncated).
+pub fn recover(input: &Path, output: &Path, opts: &ScanOptions) -> Result<RecoverReport> {
+    let w = CopyWriter::create(output)?;
+    let (_, r) = recover_with(|| Scanner::open(input, opts.clone()), w)?;
+    Ok(r)
+}
+
+/// Recovers bytes in memory into any seekable stream (fuzzing, tests).
+pub fn recover_bytes<W: Write + Seek>(
+    data: &[u8],
+    out: W,
+    opts: &ScanOptions,
+) -> Result<(W, RecoverReport)> {
+    recover_with(
+        || Ok(Scanner::new(data, opts.clone())),
+        CopyWriter::new(out)?,
+    )
+}
+
+fn recover_with<R: ReadAt, W: Write + Seek>(
+    open: impl Fn() -> Result<Scanner<R>>,
+    mut w: CopyWriter<W>,
+) -> Result<(W, RecoverReport)> {
+    // Pass 1: definitions, and what the indexes say about lost chunks.
+    let mut defs = Defs::default();
+    let mut sc = open()?;
+    let input_bytes = sc.file_len();
+    let mut in_summary = false;
+    let mut summary_message_count = None;
+    let mut lost: Vec<LostChunk> = Vec::new();
+    let mut last_chunk_lost = false;
+    let mut index_channels: Vec<(usize, u16, u64)> = Vec::new();
+    let mut chunk_index_times: BTreeMap<u64, (u64, u64, u64, Vec<u16>)> = BTreeMap::new();
+    let mut regions = Vec::new();
+    let mut repairs = Vec::new();
+    let mut chunks_found = 0u64;
+    while let Some(ev) = sc.next_event()? {
+        match ev {
+            ScanEvent::Chunk {
+                offset,
+                length,
+                head,
+                records,
+                notes,
+            } => {
+                chunks_found += 1;
+                match records {
+                    Ok(buf) => {
+                        last_chunk_lost = false;
+                        for n in notes {
+                            repairs.push((offset, n));
+                        }
+                        for rec in chunk_records(buf, offset) {
+                            let Ok((o, _, b)) = rec else { break };
+                            match o {
+                                op::SCHEMA => defs.schema(b, offset),
+                                op::CHANNEL => defs.channel(b, offset, false),
+                                _ => {}
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        last_chunk_lost = true;
+                        lost.push(LostChunk {
+                            offset,
+                            length,
+                            start_ns: Some(head.message_start_time),
+                            end_ns: Some(head.message_end_time),
+                            messages_by_topic: BTreeMap::new(),
+                            messages: None,
+                            topics: Vec::new(),
+                            reason: e.to_string(),
+                        });
+                    }
+                }
+            }
+            ScanEvent::Record {
+                offset,
+                opcode,
+                body,
+            } => match opcode {
+                op::SCHEMA => defs.schema(body, offset),
+                op::CHANNEL => defs.channel(body, offset, in_summary),
+                op::DATA_END => in_summary = true,
+                MESSAGE_INDEX => {
+                    if last_chunk_lost && let Ok((ch, entries)) = parse_message_index(body, offset)
+                    {
+                        index_channels.push((lost.len() - 1, ch, entries.len() as u64));
+                    }
+                }
+                op::STATISTICS => {
+                    if let Ok(s) = parse::statistics(body, offset) {
+                        summary_message_count = Some(s.message_count);
+                    }
+                }
+                op::CHUNK_INDEX => {
+                    if let Ok(ci) = parse::chunk_index(body, offset) {
+                        chunk_index_times.insert(
+                            ci.chunk_start_offset,
+                            (
+                                ci.message_start_time,
+                                ci.message_end_time,
+                                ci.chunk_length,
+                                ci.message_index_offsets.keys().copied().collect(),
+                            ),
+                        );
+                    }
+                }
+                _ => last_chunk_lost = last_chunk_lost && opcode == MESSAGE_INDEX,
+            },
+            ScanEvent::Damaged { start, end, reason } => {
+                last_chunk_lost = false;
+                regions.push((start, end, reason));
+            }
+            ScanEvent::Oversized { .. } => last_chunk_lost = false,
+            ScanEvent::Magic { .. } | ScanEvent::TrailingMagic { .. } => {}
+        }
+    }
+    let specs = defs.specs();
+    for (i, ch, n) in index_channels {
+        let topic = specs
+            .get(&ch)
+            .map_or_else(|| format!("(channel {ch})"), |s| s.1.topic.clone());
+        let l = &mut lost[i];
+        *l.messages_by_topic.entry(topic).or_insert(0) += n;
+        *l.messages.get_or_insert(0) += n;
+    }
+    let topic_of = |ch: &u16| {
+        specs
+            .get(ch)
+            .map_or_else(|| format!("(channel {ch})"), |s| s.1.topic.clone())
+    };
+    // The chunk index's times are more trustworthy than a damaged chunk's header.
+    for l in &mut lost {
+        if let Some((s, e, _, chs)) = chunk_index_times.get(&l.offset) {
+            l.start_ns = Some(*s);
+            l.end_ns = Some(*e);
+            if l.messages_by_topic.is_empty() {
+                l.topics = chs.iter().map(topic_of).collect();
+            }
+        }
+        if !l.messages_by_topic.is_empty() {
+            l.topics = l.messages_by_topic.keys().cloned().collect();
+        }
+    }
+    let bytes_lost = regions.iter().map(|(s, e, _)| e - s).sum::<u64>()
+        + lost.iter().map(|l| l.length).sum::<u64>();
+    // Chunks the summary indexes inside damaged bytes: lost too, with their time range.
+    for (off, (s, e, len, chs)) in &chunk_index_times {
+        if lost.iter().any(|l| l.offset == *off) {
+            continue;
+        }
+        if let Some((a, b, _)) = regions.iter().find(|(a, b, _)| off >= a && off < b) {
+            lost.push(LostChunk {
+                offset: *off,
+                length: *len,
+                start_ns: Some(*s),
+                end_ns: Some(*e),
+                messages_by_topic: BTreeMap::new(),
+                messages: None,
+                topics: chs.iter().map(topic_of).collect(),
+                reason: format!(
+                    "inside the damaged bytes {a}..{b} (known from the summary's chunk index)"
+                ),
+            });
+        }
+    }
+    lost.sort_by_key(|l| l.offset);
+
+    // Pass 2: copy.
+    let mut sc = open()?;
+    let mut orphaned = 0u64;
+    let mut chunks_saved = 0u64;
+    let mut attachments_lost = 0u64;
+    let mut in_summary = false;
+    let mut unknown_records = Vec::new();
+    let copy_msg = |w: &mut CopyWriter<W>, b: &[u8], off: u64, orphaned: &mut u64| {
+        let Ok(h) = parse::message_header(b, off) else {
+            return Ok(());
+        };
+        match specs.get(&h.channel_id) {
+            Some((sid, spec, _)) => w.write(
+                spec,
+                Some((h.channel_id, *sid)),
+                h.sequence,
+                h.log_time,
+                h.publish_time,
+                &b[parse::MESSAGE_HEADER_LEN..],
+            ),
+            None => {
+                *orphaned += 1;
+                Ok(())
+            }
+        }
+    };
+    while let Some(ev) = sc.next_event()? {
+        match ev {
+            ScanEvent::Chunk {
+                offset,
+                records: Ok(buf),
+                ..
+            } => {
+                chunks_saved += 1;
+                for rec in chunk_records(buf, offset) {
+                    let Ok((o, _, b)) = rec else { break };
+                    if o == op::MESSAGE {
+                        copy_msg(&mut w, b, offset, &mut orphaned)?;
+                    }
+                }
+            }
+            ScanEvent::Record {
+                offset,
+                opcode,
+                body,
+            } => match opcode {
+                op::DATA_END => in_summary = true,
+                op::MESSAGE if !in_summary => copy_msg(&mut w, body, offset, &mut orphaned)?,
+                op::METADATA if !in_summary => {
+                    if let Ok(m) = parse::metadata(body, offset) {
+                        w.write_metadata(&m.name, &m.metadata)?;
+                    }
+                }
+                op::ATTACHMENT if !in_summary => match parse::attachment_header(body, offset) {
+                    Ok(h) => {
+                        let end = (h.data_pos as u64)
+                            .checked_add(h.data_len)
+                            .filter(|e| e.saturating_add(4) <= body.len() as u64);
+                        match end {
+                            Some(end) => {
+                                let end = end as usize;
+                                let stored = u32::from_le_bytes([
+                                    body[end],
+                                    body[end + 1],
+                                    body[end + 2],
+                                    body[end + 3],
+                                ]);
+                                if stored != 0 && crc32fast::hash(&body[..end]) != stored {
+                                    attachments_lost += 1;
+                                } else {
+                                    w.write_attachment(
+                                        &h.name,
+                                        &h.media_type,
+                                        h.log_time,
+                                        h.create_time,
+                                        &body[h.data_pos..end],
+                                    )?;
+                                }
+                            }
+                            None => attachments_lost += 1,
+                        }
+                    }
+                    Err(_) => attachments_lost += 1,
+                },
+                o if !KNOWN_OPCODES.contains(&o) => {
+                    unknown_records.push((offset, o, body.len() as u64 + 9));
+                }
+                _ => {}
+            },
+            ScanEvent::Oversized { opcode, .. } if opcode == op::ATTACHMENT => {
+                attachments_lost += 1;
+            }
+            _ => {}
+        }
+    }
+    let max_buffer_bytes = sc.stats().max_buffer_bytes;
+    let (out, stats): (W, CopyStats) = w.finish()?;
+    let used: std::collections::BTreeSet<u16> = specs.keys().copied().collect();
+    let report = RecoverReport {
+        input_bytes,
+        chunks_found,
+        chunks_saved,
+        messages_lost_known: lost.iter().filter_map(|l| l.messages).sum(),
+        chunks_lost: lost,
+        messages_saved: stats.messages,
+        messages_saved_by_topic: stats.per_topic.clone(),
+        summary_message_count,
+        messages_orphaned: orphaned,
+        channels: used.len() as u64,
+        channels_from_summary: specs.values().filter(|s| s.2).count() as u64,
+        metadata_saved: stats.metadata,
+        attachments_saved: stats.attachments,
+        attachments_lost,
+        damaged_regions: regions,
+        bytes_lost,
+        unknown_records,
+        repairs,
+        max_buffer_bytes,
+        output_chunks: stats.chunks,
+    };
+    Ok((out, report))
+}

@@ -1,0 +1,506 @@
+//! Typed samples of the kneelog input channels.
+
+use std::collections::BTreeMap;
+
+use kneelog_schema::{
+    Acceleration, AngularVelocity, FrameTransform, GoniometerSample, KneeAngle, SchemaMessage,
+    SessionEvent, session_event, timestamp_to_ns,
+};
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::reader::{Filter, MessageIter, RawMessage, SessionReader};
+use crate::topics;
+
+/// Which leg segment a sensor is on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Segment {
+    /// Thigh (segment 1).
+    Thigh,
+    /// Shank (segment 2).
+    Shank,
+}
+
+/// Kind of a session event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    /// Start of a labelled window.
+    Begin,
+    /// End of a labelled window.
+    End,
+    /// A free mark.
+    Mark,
+}
+
+impl EventKind {
+    /// The protobuf enum value.
+    pub fn to_proto(self) -> session_event::Kind {
+        match self {
+            EventKind::Begin => session_event::Kind::Begin,
+            EventKind::End => session_event::Kind::End,
+            EventKind::Mark => session_event::Kind::Mark,
+        }
+    }
+
+    /// From the protobuf enum value; values from a newer schema read as `Mark`.
+    pub fn from_proto(v: i32) -> Self {
+        match session_event::Kind::try_from(v) {
+            Ok(session_event::Kind::Begin) => EventKind::Begin,
+            Ok(session_event::Kind::End) => EventKind::End,
+            _ => EventKind::Mark,
+        }
+    }
+}
+
+/// One decoded sample of a kneelog input channel. Times are the message's own (sensor)
+/// timestamp, or the log time when the message has none.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum Sample {
+    /// `/goniometer`.
+    Goniometer {
+        /// Time, ns.
+        t_ns: u64,
+        /// Resistance difference, ohm.
+        delta_r: f64,
+        /// Device sequence number.
+        sequence: u64,
+    },
+    /// `/thigh/accel`, `/shank/accel`.
+    Accel {
+        /// Segment.
+        segment: Segment,
+        /// Time, ns.
+        t_ns: u64,
+        /// Specific force, m/s^2, sensor frame.
+        v: [f64; 3],
+        /// Device sequence number.
+        sequence: u64,
+    },
+    /// `/thigh/gyro`, `/shank/gyro`.
+    Gyro {
+        /// Segment.
+        segment: Segment,
+        /// Time, ns.
+        t_ns: u64,
+        /// Angular velocity, rad/s, sensor frame.
+        v: [f64; 3],
+        /// Device sequence number.
+        sequence: u64,
+    },
+    /// `/thigh/orientation`, `/shank/orientation`.
+    Orientation {
+        /// Segment.
+        segment: Segment,
+        /// Time, ns.
+        t_ns: u64,
+        /// Unit quaternion `[w, x, y, z]`, sensor to world.
+        q: [f64; 4],
+    },
+    /// `/reference/knee_angle` (only valid angles are yielded).
+    ReferenceAngle {
+        /// Time, ns.
+        t_ns: u64,
+        /// Flexion, degrees.
+        degrees: f64,
+    },
+    /// `/truth/knee_angle` (only valid angles are yielded).
+    TruthAngle {
+        /// Time, ns.
+        t_ns: u64,
+        /// Flexion, degrees.
+        degrees: f64,
+    },
+    /// `/events`.
+    Event {
+        /// Time, ns.
+        t_ns: u64,
+        /// Begin, end or mark.
+        kind: EventKind,
+        /// Window label.
+        label: String,
+        /// Free detail.
+        detail: String,
+    },
+}
+
+impl Sample {
+    /// The sample's time, ns.
+    pub fn t_ns(&self) -> u64 {
+        match self {
+            Sample::Goniometer { t_ns, .. }
+            | Sample::Accel { t_ns, .. }
+            | Sample::Gyro { t_ns, .. }
+            | Sample::Orientation { t_ns, .. }
+            | Sample::ReferenceAngle { t_ns, .. }
+            | Sample::TruthAngle { t_ns, .. }
+            | Sample::Event { t_ns, .. } => *t_ns,
+        }
+    }
+
+    /// The topic this sample belongs to.
+    pub fn topic(&self) -> &'static str {
+        match self {
+            Sample::Goniometer { .. } => topics::GONIOMETER,
+            Sample::Accel {
+                segment: Segment::Thigh,
+                ..
+            } => topics::THIGH_ACCEL,
+            Sample::Accel {
+                segment: Segment::Shank,
+                ..
+            } => topics::SHANK_ACCEL,
+            Sample::Gyro {
+                segment: Segment::Thigh,
+                ..
+            } => topics::THIGH_GYRO,
+            Sample::Gyro {
+                segment: Segment::Shank,
+                ..
+            } => topics::SHANK_GYRO,
+            Sample::Orientation {
+                segment: Segment::Thigh,
+                ..
+            } => topics::THIGH_ORIENTATION,
+            Sample::Orientation {
+                segment: Segment::Shank,
+                ..
+            } => topics::SHANK_ORIENTATION,
+            Sample::ReferenceAngle { .. } => topics::REFERENCE_KNEE_ANGLE,
+            Sample::TruthAngle { .. } => topics::TRUTH_KNEE_ANGLE,
+            Sample::Event { .. } => topics::EVENTS,
+        }
+    }
+
+    /// True when every numeric value is finite.
+    pub fn is_finite(&self) -> bool {
+        match self {
+            Sample::Goniometer { delta_r, .. } => delta_r.is_finite(),
+            Sample::Accel { v, .. } | Sample::Gyro { v, .. } => v.iter().all(|x| x.is_finite()),
+            Sample::Orientation { q, .. } => q.iter().all(|x| x.is_finite()),
+            Sample::ReferenceAngle { degrees, .. } | Sample::TruthAngle { degrees, .. } => {
+                degrees.is_finite()
+            }
+            Sample::Event { .. } => true,
+        }
+    }
+
+    /// `Err(NonFinite)` when a value is NaN or infinite, for callers that refuse such data.
+    pub fn check_finite(&self) -> Result<()> {
+        if self.is_finite() {
+            Ok(())
+        } else {
+            Err(Error::NonFinite {
+                topic: self.topic().to_string(),
+                t_ns: self.t_ns(),
+            })
+        }
+    }
+
+    /// Writes the sample as its protobuf message on its topic (timestamp = log time = t_ns).
+    pub fn write_to<W: std::io::Write + std::io::Seek>(
+        &self,
+        w: &mut crate::SessionWriter<W>,
+    ) -> Result<()> {
+        let t = self.t_ns();
+        let ts = Some(kneelog_schema::timestamp_from_ns(t));
+        let topic = self.topic();
+        match self {
+            Sample::Goniometer {
+                delta_r, sequence, ..
+            } => w.write(
+                topic,
+                t,
+                &GoniometerSample {
+                    timestamp: ts,
+                    delta_r: *delta_r,
+                    r_a: None,
+                    r_b: None,
+                    sequence: *sequence,
+                },
+            ),
+            Sample::Accel { v, sequence, .. } => w.write(
+                topic,
+                t,
+                &Acceleration {
+                    timestamp: ts,
+                    x: v[0],
+                    y: v[1],
+                    z: v[2],
+                    sequence: *sequence,
+                },
+            ),
+            Sample::Gyro { v, sequence, .. } => w.write(
+                topic,
+                t,
+                &AngularVelocity {
+                    timestamp: ts,
+                    x: v[0],
+                    y: v[1],
+                    z: v[2],
+                    sequence: *sequence,
+                },
+            ),
+            Sample::Orientation { segment, q, .. } => w.write(
+                topic,
+                t,
+                &FrameTransform {
+                    timestamp: ts,
+                    parent_frame_id: topics::WORLD_FRAME.to_string(),
+                    child_frame_id: match segment {
+                        Segment::Thigh => topics::THIGH_IMU_FRAME,
+                        Segment::Shank => topics::SHANK_IMU_FRAME,
+                    }
+                    .to_string(),
+                    translation: Some(kneelog_schema::Vector3 {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.0,
+                    }),
+                    rotation: Some(kneelog_schema::Quaternion {
+                        w: q[0],
+                        x: q[1],
+                        y: q[2],
+                        z: q[3],
+                    }),
+                },
+            ),
+            Sample::ReferenceAngle { degrees, .. } | Sample::TruthAngle { degrees, .. } => w.write(
+                topic,
+                t,
+                &KneeAngle {
+                    timestamp: ts,
+                    degrees: *degrees,
+                    valid: true,
+                },
+            ),
+            Sample::Event {
+                kind,
+                label,
+                detail,
+                ..
+            } => w.write(
+                topic,
+                t,
+                &SessionEvent {
+                    timestamp: ts,
+                    kind: kind.to_proto() as i32,
+                    label: label.clone(),
+                    detail: detail.clone(),
+                },
+            ),
+        }
+    }
+}
+
+fn decode<M: SchemaMessage>(m: &RawMessage) -> Result<M> {
+    let ch = &m.channel;
+    if ch.schema_name != M::FULL_NAME || ch.message_encoding != kneelog_schema::MESSAGE_ENCODING {
+        return Err(Error::UnknownSchema {
+            topic: ch.topic.clone(),
+            schema: ch.schema_name.clone(),
+            encoding: ch.message_encoding.clone(),
+            expected: M::FULL_NAME.to_string(),
+        });
+    }
+    M::decode(m.data.as_slice()).map_err(|source| Error::Decode {
+        topic: ch.topic.clone(),
+        log_time_ns: m.log_time_ns,
+        offset: m.offset,
+        source,
+    })
+}
+
+fn time_of(ts: Option<&kneelog_schema::Timestamp>, log_time: u64) -> u64 {
+    ts.and_then(timestamp_to_ns).unwrap_or(log_time)
+}
+
+/// Outcome of decoding one raw message.
+enum Decoded {
+    Sample(Sample),
+    /// Not an input topic of the contract.
+    UnknownTopic,
+    /// A knee angle flagged invalid by its producer.
+    Invalid,
+}
+
+fn decode_inner(m: &RawMessage) -> Result<Decoded> {
+    let topic = m.channel.topic.as_str();
+    let seg = |t: &str| {
+        if t.starts_with("/thigh/") {
+            Segment::Thigh
+        } else {
+            Segment::Shank
+        }
+    };
+    let s = match topic {
+        topics::GONIOMETER => {
+            let g: GoniometerSample = decode(m)?;
+            Sample::Goniometer {
+                t_ns: time_of(g.timestamp.as_ref(), m.log_time_ns),
+                delta_r: g.delta_r,
+                sequence: g.sequence,
+            }
+        }
+        topics::THIGH_ACCEL | topics::SHANK_ACCEL => {
+            let a: Acceleration = decode(m)?;
+            Sample::Accel {
+                segment: seg(topic),
+                t_ns: time_of(a.timestamp.as_ref(), m.log_time_ns),
+                v: [a.x, a.y, a.z],
+                sequence: a.sequence,
+            }
+        }
+        topics::THIGH_GYRO | topics::SHANK_GYRO => {
+            let a: AngularVelocity = decode(m)?;
+            Sample::Gyro {
+                segment: seg(topic),
+                t_ns: time_of(a.timestamp.as_ref(), m.log_time_ns),
+                v: [a.x, a.y, a.z],
+                sequence: a.sequence,
+            }
+        }
+        topics::THIGH_ORIENTATION | topics::SHANK_ORIENTATION => {
+            let f: FrameTransform = decode(m)?;
+            // A missing rotation is the identity in protobuf's default-value sense, but a
+            // transform without one carries no orientation: treat it as non-finite data.
+            let q = f.rotation.map_or([f64::NAN; 4], |r| [r.w, r.x, r.y, r.z]);
+            Sample::Orientation {
+                segment: seg(topic),
+                t_ns: time_of(f.timestamp.as_ref(), m.log_time_ns),
+                q,
+            }
+        }
+        topics::REFERENCE_KNEE_ANGLE | topics::TRUTH_KNEE_ANGLE => {
+            let k: KneeAngle = decode(m)?;
+            if !k.valid {
+                return Ok(Decoded::Invalid);
+            }
+            let t_ns = time_of(k.timestamp.as_ref(), m.log_time_ns);
+            if topic == topics::REFERENCE_KNEE_ANGLE {
+                Sample::ReferenceAngle {
+                    t_ns,
+                    degrees: k.degrees,
+                }
+            } else {
+                Sample::TruthAngle {
+                    t_ns,
+                    degrees: k.degrees,
+                }
+            }
+        }
+        topics::EVENTS => {
+            let e: SessionEvent = decode(m)?;
+            Sample::Event {
+                t_ns: time_of(e.timestamp.as_ref(), m.log_time_ns),
+                kind: EventKind::from_proto(e.kind),
+                label: e.label,
+                detail: e.detail,
+            }
+        }
+        _ => return Ok(Decoded::UnknownTopic),
+    };
+    Ok(Decoded::Sample(s))
+}
+
+/// Decodes one raw message of an input topic into a [`Sample`]; `Ok(None)` for topics that
+/// are not input channels (derived, foreign) and for knee angles marked invalid. Errors as
+/// [`SessionReader::samples`]: `UnknownSchema` for a known topic with another schema,
+/// `Decode` for bytes that do not decode.
+pub fn decode_sample(m: &RawMessage) -> Result<Option<Sample>> {
+    Ok(match decode_inner(m)? {
+        Decoded::Sample(s) => Some(s),
+        Decoded::UnknownTopic | Decoded::Invalid => None,
+    })
+}
+
+/// Iterator over typed [`Sample`]s; see [`SessionReader::samples`].
+pub struct SampleIter<'r> {
+    inner: MessageIter<'r>,
+    skipped: BTreeMap<String, u64>,
+    invalid: BTreeMap<String, u64>,
+}
+
+impl SampleIter<'_> {
+    /// Messages skipped because their topic is not an input channel, per topic.
+    pub fn skipped(&self) -> &BTreeMap<String, u64> {
+        &self.skipped
+    }
+
+    /// Knee-angle messages skipped because their producer marked them invalid, per topic.
+    pub fn invalid(&self) -> &BTreeMap<String, u64> {
+        &self.invalid
+    }
+}
+
+impl Iterator for SampleIter<'_> {
+    type Item = Result<Sample>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            let m = match self.inner.next()? {
+                Ok(m) => m,
+                Err(e) => return Some(Err(e)),
+            };
+            match decode_inner(&m) {
+                Ok(Decoded::Sample(s)) => return Some(Ok(s)),
+                Ok(Decoded::UnknownTopic) => {
+                    *self.skipped.entry(m.channel.topic.clone()).or_insert(0) += 1;
+                }
+                Ok(Decoded::Invalid) => {
+                    *self.invalid.entry(m.channel.topic.clone()).or_insert(0) += 1;
+                }
+                Err(e) => return Some(Err(e)),
+            }
+        }
+    }
+}
+
+impl SessionReader {
+    /// Typed samples of the input topics matching `filter`, in log-time order. Other
+    /// topics are skipped and counted ([`SampleIter::skipped`]). Values are passed on as
+    /// stored, NaN included (the [`Aligner`](crate::Aligner) drops and counts those).
+    pub fn samples(&self, filter: &Filter) -> Result<SampleIter<'_>> {
+        Ok(SampleIter {
+            inner: self.messages(filter)?,
+            skipped: BTreeMap::new(),
+            invalid: BTreeMap::new(),
+        })
+    }
+}
+
+/// One entry of `/events`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Event {
+    /// Time, ns.
+    pub t_ns: u64,
+    /// Begin, end or mark.
+    pub kind: EventKind,
+    /// Window label (`static_stand`, `calibration_flexions`, `trial:<name>`, ...).
+    pub label: String,
+    /// Free detail.
+    pub detail: String,
+}
+
+/// Every `/events` entry in time order (reads only the chunks holding events).
+pub fn events(reader: &SessionReader) -> Result<Vec<Event>> {
+    let mut out = Vec::new();
+    for s in reader.samples(&Filter::topics([topics::EVENTS]))? {
+        if let Sample::Event {
+            t_ns,
+            kind,
+            label,
+            detail,
+        } = s?
+        {
+            out.push(Event {
+                t_ns,
+                kind,
+                label,
+                detail,
+            });
+        }
+    }
+    Ok(out)
+}

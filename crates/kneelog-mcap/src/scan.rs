@@ -1,0 +1,816 @@
+//! A damage-tolerant linear walk over an MCAP file, the common ground of `doctor` and
+//! `recover`.
+//!
+//! Unlike [`SessionReader`](crate::SessionReader), which stops at the first bad record, the
+//! [`Scanner`] reports a damaged region and resynchronises on the next record that checks
+//! out (known opcode, a length that fits, a body that parses, and the record after it lining
+//! up too, or a chunk whose CRC matches), so everything after a bit flip or a hole is still
+//! seen. Memory is bounded by [`ScanOptions::max_record_bytes`]: no allocation is ever sized
+//! from a length field before that length has been checked against the file size and the
+//! cap, and decompression grows its buffer with the real output only (zstd's window is
+//! capped too).
+
+use std::fs::File;
+use std::io::Read;
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::parse::{self, MAGIC, op};
+
+/// Positioned reads: a file, or bytes in memory (fuzzing, tests).
+pub trait ReadAt {
+    /// Total length, bytes.
+    fn size(&self) -> u64;
+    /// Fills `buf` from `offset`; the range is always inside `size()`.
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()>;
+}
+
+impl ReadAt for File {
+    fn size(&self) -> u64 {
+        self.metadata().map(|m| m.len()).unwrap_or(0)
+    }
+
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        #[cfg(unix)]
+        {
+            std::os::unix::fs::FileExt::read_exact_at(self, buf, offset)
+        }
+        #[cfg(windows)]
+        {
+            let mut done = 0;
+            while done < buf.len() {
+                let n = std::os::windows::fs::FileExt::seek_read(
+                    self,
+                    &mut buf[done..],
+                    offset + done as u64,
+                )?;
+                if n == 0 {
+                    return Err(std::io::ErrorKind::UnexpectedEof.into());
+                }
+                done += n;
+            }
+            Ok(())
+        }
+    }
+}
+
+impl ReadAt for [u8] {
+    fn size(&self) -> u64 {
+        self.len() as u64
+    }
+
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        let start = usize::try_from(offset).map_err(|_| std::io::ErrorKind::UnexpectedEof)?;
+        let src = start
+            .checked_add(buf.len())
+            .and_then(|end| self.get(start..end))
+            .ok_or(std::io::ErrorKind::UnexpectedEof)?;
+        buf.copy_from_slice(src);
+        Ok(())
+    }
+}
+
+impl<T: ReadAt + ?Sized> ReadAt for &T {
+    fn size(&self) -> u64 {
+        (**self).size()
+    }
+
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        (**self).read_exact_at(buf, offset)
+    }
+}
+
+impl ReadAt for Vec<u8> {
+    fn size(&self) -> u64 {
+        self.len() as u64
+    }
+
+    fn read_exact_at(&self, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+        self.as_slice().read_exact_at(buf, offset)
+    }
+}
+
+/// Options of [`Scanner`].
+#[derive(Debug, Clone)]
+pub struct ScanOptions {
+    /// Largest record, or decompressed chunk, that is read into memory (default 64 MiB);
+    /// larger records are reported as [`ScanEvent::Oversized`] and skipped unread.
+    pub max_record_bytes: u64,
+    /// Check chunk CRCs (default true). A chunk whose CRC fails is reported as damaged.
+    pub verify_crc: bool,
+}
+
+impl Default for ScanOptions {
+    fn default() -> Self {
+        Self {
+            max_record_bytes: 64 << 20,
+            verify_crc: true,
+        }
+    }
+}
+
+/// The fields of a chunk record's header.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChunkHead {
+    /// Earliest message log time the header claims, ns.
+    pub message_start_time: u64,
+    /// Latest message log time the header claims, ns.
+    pub message_end_time: u64,
+    /// Declared decompressed size.
+    pub uncompressed_size: u64,
+    /// Declared CRC-32 of the decompressed records (0: none).
+    pub uncompressed_crc: u32,
+    /// Compression name.
+    pub compression: String,
+    /// Declared compressed size.
+    pub compressed_size: u64,
+}
+
+/// One thing the scanner found, in file order. Borrowed bodies live until the next call.
+#[derive(Debug)]
+pub enum ScanEvent<'a> {
+    /// The leading magic (`ok` false: the file does not start with it; the scan goes on).
+    Magic {
+        /// Whether the 8 bytes matched.
+        ok: bool,
+    },
+    /// A record other than a chunk (opcode and body as stored).
+    Record {
+        /// File offset of the record (its opcode byte).
+        offset: u64,
+        /// Opcode.
+        opcode: u8,
+        /// Body (after the 9-byte opcode and length prefix).
+        body: &'a [u8],
+    },
+    /// A chunk record whose header parses.
+    Chunk {
+        /// File offset of the record.
+        offset: u64,
+        /// Record length, prefix included.
+        length: u64,
+        /// Its header.
+        head: ChunkHead,
+        /// The decompressed, CRC-checked records, or why they could not be had.
+        records: std::result::Result<&'a [u8], Error>,
+        /// Repairs made to read it (a header field that disagreed with the data).
+        notes: Vec<String>,
+    },
+    /// A record too large to read under the cap; skipped without reading.
+    Oversized {
+        /// File offset of the record.
+        offset: u64,
+        /// Opcode.
+        opcode: u8,
+        /// Record length, prefix included.
+        length: u64,
+    },
+    /// Bytes that are not (or not all of) a usable record.
+    Damaged {
+        /// First damaged byte.
+        start: u64,
+        /// One past the last damaged byte (where the scan resumed).
+        end: u64,
+        /// Why.
+        reason: String,
+    },
+    /// The trailing magic, after the footer.
+    TrailingMagic {
+        /// File offset.
+        offset: u64,
+    },
+}
+
+/// What the scan cost and found, for reports.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ScanStats {
+    /// Largest buffer the scanner held (compressed record + decompressed records), bytes.
+    pub max_buffer_bytes: u64,
+    /// Records seen (chunks included, not their inner records).
+    pub records: u64,
+    /// Bytes in damaged regions.
+    pub damaged_bytes: u64,
+    /// Resynchronisations performed.
+    pub resyncs: u64,
+}
+
+/// Opcodes a resynchronisation accepts (the header only at its own place).
+const KNOWN: [u8; 14] = [
+    op::FOOTER,
+    op::SCHEMA,
+    op::CHANNEL,
+    op::MESSAGE,
+    op::CHUNK,
+    MESSAGE_INDEX,
+    op::CHUNK_INDEX,
+    op::ATTACHMENT,
+    op::ATTACHMENT_INDEX,
+    op::STATISTICS,
+    op::METADATA,
+    op::METADATA_INDEX,
+    SUMMARY_OFFSET,
+    op::DATA_END,
+];
+
+/// Message index record opcode.
+pub const MESSAGE_INDEX: u8 = 0x07;
+/// Summary offset record opcode.
+pub const SUMMARY_OFFSET: u8 = 0x0E;
+
+const WINDOW: u64 = 1 << 20;
+/// Bytes read to validate a candidate record during resynchronisation.
+const PROBE: u64 = 4096;
+
+/// The damage-tolerant walker; see the module documentation.
+pub struct Scanner<R: ReadAt> {
+    src: R,
+    len: u64,
+    /// End of the record area: the file length, less the trailing magic when present.
+    end: u64,
+    pos: u64,
+    started: bool,
+    opts: ScanOptions,
+    win: Vec<u8>,
+    win_start: u64,
+    rec: Vec<u8>,
+    out: Vec<u8>,
+    stats: ScanStats,
+    pending: Option<(u64, u64, String)>,
+}
+
+impl Scanner<File> {
+    /// Opens `path` for scanning.
+    pub fn open(path: &Path, opts: ScanOptions) -> Result<Self> {
+        let f = File::open(path).map_err(|source| Error::Open {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(Self::new(f, opts))
+    }
+}
+
+fn u64_at(b: &[u8], i: usize) -> u64 {
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&b[i..i + 8]);
+    u64::from_le_bytes(a)
+}
+
+impl<R: ReadAt> Scanner<R> {
+    /// A scanner over any positioned source.
+    pub fn new(src: R, opts: ScanOptions) -> Self {
+        let len = src.size();
+        let mut s = Self {
+            src,
+            len,
+            end: len,
+            pos: 0,
+            started: false,
+            opts,
+            win: Vec::new(),
+            win_start: 0,
+            rec: Vec::new(),
+            out: Vec::new(),
+            stats: ScanStats::default(),
+            pending: None,
+        };
+        if len >= 16 {
+            let mut tail = [0u8; 8];
+            if s.src.read_exact_at(&mut tail, len - 8).is_ok() && &tail == MAGIC {
+                s.end = len - 8;
+            }
+        }
+        s
+    }
+
+    /// File size, bytes.
+    pub fn file_len(&self) -> u64 {
+        self.len
+    }
+
+    /// Offset of the next record to be read.
+    pub fn position(&self) -> u64 {
+        self.pos
+    }
+
+    /// Costs and counts so far.
+    pub fn stats(&self) -> &ScanStats {
+        &self.stats
+    }
+
+    fn note_buffers(&mut self) {
+        let held = (self.win.capacity() + self.rec.capacity() + self.out.capacity()) as u64;
+        self.stats.max_buffer_bytes = self.stats.max_buffer_bytes.max(held);
+    }
+
+    /// `len` bytes at `off` through the 1 MiB window (`len` at most the window).
+    fn peek(&mut self, off: u64, len: u64) -> Result<&[u8]> {
+        let Some(e) = off.checked_add(len).filter(|e| *e <= self.len) else {
+            return Err(Error::Truncated {
+                offset: off,
+                what: "read past the end".into(),
+            });
+        };
+        let inside = off >= self.win_start && e <= self.win_start + self.win.len() as u64;
+        if !inside {
+            let want = WINDOW.max(len).min(self.len - off);
+            self.win.clear();
+            self.win.resize(want as usize, 0);
+            self.src.read_exact_at(&mut self.win, off)?;
+            self.win_start = off;
+            self.note_buffers();
+        }
+        let s = (off - self.win_start) as usize;
+        Ok(&self.win[s..s + len as usize])
+    }
+
+    /// Opcode and body length at `p`, when a whole header fits before the record area end.
+    fn header_at(&mut self, p: u64) -> Option<(u8, u64)> {
+        if self.end.saturating_sub(p) < 9 {
+            return None;
+        }
+        let h = self.peek(p, 9).ok()?;
+        Some((h[0], u64_at(h, 1)))
+    }
+
+    /// True when a record could start at `p`: known opcode (or the end of the area) and a
+    /// length that fits.
+    fn lines_up(&mut self, p: u64) -> bool {
+        if p == self.end {
+            return true;
+        }
+        match self.header_at(p) {
+            Some((o, l)) => {
+                KNOWN.contains(&o) && l.checked_add(9).is_some_and(|t| t <= self.end - p)
+            }
+            None => false,
+        }
+    }
+
+    /// Structural check of a record body (from its first `PROBE` bytes for large records).
+    fn body_checks_out(&mut self, p: u64, opcode: u8, l: u64) -> bool {
+        let n = l.min(PROBE);
+        let Ok(b) = self.peek(p + 9, n) else {
+            return false;
+        };
+        let full = n == l;
+        match opcode {
+            op::CHUNK => match parse::chunk_header(b, p) {
+                Ok(h) => {
+                    matches!(h.compression.as_str(), "" | "zstd" | "lz4")
+                        && (h.records_pos as u64).checked_add(h.compressed_size) == Some(l)
+                        && h.message_start_time <= h.message_end_time
+                }
+                Err(_) => false,
+            },
+            MESSAGE_INDEX => {
+                b.len() >= 6 && {
+                    let n = u32::from_le_bytes([b[2], b[3], b[4], b[5]]) as u64;
+                    n.is_multiple_of(16) && n + 6 == l
+                }
+            }
+            op::MESSAGE => l >= parse::MESSAGE_HEADER_LEN as u64,
+            op::DATA_END => l == 4,
+            op::FOOTER => l == 20,
+            op::ATTACHMENT => parse::attachment_header(b, p).is_ok_and(|h| {
+                (h.data_pos as u64)
+                    .checked_add(h.data_len)
+                    .and_then(|x| x.checked_add(4))
+                    == Some(l)
+            }),
+            _ if !full => false,
+            op::SCHEMA => parse::schema(b, p).is_ok(),
+            op::CHANNEL => parse::channel(b, p).is_ok(),
+            op::METADATA => parse::metadata(b, p).is_ok(),
+            op::CHUNK_INDEX => parse::chunk_index(b, p).is_ok(),
+            op::ATTACHMENT_INDEX => parse::attachment_index(b, p).is_ok(),
+            op::STATISTICS => parse::statistics(b, p).is_ok(),
+            op::METADATA_INDEX => parse::metadata_index(b, p).is_ok(),
+            SUMMARY_OFFSET => l >= 17,
+            _ => false,
+        }
+    }
+
+    /// First offset in `(from, limit)` where a record checks out and the next one lines up.
+    fn resync(&mut self, from: u64, limit: u64) -> Option<u64> {
+        self.stats.resyncs += 1;
+        let limit = limit.min(self.end);
+        let mut p = from;
+        while p < limit {
+            // Fast reject on the opcode byte through the window.
+            let Ok(b) = self.peek(p, 1) else {
+                return None;
+            };
+            if KNOWN.contains(&b[0])
+                && let Some((o, l)) = self.header_at(p)
+                && l.checked_add(9).is_some_and(|t| t <= self.end - p)
+                && self.body_checks_out(p, o, l)
+                && self.lines_up(p + 9 + l)
+            {
+                return Some(p);
+            }
+            p += 1;
+        }
+        None
+    }
+
+    /// Reads the whole record at `p` (length `total`, prefix included) into `self.rec`.
+    fn load_record(&mut self, p: u64, total: u64) -> Result<()> {
+        self.rec.clear();
+        self.rec
+            .try_reserve_exact(total as usize)
+            .map_err(|_| Error::TooLarge {
+                offset: p,
+                len: total,
+                limit: self.opts.max_record_bytes,
+            })?;
+        self.rec.resize(total as usize, 0);
+        self.src.read_exact_at(&mut self.rec, p)?;
+        self.note_buffers();
+        Ok(())
+    }
+
+    /// Emits the damaged region `[start, end)` and continues there.
+    fn damaged(&mut self, start: u64, end: u64, reason: String) -> ScanEvent<'_> {
+        self.stats.damaged_bytes += end - start;
+        self.pos = end;
+        ScanEvent::Damaged { start, end, reason }
+    }
+
+    /// Skips from `start` to the next record that checks out (or the end).
+    fn skip_to_next(&mut self, start: u64, reason: String) -> ScanEvent<'_> {
+        let to = self.resync(start + 1, self.end).unwrap_or(self.len);
+        self.damaged(start, to, reason)
+    }
+
+    /// The next event, or `None` at the end of the file. Only I/O errors are `Err`.
+    pub fn next_event(&mut self) -> Result<Option<ScanEvent<'_>>> {
+        if let Some((s, e, r)) = self.pending.take() {
+            return Ok(Some(self.damaged(s, e, r)));
+        }
+        if !self.started {
+            self.started = true;
+            let ok = self.len >= 8 && self.peek(0, 8)? == MAGIC;
+            self.pos = if ok { 8 } else { 0 };
+            if !ok {
+                // Find the first record instead of trusting the first 8 bytes.
+                let to = self.resync(0, self.end).unwrap_or(self.len);
+                if to > 0 {
+                    self.pending = Some((0, to, "no MCAP magic at the start".into()));
+                }
+            }
+            return Ok(Some(ScanEvent::Magic { ok }));
+        }
+        let p = self.pos;
+        if p >= self.len {
+            return Ok(None);
+        }
+        if p == self.end {
+            self.pos = self.len;
+            return Ok(Some(ScanEvent::TrailingMagic { offset: p }));
+        }
+        let Some((opcode, l)) = self.header_at(p) else {
+            let end = self.len;
+            return Ok(Some(self.damaged(
+                p,
+                end,
+                format!("{} bytes at the end, too few for a record header", end - p),
+            )));
+        };
+        if opcode == 0 && l == 0 {
+            return Ok(Some(
+                self.skip_to_next(p, "zero bytes where a record should start".into()),
+            ));
+        }
+        let Some(total) = l.checked_add(9).filter(|t| *t <= self.end - p) else {
+            return Ok(Some(self.skip_to_next(
+                p,
+                format!(
+                    "record (opcode {opcode:#04x}) declares {l} bytes, only {} left",
+                    self.end - p - 9
+                ),
+            )));
+        };
+        if total > self.opts.max_record_bytes {
+            if self.body_checks_out(p, opcode, l) && self.lines_up(p + total) {
+                self.stats.records += 1;
+                self.pos = p + total;
+                return Ok(Some(ScanEvent::Oversized {
+                    offset: p,
+                    opcode,
+                    length: total,
+                }));
+            }
+            return Ok(Some(self.skip_to_next(
+                p,
+                format!("record (opcode {opcode:#04x}) of {l} bytes is over the cap and does not check out"),
+            )));
+        }
+        if opcode == op::CHUNK {
+            return self.chunk(p, total, None);
+        }
+        let known = KNOWN.contains(&opcode) || opcode == op::HEADER;
+        // An unknown opcode whose body is exactly a chunk: the opcode byte is what is damaged.
+        if !known && self.body_checks_out(p, op::CHUNK, l) {
+            let note = format!("opcode byte {opcode:#04x} damaged; the record is a chunk");
+            return self.chunk(p, total, Some(note));
+        }
+        let ok = if known {
+            if total <= WINDOW {
+                let body = self.peek(p + 9, l)?.to_vec();
+                body_parses(opcode, &body, p)
+            } else {
+                self.body_checks_out(p, opcode, l)
+            }
+        } else {
+            // Unknown opcodes are legal MCAP (readers skip them), trusted when the next
+            // record lines up.
+            true
+        };
+        if !ok || !self.lines_up(p + total) {
+            // Does a good record start inside the claimed extent? Then the length lies.
+            if let Some(q) = self.resync(p + 1, p + total) {
+                return Ok(Some(self.damaged(
+                    p,
+                    q,
+                    format!("record (opcode {opcode:#04x}) is malformed or its length is wrong"),
+                )));
+            }
+            if !ok {
+                return Ok(Some(self.damaged(
+                    p,
+                    p + total,
+                    format!("malformed record (opcode {opcode:#04x}, {l} bytes)"),
+                )));
+            }
+        }
+        self.stats.records += 1;
+        self.pos = p + total;
+        let body: &[u8] = if total <= WINDOW {
+            self.peek(p + 9, l)?
+        } else {
+            self.load_record(p, total)?;
+            &self.rec[9..]
+        };
+        Ok(Some(ScanEvent::Record {
+            offset: p,
+            opcode,
+            body,
+        }))
+    }
+
+    fn chunk(
+        &mut self,
+        p: u64,
+        mut total: u64,
+        note: Option<String>,
+    ) -> Result<Option<ScanEvent<'_>>> {
+        self.load_record(p, total)?;
+        let head = match parse::chunk_header(&self.rec[9..], p) {
+            Ok(h) => h,
+            Err(e) => {
+                if let Some(q) = self.resync(p + 1, p + total) {
+                    return Ok(Some(self.damaged(p, q, format!("chunk header: {e}"))));
+                }
+                let reason = format!("chunk header: {e}");
+                return Ok(Some(if self.lines_up(p + total) {
+                    self.damaged(p, p + total, reason)
+                } else {
+                    self.skip_to_next(p, reason)
+                }));
+            }
+        };
+        let mut notes: Vec<String> = note.into_iter().collect();
+        // A wrong record length, when the chunk's own compressed size lines up with the next
+        // record: trust the latter.
+        let declared = (head.records_pos as u64).saturating_add(head.compressed_size);
+        if declared != total - 9
+            && declared <= self.end - p - 9
+            && !self.lines_up(p + total)
+            && self.lines_up(p + 9 + declared)
+        {
+            notes.push(format!(
+                "record length {} is wrong; the chunk's compressed size lines up with the next record",
+                total - 9
+            ));
+            total = 9 + declared;
+            self.load_record(p, total)?;
+        }
+        let body_len = total - 9;
+        let mut src_end = (head.records_pos as u64).saturating_add(head.compressed_size);
+        if src_end != body_len {
+            notes.push(format!(
+                "compressed size {} disagrees with the record length; using the record",
+                head.compressed_size
+            ));
+            src_end = body_len;
+        }
+        let result = decompress(
+            &self.rec[9..][head.records_pos..src_end as usize],
+            &head,
+            self.opts.max_record_bytes,
+            self.opts.verify_crc,
+            p,
+            &mut self.out,
+            &mut notes,
+        );
+        self.note_buffers();
+        let good = result.is_ok();
+        let strong = good && head.uncompressed_crc != 0 && self.opts.verify_crc;
+        if !strong && !self.lines_up(p + total) {
+            if let Some(q) = self.resync(p + 1, p + total) {
+                return Ok(Some(self.damaged(
+                    p,
+                    q,
+                    "chunk length does not line up with the next record".into(),
+                )));
+            }
+            if !good {
+                let reason = match &result {
+                    Err(e) => format!("damaged chunk: {e}"),
+                    Ok(()) => String::new(),
+                };
+                return Ok(Some(self.skip_to_next(p, reason)));
+            }
+        }
+        self.stats.records += 1;
+        self.pos = p + total;
+        let head = ChunkHead {
+            message_start_time: head.message_start_time,
+            message_end_time: head.message_end_time,
+            uncompressed_size: head.uncompressed_size,
+            uncompressed_crc: head.uncompressed_crc,
+            compression: head.compression,
+            compressed_size: head.compressed_size,
+        };
+        Ok(Some(ScanEvent::Chunk {
+            offset: p,
+            length: total,
+            head,
+            records: result.map(|()| self.out.as_slice()),
+            notes,
+        }))
+    }
+}
+
+/// Full parse of a small record body by opcode (unknown opcodes: true).
+fn body_parses(opcode: u8, b: &[u8], p: u64) -> bool {
+    match opcode {
+        op::HEADER => parse::header(b, p).is_ok(),
+        op::FOOTER => parse::footer(b, p).is_ok(),
+        op::SCHEMA => parse::schema(b, p).is_ok(),
+        op::CHANNEL => parse::channel(b, p).is_ok(),
+        op::MESSAGE => parse::message_header(b, p).is_ok(),
+        MESSAGE_INDEX => parse_message_index(b, p).is_ok(),
+        op::CHUNK_INDEX => parse::chunk_index(b, p).is_ok(),
+        op::ATTACHMENT => parse::attachment_header(b, p).is_ok_and(|h| {
+            (h.data_pos as u64)
+                .checked_add(h.data_len)
+                .and_then(|x| x.checked_add(4))
+                .is_some_and(|e| e <= b.len() as u64)
+        }),
+        op::ATTACHMENT_INDEX => parse::attachment_index(b, p).is_ok(),
+        op::STATISTICS => parse::statistics(b, p).is_ok(),
+        op::METADATA => parse::metadata(b, p).is_ok(),
+        op::METADATA_INDEX => parse::metadata_index(b, p).is_ok(),
+        SUMMARY_OFFSET => b.len() >= 17,
+        op::DATA_END => b.len() >= 4,
+        _ => true,
+    }
+}
+
+/// A message index record: channel id and `(log_time, offset in the chunk's records)`.
+pub fn parse_message_index(b: &[u8], p: u64) -> Result<(u16, Vec<(u64, u64)>)> {
+    let mut c = parse::Cur::new(b, p, "message index");
+    let ch = c.u16()?;
+    let arr = c.bytes32()?;
+    if arr.len() % 16 != 0 {
+        return Err(Error::Malformed {
+            offset: p,
+            what: "message index",
+            detail: format!(
+                "records array of {} bytes is not a multiple of 16",
+                arr.len()
+            ),
+        });
+    }
+    let v = arr
+        .chunks_exact(16)
+        .map(|e| (u64_at(e, 0), u64_at(e, 8)))
+        .collect();
+    Ok((ch, v))
+}
+
+/// Decompresses a chunk's records into `out`, bounded by `cap` whatever the header says;
+/// checks the CRC. A header whose compression name or size is wrong is worked around
+/// (noted) when the data itself shows what it is.
+fn decompress(
+    src: &[u8],
+    head: &parse::ChunkHeader,
+    cap: u64,
+    verify_crc: bool,
+    offset: u64,
+    out: &mut Vec<u8>,
+    notes: &mut Vec<String>,
+) -> Result<()> {
+    out.clear();
+    let mut compression = head.compression.as_str();
+    if !matches!(compression, "" | "zstd" | "lz4") {
+        let sniffed = if src.starts_with(&[0x28, 0xB5, 0x2F, 0xFD]) {
+            Some("zstd")
+        } else if src.starts_with(&[0x04, 0x22, 0x4D, 0x18]) {
+            Some("lz4")
+        } else {
+            None
+        };
+        match sniffed {
+            Some(s) => {
+                notes.push(format!(
+                    "unknown compression {compression:?}; the data is {s}"
+                ));
+                compression = s;
+            }
+            None => {
+                return Err(Error::UnsupportedCompression {
+                    offset,
+                    compression: compression.to_string(),
+                });
+            }
+        }
+    }
+    let dec_err = |e: std::io::Error| Error::Decompress {
+        offset,
+        detail: e.to_string(),
+    };
+    match compression {
+        "" => {
+            if src.len() as u64 > cap {
+                return Err(Error::TooLarge {
+                    offset,
+                    len: src.len() as u64,
+                    limit: cap,
+                });
+            }
+            out.extend_from_slice(src);
+        }
+        "zstd" => {
+            let wlog = (64 - cap.max(1 << 10).leading_zeros()).clamp(10, 27);
+            let mut d = zstd::stream::read::Decoder::with_buffer(src).map_err(dec_err)?;
+            d.window_log_max(wlog).map_err(dec_err)?;
+            d.take(cap.saturating_add(1))
+                .read_to_end(out)
+                .map_err(dec_err)?;
+        }
+        _ => {
+            let d = lz4::Decoder::new(src).map_err(dec_err)?;
+            d.take(cap.saturating_add(1))
+                .read_to_end(out)
+                .map_err(dec_err)?;
+        }
+    }
+    if out.len() as u64 > cap {
+        return Err(Error::TooLarge {
+            offset,
+            len: out.len() as u64,
+            limit: cap,
+        });
+    }
+    let crc_ok = !verify_crc || head.uncompressed_crc == 0 || {
+        let computed = crc32fast::hash(out);
+        if computed != head.uncompressed_crc {
+            return Err(Error::Crc {
+                offset,
+                what: "chunk",
+                stored: head.uncompressed_crc,
+                computed,
+            });
+        }
+        true
+    };
+    if out.len() as u64 != head.uncompressed_size {
+        if crc_ok && head.uncompressed_crc != 0 && verify_crc {
+            notes.push(format!(
+                "header says {} uncompressed bytes, the CRC-checked data has {}",
+                head.uncompressed_size,
+                out.len()
+            ));
+        } else {
+            return Err(Error::Decompress {
+                offset,
+                detail: format!(
+                    "decompressed to {} bytes, header says {}",
+                    out.len(),
+                    head.uncompressed_size
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Every record inside a decompressed chunk (or an error at the first that does not fit).
+pub fn chunk_records(
+    buf: &[u8],
+    chunk_offset: u64,
+) -> impl Iterator<Item = Result<(u8, usize, &[u8])>> + '_ {
+    parse::Records::new(buf, chunk_offset, "chunk")
+}

@@ -1,0 +1,324 @@
+//! A real client reads what kneelog writes: tests/python/check_session.py decodes a session
+//! with the official Python `mcap` + `mcap-protobuf-support` packages, and its counts and
+//! first/last values per topic must equal what kneelog wrote. Runs when KNEELOG_PYTHON (a
+//! python with those packages) is set or tests/.venv/bin/python exists; prints "skipped"
+//! otherwise.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use kneelog_mcap::{
+    EventKind, Filter, Sample, Segment, SessionReader, SessionWriter, WriterOptions, meta, topics,
+};
+use kneelog_schema::{
+    Alignment, Calibration, Innovation, Misalignment, SegmentAlignment, timestamp_from_ns,
+};
+use prost_reflect::{DescriptorPool, DynamicMessage, ReflectMessage, Value as PValue};
+use serde_json::{Value, json};
+
+const MS: u64 = 1_000_000;
+
+fn python() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("KNEELOG_PYTHON") {
+        return Some(PathBuf::from(p));
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    venv.exists().then_some(venv)
+}
+
+fn write_session(path: &Path) -> kneelog_mcap::WriteStats {
+    let mut w = SessionWriter::create(path, WriterOptions::default()).expect("create");
+    let mut fields = BTreeMap::new();
+    fields.insert("subject".to_string(), "py01".to_string());
+    fields.insert("side".to_string(), "right".to_string());
+    w.write_metadata(meta::SESSION, &fields).expect("meta");
+    for i in 0..1_250u64 {
+        let t = 10 * MS * i + 3;
+        let x = i as f64 / 7.0;
+        let h = (x * 0.05).cos();
+        let s = (x * 0.05).sin();
+        let samples = [
+            Sample::Goniometer {
+                t_ns: t,
+                delta_r: -x,
+                sequence: i,
+            },
+            Sample::Accel {
+                segment: Segment::Thigh,
+                t_ns: t + 1,
+                v: [9.81, x, -x / 3.0],
+                sequence: i,
+            },
+            Sample::Accel {
+                segment: Segment::Shank,
+                t_ns: t + 2,
+                v: [9.8, 1e-300 * x, 1e300],
+                sequence: i,
+            },
+            Sample::Gyro {
+                segment: Segment::Shank,
+                t_ns: t + 3,
+                v: [x.sin(), 0.0, -0.0],
+                sequence: u64::MAX - i,
+            },
+            Sample::Orientation {
+                segment: Segment::Thigh,
+                t_ns: t + 4,
+                q: [h, 0.0, 0.0, s],
+            },
+            Sample::Orientation {
+                segment: Segment::Shank,
+                t_ns: t + 5,
+                q: [h, s, 0.0, 0.0],
+            },
+            Sample::TruthAngle {
+                t_ns: t + 6,
+                degrees: 90.0 * x.sin(),
+            },
+        ];
+        for s in &samples {
+            s.write_to(&mut w).expect("write");
+        }
+        if i % 500 == 0 {
+            Sample::Event {
+                t_ns: t,
+                kind: EventKind::Mark,
+                label: format!("mark {i}"),
+                detail: "ü".into(),
+            }
+            .write_to(&mut w)
+            .expect("event");
+        }
+        if i % 100 == 0 {
+            let ts = Some(timestamp_from_ns(t));
+            w.write(
+                topics::FUSION_CALIBRATION,
+                t,
+                &Calibration {
+                    timestamp: ts,
+                    c1: x,
+                    c2: -x,
+                    p11: 1.0,
+                    p12: 0.0,
+                    p22: 2.0,
+                },
+            )
+            .expect("cal");
+            w.write(
+                topics::FUSION_INNOVATION,
+                t,
+                &Innovation {
+                    timestamp: ts,
+                    nis: f64::NAN,
+                    gated: i % 200 == 0,
+                    ..Default::default()
+                },
+            )
+            .expect("inn");
+            w.write(
+                topics::FUSION_MISALIGNMENT,
+                t,
+                &Misalignment {
+                    timestamp: ts,
+                    value: x,
+                    tilt_deg: 1.0,
+                    frames: i as u32,
+                },
+            )
+            .expect("mis");
+        }
+    }
+    let al = Alignment {
+        timestamp: Some(timestamp_from_ns(5)),
+        segments: vec![
+            SegmentAlignment {
+                segment: "thigh".into(),
+                alpha_deg: 1.5,
+                rotation: vec![1.0; 9],
+                mis_s: f64::NAN,
+                ..Default::default()
+            },
+            SegmentAlignment {
+                segment: "shank".into(),
+                alpha_deg: -2.5,
+                rotation: vec![0.5; 9],
+                mis_s: f64::INFINITY,
+                ..Default::default()
+            },
+        ],
+        static_end_ns: 7,
+        ..Default::default()
+    };
+    w.write(topics::FUSION_ALIGNMENT, 12_500 * MS, &al)
+        .expect("align");
+    w.write_attachment("notes.txt", "text/plain", 0, b"kneelog")
+        .expect("att");
+    w.finish().expect("finish")
+}
+
+/// The same generic conversion as check_session.py, from the schema data in the file.
+fn plain(msg: &DynamicMessage) -> Value {
+    let d = msg.descriptor();
+    if d.full_name() == "google.protobuf.Timestamp" {
+        let s = msg
+            .get_field_by_name("seconds")
+            .map_or(0, |v| v.as_i64().unwrap_or(0));
+        let n = msg
+            .get_field_by_name("nanos")
+            .map_or(0, |v| v.as_i32().unwrap_or(0));
+        return json!(s as i128 * 1_000_000_000 + n as i128);
+    }
+    let mut out = serde_json::Map::new();
+    for f in d.fields() {
+        let v = if !f.is_list() && f.supports_presence() && !msg.has_field(&f) {
+            Value::Null
+        } else {
+            value(&msg.get_field(&f))
+        };
+        out.insert(f.name().to_string(), v);
+    }
+    Value::Object(out)
+}
+
+fn value(v: &PValue) -> Value {
+    match v {
+        PValue::Bool(b) => json!(b),
+        PValue::I32(x) => json!(x),
+        PValue::I64(x) => json!(x),
+        PValue::U32(x) => json!(x),
+        PValue::U64(x) => json!(x),
+        PValue::F32(x) => float(f64::from(*x)),
+        PValue::F64(x) => float(*x),
+        PValue::String(s) => json!(s),
+        PValue::Bytes(b) => json!(b.to_vec()),
+        PValue::EnumNumber(n) => json!(n),
+        PValue::Message(m) => plain(m),
+        PValue::List(l) => Value::Array(l.iter().map(value).collect()),
+        PValue::Map(_) => panic!("no map fields in kneelog schemas"),
+    }
+}
+
+fn float(x: f64) -> Value {
+    if x.is_nan() {
+        json!("NaN")
+    } else if x.is_infinite() {
+        json!(if x > 0.0 { "inf" } else { "-inf" })
+    } else {
+        json!(x)
+    }
+}
+
+/// Equal, with floats compared to the last bit modulo a decimal round trip.
+fn same(a: &Value, b: &Value) -> bool {
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) if x.is_f64() || y.is_f64() => {
+            let (x, y) = (
+                x.as_f64().unwrap_or(f64::NAN),
+                y.as_f64().unwrap_or(f64::NAN),
+            );
+            x == y || (x - y).abs() <= 1e-15 * x.abs().max(y.abs())
+        }
+        (Value::Array(x), Value::Array(y)) => {
+            x.len() == y.len() && x.iter().zip(y).all(|(a, b)| same(a, b))
+        }
+        (Value::Object(x), Value::Object(y)) => {
+            x.len() == y.len() && x.iter().all(|(k, v)| y.get(k).is_some_and(|w| same(v, w)))
+        }
+        _ => a == b,
+    }
+}
+
+#[test]
+fn python_mcap_client_decodes_every_message_kneelog_wrote() {
+    let Some(py) = python() else {
+        println!(
+            "skipped: set KNEELOG_PYTHON or create tests/.venv (see tests/python/requirements.txt)"
+        );
+        return;
+    };
+    let d = tempfile::tempdir().expect("tmp");
+    let p = d.path().join("py.mcap");
+    let stats = write_session(&p);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_session.py");
+    let out = Command::new(&py)
+        .arg(&script)
+        .arg(&p)
+        .output()
+        .expect("run python");
+    assert!(
+        out.status.success(),
+        "check_session.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: Value = serde_json::from_slice(&out.stdout).expect("python JSON");
+
+    // What kneelog wrote, converted the same way from the file's own schema data.
+    let r = SessionReader::open(&p).expect("open");
+    let mut want: BTreeMap<String, Value> = BTreeMap::new();
+    let mut pools: BTreeMap<String, DescriptorPool> = BTreeMap::new();
+    for m in r.messages(&Filter::default()).expect("iter") {
+        let m = m.expect("msg");
+        let pool = pools
+            .entry(m.channel.schema_name.clone())
+            .or_insert_with(|| {
+                DescriptorPool::decode(&*m.channel.schema_data).expect("descriptor set")
+            });
+        let desc = pool
+            .get_message_by_name(&m.channel.schema_name)
+            .expect("message in its schema");
+        let dm = DynamicMessage::decode(desc, m.data.as_slice()).expect("decode");
+        let pv = plain(&dm);
+        let e = want.entry(m.channel.topic.clone()).or_insert_with(|| {
+            json!({"schema": m.channel.schema_name, "count": 0, "first_log_time": m.log_time_ns, "first": pv.clone()})
+        });
+        e["count"] = json!(e["count"].as_u64().unwrap_or(0) + 1);
+        e["last_log_time"] = json!(m.log_time_ns);
+        e["last"] = pv;
+    }
+    let got_topics = got["topics"].as_object().expect("topics");
+    assert_eq!(got_topics.len(), want.len());
+    for (topic, w) in &want {
+        let g = &got_topics[topic];
+        assert!(same(g, w), "{topic}:\n python {g}\n kneelog {w}");
+        assert_eq!(
+            g["count"].as_u64(),
+            stats.per_topic.get(topic).copied(),
+            "{topic}"
+        );
+    }
+    assert_eq!(got["message_count"].as_u64(), Some(stats.messages));
+    assert_eq!(got["summary_message_count"].as_u64(), Some(stats.messages));
+    assert_eq!(got["library"], json!(kneelog_mcap::LIBRARY));
+    assert_eq!(got["metadata"][meta::SESSION]["subject"], "py01");
+    assert_eq!(got["attachments"][0]["size"], 7);
+
+    // Values as written, not only as re-read by kneelog.
+    let gon = &got_topics[topics::GONIOMETER];
+    assert_eq!(gon["count"], 1250);
+    assert_eq!(gon["first"]["delta_r"], json!(-0.0));
+    assert!(same(&gon["last"]["delta_r"], &json!(-1249.0 / 7.0)));
+    assert_eq!(gon["last"]["timestamp"], json!(12_490 * MS + 3));
+    assert_eq!(gon["last"]["r_a"], Value::Null);
+    assert_eq!(
+        got_topics[topics::SHANK_GYRO]["first"]["sequence"],
+        json!(u64::MAX)
+    );
+    assert_eq!(got_topics[topics::SHANK_ACCEL]["last"]["z"], json!(1e300));
+    assert_eq!(
+        got_topics[topics::THIGH_ORIENTATION]["last"]["child_frame_id"],
+        "thigh_imu"
+    );
+    assert_eq!(got_topics[topics::EVENTS]["last"]["label"], "mark 1000");
+    assert_eq!(got_topics[topics::EVENTS]["last"]["detail"], "ü");
+    assert_eq!(
+        got_topics[topics::FUSION_ALIGNMENT]["last"]["segments"][1]["mis_s"],
+        "inf"
+    );
+    assert_eq!(got_topics[topics::FUSION_INNOVATION]["first"]["nis"], "NaN");
+    println!(
+        "python client agrees on {} messages over {} topics",
+        stats.messages,
+        want.len()
+    );
+}
