@@ -1,0 +1,863 @@
+//! `--method kneelog`: fusion beyond the paper (docs/fusion.md, "Beyond the paper").
+//!
+//! Three additions on top of the paper's error-state filter, all using only the band's own
+//! sensors (goniometer + two accelerometers):
+//!
+//! 1. A richer goniometer model, linear in its coefficients:
+//!    `theta = c1 dR + c2 + h s + k hp + a nl`, with `s` the direction of motion of the
+//!    goniometer (play hysteresis), `hp = theta_g - LP_tau(theta_g)` (creep) and
+//!    `nl = theta_g (theta_g - 90) / 90` (curvature). The observation matrix keeps the paper's
+//!    form, `C = (pi/180) [b_y, -b_x]^T phi^T` with the regressor `phi`.
+//! 2. Robust updates: measurement noise grown by the relative rotational acceleration
+//!    predicted from the goniometer's own rate and acceleration, the norm-difference and
+//!    gravity gates, and a Huber weight on the normalised innovation.
+//! 3. A Rauch-Tung-Striebel smoother over the forward filter, run in overlapping windows so
+//!    memory stays bounded (at most `lag_s + block_s` of frames are held).
+//!
+//! Frames come out with a delay (about `lag_s + block_s`), in input order, each carrying its
+//! own `t_ns`; [`KneelogFuser::finish`] flushes the rest.
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix3, SMatrix, SVector, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::alignment::AlignmentResult;
+use crate::goniometer::{Coefficients, TwoPointCalibration};
+use crate::health::HealthReport;
+use crate::hinge::{dr21_dtheta, r21};
+use crate::kalman::{CalibrationState, GateReason, InnovationRecord};
+use crate::params::{Params, ParamsError};
+use crate::pipeline::{FusedFrame, Fuser, FuserStats, FusionError, SensorFrame};
+
+const DEG: f64 = std::f64::consts::PI / 180.0;
+
+/// Number of states: c1, c2, h (play), k (creep), a (curvature), and the shank sensor's
+/// in-plane position relative to the knee (r2x, r2y, m, shank frame).
+pub const N_STATES: usize = 7;
+
+/// State vector of the goniometer model.
+pub type StateVector = SVector<f64, N_STATES>;
+/// Covariance of the goniometer-model state.
+pub type StateMatrix = SMatrix<f64, N_STATES, N_STATES>;
+
+/// Which fusion method to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// The paper's method (Tognetti 2015), frame in, frame out.
+    Tognetti2015,
+    /// Robust updates, hysteresis/creep-aware goniometer model and RTS smoothing.
+    #[default]
+    Kneelog,
+}
+
+/// A method name that is not known.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown fusion method `{0}`: expected `tognetti2015` or `kneelog`")]
+pub struct UnknownMethod(pub String);
+
+impl Method {
+    /// The name used on the command line and in the `kneelog.fusion` metadata.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Method::Tognetti2015 => "tognetti2015",
+            Method::Kneelog => "kneelog",
+        }
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = UnknownMethod;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "tognetti2015" | "paper" => Ok(Method::Tognetti2015),
+            "kneelog" => Ok(Method::Kneelog),
+            _ => Err(UnknownMethod(s.to_string())),
+        }
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Settings of `--method kneelog` (`[kneelog]` in the parameter TOML).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct KneelogParams {
+    /// Random-walk rate of c1, variance per second as a fraction of c1_0^2 (1/s).
+    pub q_c1_rel2_per_s: f64,
+    /// Random-walk rate of c2, deg^2/s.
+    pub q_c2_deg2_per_s: f64,
+    /// Model the play hysteresis with a direction-dependent offset `h s`.
+    pub hysteresis: bool,
+    /// Initial standard deviation of h, degrees (h starts at 0).
+    pub p0_h_deg: f64,
+    /// Random-walk rate of h, deg^2/s.
+    pub q_h_deg2_per_s: f64,
+    /// Reversal threshold of the direction tracker, degrees of theta_g.
+    pub reversal_deg: f64,
+    /// Model creep with `k (theta_g - LP(theta_g))`.
+    pub creep: bool,
+    /// Time constant of the creep low-pass, s.
+    pub creep_tau_s: f64,
+    /// Initial standard deviation of k (dimensionless).
+    pub p0_k: f64,
+    /// Random-walk rate of k, 1/s.
+    pub q_k_per_s: f64,
+    /// Model curvature with `a theta_g (theta_g - 90) / 90`.
+    pub curvature: bool,
+    /// Initial standard deviation of a (dimensionless).
+    pub p0_a: f64,
+    /// Random-walk rate of a, 1/s.
+    pub q_a_per_s: f64,
+    /// Base measurement noise per axis, m/s^2.
+    pub r0_mps2: f64,
+    /// Weight of d^2, d = | |eta2| - |eta1| |, in R (dimensionless).
+    pub adapt_k: f64,
+    /// Lever arm of the predicted rotational acceleration, m.
+    pub lever_arm_m: f64,
+    /// Weight of the predicted rotational acceleration squared in R (dimensionless).
+    pub rot_k: f64,
+    /// Half width of the local quadratic fit for theta_dot, theta_ddot, frames.
+    pub deriv_half_frames: usize,
+    /// Skip the update when d exceeds this, m/s^2.
+    pub max_norm_difference_mps2: f64,
+    /// Skip the update when either | |eta_i| - g | exceeds this, m/s^2.
+    pub max_gravity_deviation_mps2: f64,
+    /// Skip the update when the predicted rotational acceleration exceeds this, m/s^2.
+    pub max_rot_accel_mps2: f64,
+    /// Huber threshold on sqrt(NIS); above it R is inflated by sqrt(NIS) / huber.
+    pub huber: f64,
+    /// Estimate the shank sensor's lever arm and subtract the rotational acceleration the
+    /// knee's own rate and acceleration cause there.
+    pub lever_compensation: bool,
+    /// Initial standard deviation of each lever-arm component, m (starts at 0).
+    pub p0_lever_m: f64,
+    /// Random-walk rate of each lever-arm component, m^2/s.
+    pub q_lever_m2_per_s: f64,
+    /// Run the RTS smoother (false: forward filter only, no delay).
+    pub smoother: bool,
+    /// Future used by the smoother for every emitted frame, s.
+    pub lag_s: f64,
+    /// Frames emitted per smoother pass, s of data.
+    pub block_s: f64,
+}
+
+impl Default for KneelogParams {
+    fn default() -> Self {
+        Self {
+            q_c1_rel2_per_s: 1.0e-7,
+            q_c2_deg2_per_s: 1.5e-4,
+            hysteresis: true,
+            p0_h_deg: 3.0,
+            q_h_deg2_per_s: 1.0e-3,
+            reversal_deg: 1.0,
+            creep: true,
+            creep_tau_s: 4.0,
+            p0_k: 0.1,
+            q_k_per_s: 1.0e-7,
+            curvature: true,
+            p0_a: 0.03,
+            q_a_per_s: 1.0e-8,
+            r0_mps2: 0.2,
+            adapt_k: 1.0,
+            lever_arm_m: 0.1,
+            rot_k: 10.0,
+            deriv_half_frames: 5,
+            max_norm_difference_mps2: 3.0,
+            max_gravity_deviation_mps2: 4.0,
+            max_rot_accel_mps2: f64::INFINITY,
+            huber: 3.0,
+            lever_compensation: true,
+            p0_lever_m: 0.1,
+            q_lever_m2_per_s: 1.0e-8,
+            smoother: true,
+            lag_s: 60.0,
+            block_s: 30.0,
+        }
+    }
+}
+
+impl KneelogParams {
+    /// Checks ranges (called by [`Params::validate`]).
+    pub fn validate(&self) -> Result<(), ParamsError> {
+        let checks: [(&'static str, f64, bool); 23] = [
+            ("kneelog.p0_lever_m", self.p0_lever_m, true),
+            ("kneelog.q_lever_m2_per_s", self.q_lever_m2_per_s, false),
+            ("kneelog.q_c1_rel2_per_s", self.q_c1_rel2_per_s, false),
+            ("kneelog.q_c2_deg2_per_s", self.q_c2_deg2_per_s, false),
+            ("kneelog.p0_h_deg", self.p0_h_deg, true),
+            ("kneelog.q_h_deg2_per_s", self.q_h_deg2_per_s, false),
+            ("kneelog.reversal_deg", self.reversal_deg, false),
+            ("kneelog.creep_tau_s", self.creep_tau_s, true),
+            ("kneelog.p0_k", self.p0_k, true),
+            ("kneelog.q_k_per_s", self.q_k_per_s, false),
+            ("kneelog.p0_a", self.p0_a, true),
+            ("kneelog.q_a_per_s", self.q_a_per_s, false),
+            ("kneelog.r0_mps2", self.r0_mps2, true),
+            ("kneelog.adapt_k", self.adapt_k, false),
+            ("kneelog.lever_arm_m", self.lever_arm_m, false),
+            ("kneelog.rot_k", self.rot_k, false),
+            (
+                "kneelog.max_norm_difference_mps2",
+                self.max_norm_difference_mps2,
+                true,
+            ),
+            (
+                "kneelog.max_gravity_deviation_mps2",
+                self.max_gravity_deviation_mps2,
+                true,
+            ),
+            ("kneelog.huber", self.huber, true),
+            ("kneelog.lag_s", self.lag_s, false),
+            ("kneelog.block_s", self.block_s, true),
+            (
+                "kneelog.deriv_half_frames",
+                self.deriv_half_frames as f64,
+                true,
+            ),
+            (
+                "kneelog.max_rot_accel_mps2",
+                if self.max_rot_accel_mps2 == f64::INFINITY {
+                    1.0
+                } else {
+                    self.max_rot_accel_mps2
+                },
+                true,
+            ),
+        ];
+        for (field, value, strictly_positive) in checks {
+            let ok = value.is_finite()
+                && if strictly_positive {
+                    value > 0.0
+                } else {
+                    value >= 0.0
+                };
+            if !ok {
+                return Err(ParamsError::Invalid {
+                    field,
+                    value,
+                    reason: if strictly_positive {
+                        "must be finite and > 0"
+                    } else {
+                        "must be finite and >= 0"
+                    },
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The goniometer-model regressor `phi` (theta_deg = phi . x) for one reading.
+pub fn regressor(delta_r: f64, direction: f64, creep_hp_deg: f64, theta_g_deg: f64) -> StateVector {
+    StateVector::from([
+        delta_r,
+        1.0,
+        direction,
+        creep_hp_deg,
+        theta_g_deg * (theta_g_deg - 90.0) / 90.0,
+        0.0,
+        0.0,
+    ])
+}
+
+/// Observation matrix `d zeta_xy / d x` (2 x N) at the prior angle for regressor `phi`.
+pub fn observation_matrix(
+    theta_prior_deg: f64,
+    eta1: &Vector3<f64>,
+    phi: &StateVector,
+) -> SMatrix<f64, 2, N_STATES> {
+    let g = dr21_dtheta(theta_prior_deg * DEG) * eta1;
+    Vector2::new(g.x, g.y) * DEG * phi.transpose()
+}
+
+/// Rotational acceleration at a sensor a lever arm `l` from the knee predicted from the
+/// knee's angular rate and acceleration (rad/s, rad/s^2): `l sqrt(w_dot^2 + w^4)`, m/s^2.
+pub fn predicted_rotational_accel(lever_arm_m: f64, rate_rad_s: f64, accel_rad_s2: f64) -> f64 {
+    lever_arm_m * (accel_rad_s2 * accel_rad_s2 + rate_rad_s.powi(4)).sqrt()
+}
+
+/// In-plane acceleration of a point `r` (shank frame) rotating with the knee's rate and
+/// acceleration (rad/s, rad/s^2) relative to the thigh: `alpha (z x r) - omega^2 r = M r`.
+pub fn lever_matrix(rate_rad_s: f64, accel_rad_s2: f64) -> nalgebra::Matrix2<f64> {
+    let w2 = rate_rad_s * rate_rad_s;
+    nalgebra::Matrix2::new(-w2, -accel_rad_s2, accel_rad_s2, -w2)
+}
+
+/// Local quadratic least-squares fit `y = a + b t + c t^2` around t = 0: returns (b, 2c),
+/// the first and second derivative at t = 0; `None` with fewer than 3 distinct times.
+pub fn local_derivatives(points: &[(f64, f64)]) -> Option<(f64, f64)> {
+    if points.len() < 3 {
+        return None;
+    }
+    // Normal equations in scaled time keep the 3x3 system well conditioned.
+    let scale = points.iter().fold(0.0f64, |m, p| m.max(p.0.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return None;
+    }
+    let mut a = Matrix3::zeros();
+    let mut rhs = Vector3::zeros();
+    for &(t, y) in points {
+        let u = t / scale;
+        let v = Vector3::new(1.0, u, u * u);
+        a += v * v.transpose();
+        rhs += v * y;
+    }
+    let sol = a.try_inverse()? * rhs;
+    let (b, c) = (sol[1] / scale, sol[2] / (scale * scale));
+    (b.is_finite() && c.is_finite()).then_some((b, 2.0 * c))
+}
+
+/// A frame waiting for its look-ahead (derivatives need future goniometer samples).
+#[derive(Debug, Clone)]
+struct Pending {
+    base: FusedFrame,
+    delta_r: f64,
+    out_of_order: bool,
+}
+
+/// A forward-filtered frame waiting for the smoother.
+#[derive(Debug, Clone)]
+struct Filtered {
+    base: FusedFrame,
+    phi: Option<StateVector>,
+    xp: StateVector,
+    pp: StateMatrix,
+    xf: StateVector,
+    pf: StateMatrix,
+    innovation: Option<InnovationRecord>,
+}
+
+/// Counters of the kneelog method over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct KneelogStats {
+    /// Measurement updates applied.
+    pub updates: u64,
+    /// Updates skipped by a gate.
+    pub gated: u64,
+    /// Updates down-weighted by the Huber weight.
+    pub downweighted: u64,
+    /// Smoother passes run.
+    pub smoother_passes: u64,
+    /// Most frames held at once (the memory bound in frames).
+    pub max_buffered: usize,
+}
+
+/// The kneelog fusion: paper front end (alignment, baselines, health) + extended goniometer
+/// model + robust forward filter + windowed RTS smoother.
+#[derive(Debug, Clone)]
+pub struct KneelogFuser {
+    inner: Fuser,
+    cfg: KneelogParams,
+    gravity: f64,
+    max_dt_s: f64,
+    nominal: Coefficients,
+    x: StateVector,
+    p: StateMatrix,
+    q_rate: StateMatrix,
+    last_t: Option<u64>,
+    direction: f64,
+    extremum: f64,
+    creep_lp: Option<f64>,
+    pending: VecDeque<Pending>,
+    next: usize,
+    last_phi: Option<(u64, StateVector)>,
+    filtered: VecDeque<Filtered>,
+    t_max: u64,
+    stats: KneelogStats,
+}
+
+impl KneelogFuser {
+    /// Builds the method from an alignment, the two-point calibration, the parameters and,
+    /// optionally, the reference IMUs' S1, S2 (for theta_r).
+    pub fn new(
+        alignment: &AlignmentResult,
+        calib: &TwoPointCalibration,
+        params: &Params,
+        reference_s: Option<(Matrix3<f64>, Matrix3<f64>)>,
+    ) -> Result<Self, FusionError> {
+        let inner = Fuser::new(alignment, calib, params, reference_s)?;
+        let nominal = inner.nominal();
+        let f = &params.filter;
+        let k = &params.kneelog;
+        let c1s = f.p0_c1_rel * nominal.c1.abs();
+        // A disabled term keeps a unit variance and a zero regressor: it never moves and
+        // never makes the smoother's predicted covariance singular.
+        let on = |b: bool, v: f64| if b { v } else { 1.0 };
+        let p = StateMatrix::from_diagonal(&StateVector::from([
+            c1s * c1s,
+            f.p0_c2_deg * f.p0_c2_deg,
+            on(k.hysteresis, k.p0_h_deg * k.p0_h_deg),
+            on(k.creep, k.p0_k * k.p0_k),
+            on(k.curvature, k.p0_a * k.p0_a),
+            on(k.lever_compensation, k.p0_lever_m * k.p0_lever_m),
+            on(k.lever_compensation, k.p0_lever_m * k.p0_lever_m),
+        ]));
+        let q_rate = StateMatrix::from_diagonal(&StateVector::from([
+            k.q_c1_rel2_per_s * nominal.c1 * nominal.c1,
+            k.q_c2_deg2_per_s,
+            if k.hysteresis { k.q_h_deg2_per_s } else { 0.0 },
+            if k.creep { k.q_k_per_s } else { 0.0 },
+            if k.curvature { k.q_a_per_s } else { 0.0 },
+            if k.lever_compensation {
+                k.q_lever_m2_per_s
+            } else {
+                0.0
+            },
+            if k.lever_compensation {
+                k.q_lever_m2_per_s
+            } else {
+                0.0
+            },
+        ]));
+        Ok(Self {
+            inner,
+            cfg: k.clone(),
+            gravity: params.gravity_mps2,
+            max_dt_s: f.max_dt_s,
+            nominal,
+            x: StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
+            p,
+            q_rate,
+            last_t: None,
+            direction: 0.0,
+            extremum: f64::NAN,
+            creep_lp: None,
+            pending: VecDeque::new(),
+            next: 0,
+            last_phi: None,
+            filtered: VecDeque::new(),
+            t_max: 0,
+            stats: KneelogStats::default(),
+        })
+    }
+
+    /// Nominal (Eq. 4) coefficients.
+    pub fn nominal(&self) -> Coefficients {
+        self.nominal
+    }
+
+    /// Counters of the paper front end (frames, flags; its own updates are not the output).
+    pub fn front_end_stats(&self) -> FuserStats {
+        self.inner.stats()
+    }
+
+    /// Counters of the kneelog filter and smoother.
+    pub fn stats(&self) -> KneelogStats {
+        self.stats
+    }
+
+    /// Regressor of the most recently filtered frame if its time is `t_ns` (diagnostics).
+    pub fn last_regressor(&self, t_ns: u64) -> Option<[f64; N_STATES]> {
+        self.last_phi
+            .filter(|(t, _)| *t == t_ns)
+            .map(|(_, p)| p.into())
+    }
+
+    /// Current forward-filter state (c1, c2, h, k, a).
+    pub fn forward_state(&self) -> StateVector {
+        self.x
+    }
+
+    /// Pushes one frame; appends to `out` every frame that is final (delayed, in order).
+    pub fn push(&mut self, f: &SensorFrame, out: &mut Vec<FusedFrame>) {
+        // The front end sees frames immediately, so its out-of-order flag is the reference.
+        let base = self.inner.push(f);
+        self.pending.push_back(Pending {
+            base,
+            delta_r: f.delta_r,
+            out_of_order: base.flags.out_of_order,
+        });
+        while self.pending.len() > self.next + self.cfg.deriv_half_frames {
+            self.process_next(out);
+        }
+        self.track_buffer();
+    }
+
+    /// Ends the run: every remaining frame, in order, and the last partial health window.
+    pub fn finish(&mut self, out: &mut Vec<FusedFrame>) -> Option<HealthReport> {
+        // Near the end there is less future; the fit uses what there is.
+        while self.next < self.pending.len() {
+            self.process_next(out);
+        }
+        self.pending.clear();
+        self.next = 0;
+        self.smooth_and_emit(true, out);
+        self.inner.finish()
+    }
+
+    fn track_buffer(&mut self) {
+        let n = self.pending.len() + self.filtered.len();
+        self.stats.max_buffered = self.stats.max_buffered.max(n);
+    }
+
+    /// Derivatives of theta_g at pending[idx] from its neighbours (finite readings only).
+    fn derivatives(&self, idx: usize) -> (f64, f64) {
+        let Some(c) = self.pending.get(idx) else {
+            return (0.0, 0.0);
+        };
+        if c.out_of_order || !c.delta_r.is_finite() {
+            return (0.0, 0.0);
+        }
+        let h = self.cfg.deriv_half_frames;
+        let lo = idx.saturating_sub(h);
+        let hi = (idx + h).min(self.pending.len().saturating_sub(1));
+        let mut pts = [(0.0, 0.0); 64];
+        let mut n = 0;
+        for j in lo..=hi {
+            let Some(p) = self.pending.get(j) else {
+                continue;
+            };
+            if p.out_of_order || !p.delta_r.is_finite() || n >= pts.len() {
+                continue;
+            }
+            let t = (p.base.t_ns as f64 - c.base.t_ns as f64) * 1e-9;
+            pts[n] = (t, self.nominal.theta_deg(p.delta_r) * DEG);
+            n += 1;
+        }
+        local_derivatives(&pts[..n]).unwrap_or((0.0, 0.0))
+    }
+
+    /// Runs the forward filter on `pending[next]` (its look-back and look-ahead are in
+    /// `pending`), then drops frames no longer needed as look-back.
+    fn process_next(&mut self, out: &mut Vec<FusedFrame>) {
+        let idx = self.next;
+        let (rate, accel) = self.derivatives(idx);
+        let Some(c) = self.pending.get(idx).cloned() else {
+            return;
+        };
+        let rec = self.forward_step(&c, rate, accel);
+        self.filtered.push_back(rec);
+        self.next += 1;
+        if self.next > self.cfg.deriv_half_frames {
+            self.pending.pop_front();
+            self.next -= 1;
+        }
+        self.smooth_and_emit(false, out);
+    }
+
+    fn forward_step(&mut self, c: &Pending, rate: f64, accel: f64) -> Filtered {
+        let base = c.base;
+        if !c.out_of_order {
+            let dt = self
+                .last_t
+                .map_or(0.0, |l| base.t_ns.saturating_sub(l) as f64 * 1e-9)
+                .clamp(0.0, self.max_dt_s);
+            self.p += self.q_rate * dt;
+            if let (Some(lp), Some(l)) = (self.creep_lp, self.last_t) {
+                let y = base.theta_g_deg.unwrap_or(lp);
+                let dt = base.t_ns.saturating_sub(l) as f64 * 1e-9;
+                let a = 1.0 - (-dt / self.cfg.creep_tau_s).exp();
+                self.creep_lp = Some(lp + (y - lp) * a);
+            }
+            self.last_t = Some(base.t_ns);
+            self.t_max = self.t_max.max(base.t_ns);
+        }
+        let xp = self.x;
+        let pp = self.p;
+        let mut innovation = None;
+        let phi = base.theta_g_deg.filter(|_| c.delta_r.is_finite()).map(|y| {
+            if !c.out_of_order {
+                self.track_direction(y);
+                if self.creep_lp.is_none() {
+                    self.creep_lp = Some(y);
+                }
+            }
+            let hp = self.creep_lp.map_or(0.0, |lp| y - lp);
+            let mut phi = regressor(c.delta_r, self.direction, hp, y);
+            if !self.cfg.hysteresis {
+                phi[2] = 0.0;
+            }
+            if !self.cfg.creep {
+                phi[3] = 0.0;
+            }
+            if !self.cfg.curvature {
+                phi[4] = 0.0;
+            }
+            phi
+        });
+        if let (Some(phi), Some(a), Some(b), false) = (
+            phi,
+            base.acc_thigh_segment,
+            base.acc_shank_segment,
+            c.out_of_order,
+        ) {
+            innovation = Some(self.measurement_update(
+                &phi,
+                &Vector3::from(a),
+                &Vector3::from(b),
+                rate,
+                accel,
+            ));
+        }
+        self.last_phi = phi.map(|p| (base.t_ns, p));
+        Filtered {
+            base,
+            phi,
+            xp,
+            pp,
+            xf: self.x,
+            pf: self.p,
+            innovation,
+        }
+    }
+
+    /// Play-operator direction: flips only after the reading reverses by `reversal_deg`.
+    fn track_direction(&mut self, y: f64) {
+        if !self.extremum.is_finite() {
+            self.extremum = y;
+            return;
+        }
+        let eps = self.cfg.reversal_deg;
+        if self.direction > 0.0 {
+            if y > self.extremum {
+                self.extremum = y;
+            } else if y < self.extremum - eps {
+                self.direction = -1.0;
+                self.extremum = y;
+            }
+        } else if self.direction < 0.0 {
+            if y < self.extremum {
+                self.extremum = y;
+            } else if y > self.extremum + eps {
+                self.direction = 1.0;
+                self.extremum = y;
+            }
+        } else if y > self.extremum + eps {
+            self.direction = 1.0;
+            self.extremum = y;
+        } else if y < self.extremum - eps {
+            self.direction = -1.0;
+            self.extremum = y;
+        }
+    }
+
+    fn measurement_update(
+        &mut self,
+        phi: &StateVector,
+        eta1: &Vector3<f64>,
+        eta2: &Vector3<f64>,
+        rate: f64,
+        accel: f64,
+    ) -> InnovationRecord {
+        let k = &self.cfg;
+        let theta_prior = phi.dot(&self.x);
+        let b = r21(theta_prior * DEG) * eta1;
+        let zeta3 = eta2 - b;
+        // Rotational acceleration of the shank sensor about the knee from the knee's own
+        // motion, shank frame: alpha (z x r2) - omega^2 r2 = M r2, linear in the lever arm.
+        let lever = if k.lever_compensation {
+            lever_matrix(rate, accel)
+        } else {
+            nalgebra::Matrix2::zeros()
+        };
+        let r2 = Vector2::new(self.x[5], self.x[6]);
+        let zeta = Vector2::new(zeta3.x, zeta3.y) - lever * r2;
+        let n1 = eta1.norm();
+        let n2 = eta2.norm();
+        let d = (n2 - n1).abs();
+        let gdev = (n1 - self.gravity).abs().max((n2 - self.gravity).abs());
+        let a_rot = predicted_rotational_accel(k.lever_arm_m, rate, accel);
+        let r_base = k.r0_mps2 * k.r0_mps2 + k.adapt_k * d * d + k.rot_k * a_rot * a_rot;
+        let mut c = observation_matrix(theta_prior, eta1, phi);
+        c.fixed_view_mut::<2, 2>(0, 5).copy_from(&lever);
+        let pct = self.p * c.transpose();
+        let cpc = c * pct;
+        let innov_cov = |r: f64| {
+            let mut s = cpc;
+            s[(0, 0)] += r;
+            s[(1, 1)] += r;
+            s
+        };
+        let mut r = r_base;
+        let mut s = innov_cov(r);
+        let inv = |s: &nalgebra::Matrix2<f64>| {
+            s.try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
+        };
+        let nis = inv(&s).map_or(f64::INFINITY, |si| (zeta.transpose() * si * zeta)[(0, 0)]);
+        let gate = if d > k.max_norm_difference_mps2 {
+            Some(GateReason::NormDifference)
+        } else if gdev > k.max_gravity_deviation_mps2 || a_rot > k.max_rot_accel_mps2 {
+            Some(GateReason::Gravity)
+        } else if !nis.is_finite() {
+            Some(GateReason::Nis)
+        } else {
+            None
+        };
+        if gate.is_none() {
+            let m = nis.sqrt();
+            if m > k.huber {
+                // Huber weight w = huber / m on the whole innovation: same as R / w.
+                r = r_base * m / k.huber;
+                s = innov_cov(r);
+                self.stats.downweighted += 1;
+            }
+        }
+        let mut applied = false;
+        if let (None, Some(s_inv)) = (gate, inv(&s)) {
+            let kg = pct * s_inv;
+            self.x += kg * zeta;
+            let ikc = StateMatrix::identity() - kg * c;
+            let p = ikc * self.p * ikc.transpose() + kg * kg.transpose() * r;
+            self.p = (p + p.transpose()) * 0.5;
+            applied = true;
+        }
+        if applied {
+            self.stats.updates += 1;
+        } else {
+            self.stats.gated += 1;
+        }
+        InnovationRecord {
+            zeta: [zeta.x, zeta.y, zeta3.z],
+            s: [[s[(0, 0)], s[(0, 1)]], [s[(1, 0)], s[(1, 1)]]],
+            nis,
+            r_used: r,
+            gated: !applied,
+            gate,
+            norm_difference: d,
+            gravity_deviation: gdev,
+        }
+    }
+
+    /// RTS backward pass over the held frames; emits those with at least `lag_s` of future
+    /// (all of them when `flush`).
+    fn smooth_and_emit(&mut self, flush: bool, out: &mut Vec<FusedFrame>) {
+        let Some(front) = self.filtered.front() else {
+            return;
+        };
+        let lag_ns = (self.cfg.lag_s * 1e9) as u64;
+        let block_ns = (self.cfg.block_s * 1e9) as u64;
+        if !self.cfg.smoother {
+            while let Some(f) = self.filtered.pop_front() {
+                let (x, p) = (f.xf, f.pf);
+                out.push(emit(&f, &x, &p));
+            }
+            return;
+        }
+        // A cap on frames keeps memory bounded even when timestamps stall.
+        let cap = ((self.cfg.lag_s + self.cfg.block_s) * 1000.0) as usize + 1000;
+        let due = self.t_max.saturating_sub(front.base.t_ns) >= lag_ns.saturating_add(block_ns)
+            || self.filtered.len() > cap;
+        if !(flush || due) {
+            return;
+        }
+        self.stats.smoother_passes += 1;
+        let n = self.filtered.len();
+        let mut smoothed: Vec<(StateVector, StateMatrix)> = Vec::with_capacity(n);
+        let Some(last) = self.filtered.back() else {
+            return;
+        };
+        let mut xs = last.xf;
+        let mut ps = last.pf;
+        smoothed.push((xs, ps));
+        for i in (0..n - 1).rev() {
+            let (cur, next) = (&self.filtered[i], &self.filtered[i + 1]);
+            // A = I: G = Pf(k) Pp(k+1)^-1; a singular Pp (nothing moved) passes through.
+            if let Some(ppi) = next.pp.try_inverse() {
+                let g = cur.pf * ppi;
+                xs = cur.xf + g * (xs - next.xp);
+                let p = cur.pf + g * (ps - next.pp) * g.transpose();
+                ps = (p + p.transpose()) * 0.5;
+            } else {
+                xs = cur.xf;
+                ps = cur.pf;
+            }
+            smoothed.push((xs, ps));
+        }
+        smoothed.reverse();
+        let horizon = self.t_max.saturating_sub(lag_ns);
+        let mut count = if flush {
+            n
+        } else {
+            self.filtered
+                .iter()
+                .take_while(|f| f.base.t_ns <= horizon)
+                .count()
+        };
+        if count == 0 && n > cap {
+            count = n / 2;
+        }
+        for (f, (x, p)) in self.filtered.iter().zip(&smoothed).take(count) {
+            out.push(emit(f, x, p));
+        }
+        let emitted = count;
+        self.filtered.drain(..emitted);
+    }
+}
+
+fn emit(f: &Filtered, x: &StateVector, p: &StateMatrix) -> FusedFrame {
+    let mut o = f.base;
+    o.theta_hy_deg = f.phi.map(|phi| phi.dot(x));
+    o.theta_prior_deg = f.phi.map(|phi| phi.dot(&f.xp));
+    o.calibration = CalibrationState {
+        c1: x[0],
+        c2: x[1],
+        p: [[p[(0, 0)], p[(0, 1)]], [p[(1, 0)], p[(1, 1)]]],
+    };
+    o.innovation = f.innovation;
+    o
+}
+
+/// Either method behind one interface (what `kneelog fuse --method` needs).
+#[derive(Debug, Clone)]
+pub enum MethodFuser {
+    /// The paper's method: one frame out per frame in, immediately.
+    Tognetti2015(Box<Fuser>),
+    /// The kneelog method: frames out delayed, in order.
+    Kneelog(Box<KneelogFuser>),
+}
+
+impl MethodFuser {
+    /// Builds the chosen method.
+    pub fn new(
+        method: Method,
+        alignment: &AlignmentResult,
+        calib: &TwoPointCalibration,
+        params: &Params,
+        reference_s: Option<(Matrix3<f64>, Matrix3<f64>)>,
+    ) -> Result<Self, FusionError> {
+        Ok(match method {
+            Method::Tognetti2015 => MethodFuser::Tognetti2015(Box::new(Fuser::new(
+                alignment,
+                calib,
+                params,
+                reference_s,
+            )?)),
+            Method::Kneelog => MethodFuser::Kneelog(Box::new(KneelogFuser::new(
+                alignment,
+                calib,
+                params,
+                reference_s,
+            )?)),
+        })
+    }
+
+    /// Pushes one frame; appends the frames that are final to `out` (in input order).
+    pub fn push(&mut self, f: &SensorFrame, out: &mut Vec<FusedFrame>) {
+        match self {
+            MethodFuser::Tognetti2015(x) => out.push(x.push(f)),
+            MethodFuser::Kneelog(x) => x.push(f, out),
+        }
+    }
+
+    /// Flushes the remaining frames to `out`; returns the last partial health window.
+    pub fn finish(&mut self, out: &mut Vec<FusedFrame>) -> Option<HealthReport> {
+        match self {
+            MethodFuser::Tognetti2015(x) => x.finish(),
+            MethodFuser::Kneelog(x) => x.finish(out),
+        }
+    }
+
+    /// Measurement updates skipped by a gate (the method's own filter).
+    pub fn gated(&self) -> u64 {
+        match self {
+            MethodFuser::Tognetti2015(x) => x.stats().gated,
+            MethodFuser::Kneelog(x) => x.stats().gated,
+        }
+    }
+}

@@ -1,0 +1,265 @@
+//! Streaming fusion: one raw frame in, one fused frame out (no session held in memory).
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::baselines::{theta_acc_deg, theta_r_deg};
+use crate::goniometer::{CalibrationError, Coefficients, TwoPointCalibration};
+use crate::health::{HealthMonitor, HealthReport};
+use crate::kalman::{CalibrationState, InnovationRecord, KalmanFilter};
+use crate::params::{Params, ParamsError};
+
+pub use crate::alignment::{AlignmentError, AlignmentResult, align};
+
+/// One time step of raw input: goniometer reading and optional sensor-frame data.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SensorFrame {
+    /// Frame time, ns.
+    pub t_ns: u64,
+    /// Goniometer resistance difference (the paper's delta R).
+    pub delta_r: f64,
+    /// Thigh accelerometer, raw sensor frame, m/s^2 (specific force, gravity included).
+    pub acc_thigh: Option<[f64; 3]>,
+    /// Shank accelerometer, raw sensor frame, m/s^2.
+    pub acc_shank: Option<[f64; 3]>,
+    /// Thigh reference IMU orientation `[w, x, y, z]`, sensor to world.
+    pub q_thigh: Option<[f64; 4]>,
+    /// Shank reference IMU orientation `[w, x, y, z]`, sensor to world.
+    pub q_shank: Option<[f64; 4]>,
+}
+
+/// Why a [`Fuser`] could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FusionError {
+    /// The goniometer calibration is unusable.
+    #[error("fusion: {0}")]
+    Calibration(#[from] CalibrationError),
+    /// The parameters are invalid.
+    #[error("fusion: {0}")]
+    Params(#[from] ParamsError),
+    /// A sensor-to-segment matrix is not a rotation.
+    #[error(
+        "fusion: {what} is not a rotation matrix (||R R^T - I|| = {err:.2e}, det = {det:.4}); check the alignment/metadata"
+    )]
+    NotARotation {
+        /// Which matrix.
+        what: &'static str,
+        /// Orthogonality error.
+        err: f64,
+        /// Determinant.
+        det: f64,
+    },
+}
+
+/// Input problems seen in one frame (the frame is still answered, never a panic).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FrameFlags {
+    /// delta_r was NaN/inf: no angle this frame.
+    pub non_finite_goniometer: bool,
+    /// An acceleration was NaN/inf: treated as missing.
+    pub non_finite_accel: bool,
+    /// A quaternion was NaN/inf/zero: no theta_r this frame.
+    pub non_finite_quat: bool,
+    /// The time went backwards: no filter update, no health, time not advanced.
+    pub out_of_order: bool,
+}
+
+impl FrameFlags {
+    /// True if any problem was flagged.
+    pub fn any(&self) -> bool {
+        self.non_finite_goniometer
+            || self.non_finite_accel
+            || self.non_finite_quat
+            || self.out_of_order
+    }
+}
+
+/// Everything the fusion produces for one frame (what `kneelog fuse` writes to /fusion/*).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedFrame {
+    /// Frame time, ns.
+    pub t_ns: u64,
+    /// Fused angle, posterior (Eq. 21), degrees; `None` without a finite goniometer reading.
+    pub theta_hy_deg: Option<f64>,
+    /// Prior angle (Eq. 12), degrees.
+    pub theta_prior_deg: Option<f64>,
+    /// Goniometer with the nominal calibration only, degrees.
+    pub theta_g_deg: Option<f64>,
+    /// Accelerometer-only angle, degrees (needs both accelerations).
+    pub theta_acc_deg: Option<f64>,
+    /// Reference-IMU angle, degrees (needs both quaternions and the reference S matrices).
+    pub theta_r_deg: Option<f64>,
+    /// Coefficients and covariance after this frame.
+    pub calibration: CalibrationState,
+    /// The measurement step, when both accelerations were present.
+    pub innovation: Option<InnovationRecord>,
+    /// A completed health window, when this frame closed one.
+    pub health: Option<HealthReport>,
+    /// Thigh acceleration in the segment frame, m/s^2.
+    pub acc_thigh_segment: Option<[f64; 3]>,
+    /// Shank acceleration in the segment frame, m/s^2.
+    pub acc_shank_segment: Option<[f64; 3]>,
+    /// Input problems in this frame.
+    pub flags: FrameFlags,
+}
+
+/// Counters over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FuserStats {
+    /// Frames pushed.
+    pub frames: u64,
+    /// Measurement updates applied.
+    pub updates: u64,
+    /// Updates skipped by a gate.
+    pub gated: u64,
+    /// Frames without both accelerations.
+    pub no_accel: u64,
+    /// Frames with any flag set.
+    pub flagged: u64,
+}
+
+/// The streaming fusion: alignment + error-state Kalman filter + baselines + health.
+#[derive(Debug, Clone)]
+pub struct Fuser {
+    r1: Matrix3<f64>,
+    r2: Matrix3<f64>,
+    nominal: Coefficients,
+    kf: KalmanFilter,
+    reference_s: Option<(Matrix3<f64>, Matrix3<f64>)>,
+    last_t: Option<u64>,
+    health: HealthMonitor,
+    stats: FuserStats,
+}
+
+fn check_rotation(what: &'static str, r: &Matrix3<f64>) -> Result<(), FusionError> {
+    let err = (r * r.transpose() - Matrix3::identity()).norm();
+    let det = r.determinant();
+    if !(err.is_finite() && err < 1e-6 && (det - 1.0).abs() < 1e-6) {
+        return Err(FusionError::NotARotation { what, err, det });
+    }
+    Ok(())
+}
+
+fn finite3(v: Option<[f64; 3]>, flag: &mut bool) -> Option<Vector3<f64>> {
+    let v = v?;
+    if v.iter().all(|x| x.is_finite()) {
+        Some(Vector3::from(v))
+    } else {
+        *flag = true;
+        None
+    }
+}
+
+impl Fuser {
+    /// Builds the fusion from an alignment, the goniometer's two-point calibration, the
+    /// parameters and, optionally, the reference IMUs' sensor-to-segment matrices (S1, S2).
+    pub fn new(
+        alignment: &AlignmentResult,
+        calib: &TwoPointCalibration,
+        params: &Params,
+        reference_s: Option<(Matrix3<f64>, Matrix3<f64>)>,
+    ) -> Result<Self, FusionError> {
+        params.validate()?;
+        let nominal = calib.coefficients()?;
+        check_rotation("thigh alignment", &alignment.thigh.rotation)?;
+        check_rotation("shank alignment", &alignment.shank.rotation)?;
+        if let Some((s1, s2)) = &reference_s {
+            check_rotation("reference S1", s1)?;
+            check_rotation("reference S2", s2)?;
+        }
+        Ok(Self {
+            r1: alignment.thigh.rotation,
+            r2: alignment.shank.rotation,
+            nominal,
+            kf: KalmanFilter::new(nominal, params),
+            reference_s,
+            last_t: None,
+            health: HealthMonitor::new(params),
+            stats: FuserStats::default(),
+        })
+    }
+
+    /// Nominal (Eq. 4) coefficients the filter started from.
+    pub fn nominal(&self) -> Coefficients {
+        self.nominal
+    }
+
+    /// Current coefficients and covariance.
+    pub fn calibration(&self) -> CalibrationState {
+        self.kf.state()
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> FuserStats {
+        self.stats
+    }
+
+    /// Processes one frame: time update, prior (Eq. 12), measurement and angle update
+    /// (Eq. 17-21) when both accelerations are present, baselines and health.
+    pub fn push(&mut self, f: &SensorFrame) -> FusedFrame {
+        let mut flags = FrameFlags::default();
+        self.stats.frames += 1;
+        let out_of_order = self.last_t.is_some_and(|l| f.t_ns < l);
+        flags.out_of_order = out_of_order;
+        if !out_of_order {
+            let dt = self.last_t.map_or(0.0, |l| (f.t_ns - l) as f64 * 1e-9);
+            self.kf.time_update(dt);
+            self.last_t = Some(f.t_ns);
+        }
+        let e1 = finite3(f.acc_thigh, &mut flags.non_finite_accel).map(|v| self.r1 * v);
+        let e2 = finite3(f.acc_shank, &mut flags.non_finite_accel).map(|v| self.r2 * v);
+        let both = e1.zip(e2);
+        if both.is_none() {
+            self.stats.no_accel += 1;
+        }
+        let gonio_ok = f.delta_r.is_finite();
+        flags.non_finite_goniometer = !gonio_ok;
+        let mut innovation = None;
+        let (mut theta_hy, mut theta_prior, mut theta_g) = (None, None, None);
+        if gonio_ok {
+            theta_g = Some(self.nominal.theta_deg(f.delta_r));
+            theta_prior = Some(self.kf.prior_deg(f.delta_r));
+            if let (Some((a, b)), false) = (both, out_of_order) {
+                let rec = self.kf.measurement_update(f.delta_r, &a, &b);
+                if rec.gated {
+                    self.stats.gated += 1;
+                } else {
+                    self.stats.updates += 1;
+                }
+                innovation = Some(rec);
+            }
+            theta_hy = Some(self.kf.prior_deg(f.delta_r));
+        }
+        let theta_acc = both.and_then(|(a, b)| theta_acc_deg(&a, &b));
+        let mut theta_r = None;
+        if let (Some((s1, s2)), Some(q1), Some(q2)) = (&self.reference_s, f.q_thigh, f.q_shank) {
+            theta_r = theta_r_deg(&q1, &q2, s1, s2);
+            flags.non_finite_quat = theta_r.is_none();
+        }
+        let mut health = None;
+        if let (Some((a, b)), Some(th), false) = (both, theta_hy, out_of_order) {
+            health = self.health.push(f.t_ns, &a, &b, th);
+        }
+        if flags.any() {
+            self.stats.flagged += 1;
+        }
+        FusedFrame {
+            t_ns: f.t_ns,
+            theta_hy_deg: theta_hy,
+            theta_prior_deg: theta_prior,
+            theta_g_deg: theta_g,
+            theta_acc_deg: theta_acc,
+            theta_r_deg: theta_r,
+            calibration: self.kf.state(),
+            innovation,
+            health,
+            acc_thigh_segment: e1.map(|v| [v.x, v.y, v.z]),
+            acc_shank_segment: e2.map(|v| [v.x, v.y, v.z]),
+            flags,
+        }
+    }
+
+    /// Ends the run: the health report of the last, partial window.
+    pub fn finish(&mut self) -> Option<HealthReport> {
+        self.health.flush()
+    }
+}

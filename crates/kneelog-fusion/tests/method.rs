@@ -1,0 +1,334 @@
+//! `--method kneelog`: goniometer model, robust updates, windowed RTS smoother.
+
+mod common;
+
+use common::*;
+use kneelog_fusion::method::{
+    KneelogFuser, Method, MethodFuser, lever_matrix, local_derivatives, observation_matrix,
+    predicted_rotational_accel, regressor,
+};
+use kneelog_fusion::{AlignmentResult, FusedFrame, Params, SensorFrame};
+use nalgebra::Vector3;
+
+/// Replaces the linear goniometer by a play operator of width `play_deg` on the angle:
+/// the reading follows theta only once theta has moved half a width past it.
+fn with_play(data: &mut Generated, gonio: &Gonio, play_deg: f64) {
+    let half = 0.5 * play_deg;
+    let mut y = data.theta_true[0];
+    for (f, th) in data.frames.iter_mut().zip(&data.theta_true) {
+        y = y.clamp(th - half, th + half);
+        let t = f.t_ns as f64 * 1e-9;
+        f.delta_r = gonio.s(t) * y + gonio.r0(t);
+    }
+}
+
+fn run_method(
+    method: Method,
+    rig: &Rig,
+    frames: &[SensorFrame],
+    c0: (f64, f64),
+    params: &Params,
+) -> Vec<FusedFrame> {
+    let align = AlignmentResult::from_rotations(rig.ra1, rig.ra2);
+    let cal = Gonio::calibration_for(c0.0, c0.1);
+    let mut fuser = MethodFuser::new(method, &align, &cal, params, None).expect("fuser");
+    let mut out = Vec::new();
+    for f in frames {
+        fuser.push(f, &mut out);
+    }
+    fuser.finish(&mut out);
+    out
+}
+
+fn hy(out: &[FusedFrame]) -> Vec<f64> {
+    out.iter()
+        .map(|o| o.theta_hy_deg.expect("finite goniometer"))
+        .collect()
+}
+
+#[test]
+fn observation_matrix_matches_finite_differences() {
+    let h = 1e-6;
+    let etas = [
+        Vector3::new(9.81, 0.0, 0.0),
+        Vector3::new(8.0, 4.0, -2.0),
+        Vector3::new(-3.0, 9.0, 1.0),
+    ];
+    for theta_g in [-10.0, 20.0, 75.0, 120.0] {
+        for eta1 in &etas {
+            for (dr, dir, hp) in [(3.0, 1.0, 0.4), (150.0, -1.0, -2.0), (0.0, 0.0, 0.0)] {
+                let phi = regressor(dr, dir, hp, theta_g);
+                let x0 = nalgebra::SVector::<f64, 7>::from([0.5, 2.0, 1.3, 0.05, 0.01, 0.0, 0.0]);
+                let theta_prior = phi.dot(&x0);
+                let zeta = |dx: &nalgebra::SVector<f64, 7>| {
+                    let truth = phi.dot(&(x0 + dx));
+                    let z = kneelog_fusion::hinge::r21(truth.to_radians()) * eta1
+                        - kneelog_fusion::hinge::r21(theta_prior.to_radians()) * eta1;
+                    nalgebra::Vector2::new(z.x, z.y)
+                };
+                let c = observation_matrix(theta_prior, eta1, &phi);
+                for j in 0..7 {
+                    let mut e = nalgebra::SVector::<f64, 7>::zeros();
+                    e[j] = h;
+                    let fd = (zeta(&e) - zeta(&-e)) / (2.0 * h);
+                    let col = c.column(j);
+                    assert!(
+                        (fd - col).norm() < 1e-6 * (1.0 + col.norm()),
+                        "col {j}: fd {fd} vs {col}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn local_derivatives_of_a_parabola_are_exact() {
+    let pts: Vec<(f64, f64)> = (-5..=5)
+        .map(|k| {
+            let t = k as f64 * 0.01;
+            (t, 2.0 + 3.0 * t - 7.0 * t * t)
+        })
+        .collect();
+    let (d1, d2) = local_derivatives(&pts).expect("fit");
+    assert!((d1 - 3.0).abs() < 1e-9, "{d1}");
+    assert!((d2 + 14.0).abs() < 1e-7, "{d2}");
+    assert!(local_derivatives(&pts[..2]).is_none());
+    assert!(local_derivatives(&[(0.0, 1.0), (0.0, 2.0), (0.0, 3.0)]).is_none());
+    // 0.1 m lever arm, 10 rad/s^2 and 2 rad/s: 0.1 * sqrt(100 + 16).
+    let a = predicted_rotational_accel(0.1, 2.0, 10.0);
+    assert!((a - 0.1 * 116f64.sqrt()).abs() < 1e-12);
+}
+
+#[test]
+fn method_names_parse() {
+    assert_eq!("kneelog".parse::<Method>(), Ok(Method::Kneelog));
+    assert_eq!("Tognetti2015".parse::<Method>(), Ok(Method::Tognetti2015));
+    assert!("kalman".parse::<Method>().is_err());
+    assert_eq!(Method::default(), Method::Kneelog);
+    assert_eq!(Method::Tognetti2015.to_string(), "tognetti2015");
+}
+
+#[test]
+fn params_section_round_trips_and_validates() {
+    let mut p = Params::default();
+    p.kneelog.rot_k = 12.0;
+    p.kneelog.hysteresis = false;
+    let s = p.to_toml_string().expect("toml");
+    assert_eq!(Params::from_toml_str(&s).expect("parse"), p);
+    assert!(Params::from_toml_str("[kneelog]\nlag_s = -1.0\n").is_err());
+    assert!(Params::from_toml_str("[kneelog]\nbogus = 1\n").is_err());
+    // The paper's filter defaults are untouched by the new section.
+    let d = Params::from_toml_str("[kneelog]\nrot_k = 3.0\n").expect("parse");
+    assert_eq!(d.filter, Params::default().filter);
+}
+
+#[test]
+fn frames_come_out_once_in_order_with_bounded_memory() {
+    let mut rng = Rng::new(5);
+    let rig = Rig::new(&mut rng, 10.0);
+    let gonio = Gonio::constant(2.0, 15.0);
+    let data = generate(
+        &rig,
+        &flexions(60.0, 4.0, 0.2),
+        &gonio,
+        0.0,
+        300.0,
+        100.0,
+        &mut rng,
+    );
+    let mut p = Params::default();
+    p.kneelog.lag_s = 10.0;
+    p.kneelog.block_s = 5.0;
+    let align = AlignmentResult::from_rotations(rig.ra1, rig.ra2);
+    let (c1, c2) = gonio.coeffs(0.0);
+    let cal = Gonio::calibration_for(c1, c2);
+    let mut fuser = KneelogFuser::new(&align, &cal, &p, None).expect("fuser");
+    let mut out = Vec::new();
+    let mut first_emit = None;
+    for (k, f) in data.frames.iter().enumerate() {
+        fuser.push(f, &mut out);
+        if first_emit.is_none() && !out.is_empty() {
+            first_emit = Some(k);
+        }
+    }
+    fuser.finish(&mut out);
+    assert_eq!(out.len(), data.frames.len());
+    for (o, f) in out.iter().zip(&data.frames) {
+        assert_eq!(o.t_ns, f.t_ns);
+    }
+    // First output after lag + block of data; at most lag + block (+ derivative window) held.
+    let first = first_emit.expect("emitted before finish");
+    assert!(
+        (1490..=1520).contains(&first),
+        "first emission at frame {first}"
+    );
+    let held = fuser.stats().max_buffered;
+    println!(
+        "held {held} frames; FusedFrame is {} bytes",
+        std::mem::size_of::<FusedFrame>()
+    );
+    assert!(
+        held <= 1500 + 2 * p.kneelog.deriv_half_frames + 2,
+        "held {held}"
+    );
+    assert!(fuser.stats().smoother_passes >= 50);
+}
+
+#[test]
+fn bad_input_is_answered_without_panic() {
+    let mut rng = Rng::new(6);
+    let rig = Rig::new(&mut rng, 10.0);
+    let gonio = Gonio::constant(2.0, 15.0);
+    let mut data = generate(
+        &rig,
+        &flexions(60.0, 4.0, 0.2),
+        &gonio,
+        0.0,
+        20.0,
+        100.0,
+        &mut rng,
+    );
+    data.frames[100].delta_r = f64::NAN;
+    data.frames[200].acc_thigh = Some([f64::NAN, 0.0, 0.0]);
+    data.frames[300].acc_shank = None;
+    data.frames[400].t_ns = data.frames[10].t_ns; // time goes backwards
+    let (c1, c2) = gonio.coeffs(0.0);
+    let out = run_method(
+        Method::Kneelog,
+        &rig,
+        &data.frames,
+        (c1, c2),
+        &Params::default(),
+    );
+    assert_eq!(out.len(), data.frames.len());
+    assert!(out[100].theta_hy_deg.is_none() && out[100].flags.non_finite_goniometer);
+    assert!(out[200].flags.non_finite_accel && out[200].theta_hy_deg.is_some());
+    assert!(out[400].flags.out_of_order);
+    assert!(
+        out.iter()
+            .filter_map(|o| o.theta_hy_deg)
+            .all(f64::is_finite)
+    );
+    // Deterministic.
+    let again = run_method(
+        Method::Kneelog,
+        &rig,
+        &data.frames,
+        (c1, c2),
+        &Params::default(),
+    );
+    assert_eq!(hy_opt(&out), hy_opt(&again));
+}
+
+fn hy_opt(out: &[FusedFrame]) -> Vec<Option<f64>> {
+    out.iter().map(|o| o.theta_hy_deg).collect()
+}
+
+#[test]
+fn hysteresis_model_beats_the_paper_on_a_play_goniometer() {
+    let mut rng = Rng::new(7);
+    let mut rig = Rig::new(&mut rng, 15.0);
+    rig.acc_noise = 0.03;
+    let gonio = Gonio::constant(2.0, 15.0);
+    let mut data = generate(
+        &rig,
+        &flexions(80.0, 5.0, 0.25),
+        &gonio,
+        0.0,
+        120.0,
+        100.0,
+        &mut rng,
+    );
+    with_play(&mut data, &gonio, 4.0);
+    let (c1, c2) = gonio.coeffs(0.0);
+    let c0 = (c1 * 1.05, c2 + 3.0);
+    let paper = rmse(
+        &hy(&run_method(
+            Method::Tognetti2015,
+            &rig,
+            &data.frames,
+            c0,
+            &Params::default(),
+        )),
+        &data.theta_true,
+    );
+    let ours = rmse(
+        &hy(&run_method(
+            Method::Kneelog,
+            &rig,
+            &data.frames,
+            c0,
+            &Params::default(),
+        )),
+        &data.theta_true,
+    );
+    let mut no_h = Params::default();
+    no_h.kneelog.hysteresis = false;
+    let without = rmse(
+        &hy(&run_method(Method::Kneelog, &rig, &data.frames, c0, &no_h)),
+        &data.theta_true,
+    );
+    println!("play 4 deg: paper {paper:.3}, kneelog {ours:.3}, kneelog without h {without:.3} deg");
+    // A constant fit cannot remove +-2 deg of play; the direction term can, except in the
+    // short dwell at each reversal.
+    assert!(paper > 1.0, "paper {paper}");
+    assert!(ours < 0.6 * paper, "kneelog {ours} vs paper {paper}");
+    assert!(
+        ours < 0.7 * without,
+        "kneelog {ours} vs without h {without}"
+    );
+}
+
+#[test]
+fn smoother_uses_the_future() {
+    // A wrong nominal: the forward filter needs time to converge, the smoother does not.
+    let mut rng = Rng::new(8);
+    let mut rig = Rig::new(&mut rng, 15.0);
+    rig.acc_noise = 0.05;
+    let gonio = Gonio::constant(2.0, 15.0);
+    let data = generate(
+        &rig,
+        &flexions(80.0, 5.0, 0.25),
+        &gonio,
+        0.0,
+        90.0,
+        100.0,
+        &mut rng,
+    );
+    let (c1, c2) = gonio.coeffs(0.0);
+    let c0 = (c1 * 1.08, c2 + 4.0);
+    let smooth = hy(&run_method(
+        Method::Kneelog,
+        &rig,
+        &data.frames,
+        c0,
+        &Params::default(),
+    ));
+    let mut p = Params::default();
+    p.kneelog.smoother = false;
+    let forward = hy(&run_method(Method::Kneelog, &rig, &data.frames, c0, &p));
+    let n = 1000; // the first 10 s
+    let e_s = rmse(&smooth[..n], &data.theta_true[..n]);
+    let e_f = rmse(&forward[..n], &data.theta_true[..n]);
+    println!("first 10 s: smoothed {e_s:.3}, forward {e_f:.3} deg");
+    assert!(e_s < 0.5 * e_f, "smoothed {e_s} vs forward {e_f}");
+    assert!(e_s < 0.5, "smoothed {e_s}");
+}
+
+#[test]
+fn lever_matrix_is_the_rigid_body_acceleration() {
+    // A point r fixed in a frame rotating about z by phi(t) = w t + alpha t^2 / 2: its
+    // acceleration at t = 0, in the rotating frame, is alpha (z x r) - w^2 r = M r.
+    let (w, alpha) = (3.0, -40.0);
+    let r = nalgebra::Vector2::new(-0.08, 0.03);
+    let pos = |t: f64| {
+        let phi = w * t + 0.5 * alpha * t * t;
+        let (s, c) = phi.sin_cos();
+        nalgebra::Vector2::new(c * r.x - s * r.y, s * r.x + c * r.y)
+    };
+    let h = 1e-4;
+    let fd = (pos(h) - 2.0 * pos(0.0) + pos(-h)) / (h * h);
+    let m = lever_matrix(w, alpha) * r;
+    assert!((fd - m).norm() < 1e-5, "fd {fd} vs M r {m}");
+}
