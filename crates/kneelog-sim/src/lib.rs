@@ -1,1 +1,986 @@
-//! kneelog-sim
+//! kneelog-sim: physically based synthetic knee-band subjects and protocols.
+//!
+//! A [`Simulator`] streams the records a real knee band would produce — textile goniometer
+//! resistance, raw thigh/shank accelerometers and gyroscopes, reference-IMU orientations —
+//! plus the true knee angle and protocol events. Everything is computed from rigid-body
+//! kinematics of a hinge-knee leg (docs/simulator.md); it is pure and seeded: the same
+//! configuration always yields the same records, bit for bit, and nothing is held in
+//! memory beyond one sample tick, so 24-hour sessions stream.
+//!
+//! ```
+//! use kneelog_sim::{Protocol, Record, SimConfig, Simulator};
+//! let sim = Simulator::new(SimConfig { protocol: Protocol::Tognetti2015, subject: 1,
+//!     seed: None, duration_s: Some(2.0), rate_hz: 100.0 })?;
+//! assert_eq!(sim.metadata()[0].0, "kneelog.session");
+//! let expected = sim.record_count();
+//! let goniometer = sim.clone().filter(|r| matches!(r, Record::Goniometer { .. })).count();
+//! assert_eq!(goniometer, 200);
+//! assert_eq!(sim.count() as u64, expected);
+//! # Ok::<(), kneelog_sim::SimError>(())
+//! ```
+
+mod gait;
+mod gonio;
+mod jet;
+pub mod math;
+mod motion;
+mod protocol;
+mod rng;
+mod subject;
+
+pub use gonio::TextileGoniometer;
+pub use motion::{Kinematics, SegmentKinematics, accel_knee_angle_deg, to_segment};
+pub use subject::{
+    G, GonioParams, ImuErrors, Mount, ReferenceErrors, SUBJECT_COUNT, Side, Subject, default_seed,
+};
+
+use math::{M3, V3, exp_so3, flat, mm, quat_from_matrix};
+use motion::{GaitState, Leg};
+use rng::Rng;
+use std::collections::{BTreeMap, VecDeque};
+use std::f64::consts::{PI, TAU};
+use std::str::FromStr;
+
+/// Session epoch: 2026-01-01T00:00:00Z in ns since the Unix epoch.
+pub const EPOCH_NS: u64 = 1_767_225_600 * 1_000_000_000;
+
+/// Default duration of the `daily` protocol when none is configured, s.
+pub const DAILY_DEFAULT_DURATION_S: f64 = 3600.0;
+
+/// Errors from building a simulator.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SimError {
+    /// The subject number is outside 1..=5.
+    #[error("unknown subject {0}: subjects are 1..={max}", max = SUBJECT_COUNT)]
+    UnknownSubject(u32),
+    /// The protocol name is not known.
+    #[error("unknown protocol {0:?}: expected \"tognetti2015\" or \"daily\"")]
+    UnknownProtocol(String),
+    /// The sample rate is not a finite number in 10..=1000 Hz.
+    #[error("invalid sample rate {0} Hz: must be finite and within 10..=1000")]
+    InvalidRate(f64),
+    /// The duration is not a finite positive number of at most 8 days.
+    #[error("invalid duration {0} s: must be finite, > 0 and at most 691200 (8 days)")]
+    InvalidDuration(f64),
+    /// A sensor slip was requested with a bad time or rotation, or after streaming began.
+    #[error("invalid sensor slip: {0}")]
+    InvalidSlip(String),
+}
+
+/// Which protocol the subject performs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Protocol {
+    /// The paper's session: static stand, calibration flexions, six trials.
+    #[default]
+    Tognetti2015,
+    /// Hours of mixed standing, sitting, walking and stairs.
+    Daily,
+}
+
+impl Protocol {
+    /// The protocol's name as accepted by [`FromStr`].
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Protocol::Tognetti2015 => "tognetti2015",
+            Protocol::Daily => "daily",
+        }
+    }
+}
+
+impl FromStr for Protocol {
+    type Err = SimError;
+    fn from_str(s: &str) -> Result<Self, SimError> {
+        match s {
+            "tognetti2015" => Ok(Protocol::Tognetti2015),
+            "daily" => Ok(Protocol::Daily),
+            other => Err(SimError::UnknownProtocol(other.to_owned())),
+        }
+    }
+}
+
+impl std::fmt::Display for Protocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// What to simulate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimConfig {
+    /// Protocol to perform.
+    pub protocol: Protocol,
+    /// Subject number, 1..=5.
+    pub subject: u32,
+    /// Seed; `None` uses the subject's default seed.
+    pub seed: Option<u64>,
+    /// Session length, s; `None` = the protocol's natural length (daily: 1 h). The
+    /// tognetti2015 protocol is truncated or padded with quiet standing.
+    pub duration_s: Option<f64>,
+    /// IMU (and goniometer) sample rate, Hz.
+    pub rate_hz: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            protocol: Protocol::Tognetti2015,
+            subject: 1,
+            seed: None,
+            duration_s: None,
+            rate_hz: 100.0,
+        }
+    }
+}
+
+/// Body segment carrying an IMU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Segment {
+    /// Thigh (segment 1).
+    Thigh,
+    /// Shank (segment 2).
+    Shank,
+}
+
+impl Segment {
+    /// Lower-case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Segment::Thigh => "thigh",
+            Segment::Shank => "shank",
+        }
+    }
+}
+
+/// Kind of a protocol event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EventKind {
+    /// A marked interval starts.
+    Begin,
+    /// A marked interval ends.
+    End,
+    /// An instant.
+    Mark,
+}
+
+/// One simulated record; the stream is in non-decreasing `t_ns` order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Record {
+    /// Goniometer resistance difference, ohm (on the goniometer's own clock).
+    Goniometer {
+        /// Time, ns since the Unix epoch.
+        t_ns: u64,
+        /// Resistance difference between the two KPF layers, ohm.
+        delta_r: f64,
+        /// Sample counter.
+        sequence: u64,
+    },
+    /// Raw accelerometer specific force, m/s^2, sensor frame.
+    Accel {
+        /// Segment carrying the IMU.
+        segment: Segment,
+        /// Time, ns since the Unix epoch.
+        t_ns: u64,
+        /// Specific force (x, y, z), m/s^2.
+        v: [f64; 3],
+        /// Sample counter.
+        sequence: u64,
+    },
+    /// Raw gyroscope angular velocity, rad/s, sensor frame.
+    Gyro {
+        /// Segment carrying the IMU.
+        segment: Segment,
+        /// Time, ns since the Unix epoch.
+        t_ns: u64,
+        /// Angular velocity (x, y, z), rad/s.
+        v: [f64; 3],
+        /// Sample counter.
+        sequence: u64,
+    },
+    /// Reference-IMU orientation, quaternion (w, x, y, z), sensor to world.
+    Orientation {
+        /// Segment carrying the IMU.
+        segment: Segment,
+        /// Time, ns since the Unix epoch.
+        t_ns: u64,
+        /// Unit quaternion (w, x, y, z), w >= 0.
+        q: [f64; 4],
+    },
+    /// True knee flexion at the goniometer timestamps, degrees.
+    Truth {
+        /// Time, ns since the Unix epoch.
+        t_ns: u64,
+        /// True knee flexion, degrees.
+        degrees: f64,
+    },
+    /// Protocol event.
+    Event {
+        /// Time, ns since the Unix epoch.
+        t_ns: u64,
+        /// Begin, end or instant.
+        kind: EventKind,
+        /// Label such as `trial:fast_flexion`.
+        label: String,
+        /// Free-form `key=value` details.
+        detail: String,
+    },
+}
+
+impl Record {
+    /// Timestamp of the record, ns since the Unix epoch.
+    pub fn t_ns(&self) -> u64 {
+        match self {
+            Record::Goniometer { t_ns, .. }
+            | Record::Accel { t_ns, .. }
+            | Record::Gyro { t_ns, .. }
+            | Record::Orientation { t_ns, .. }
+            | Record::Truth { t_ns, .. }
+            | Record::Event { t_ns, .. } => *t_ns,
+        }
+    }
+}
+
+/// A protocol event placed on the IMU sample grid.
+#[derive(Debug, Clone)]
+struct PlannedEvent {
+    k: u64,
+    kind: EventKind,
+    label: String,
+    detail: String,
+}
+
+/// An active heel-strike transient.
+#[derive(Debug, Clone, Copy)]
+struct Transient {
+    t0: f64,
+    axial: f64,
+    dur: f64,
+    wobble: f64,
+    wobble_hz: f64,
+    wobble_tau: f64,
+}
+
+/// Heel-strike shock shape (see docs/simulator.md).
+const SHOCK_DIR: V3 = [0.96, -0.26, 0.08];
+const WOBBLE_DIR: V3 = [0.2, 0.93, 0.3];
+const THIGH_SHOCK_GAIN: f64 = 0.25;
+const THIGH_SHOCK_DELAY_S: f64 = 0.004;
+
+/// A unit-variance first-order Gauss-Markov process.
+#[derive(Debug, Clone, Copy, Default)]
+struct GaussMarkov3 {
+    x: V3,
+}
+
+impl GaussMarkov3 {
+    fn step(&mut self, a: f64, rng: &mut Rng) {
+        let b = (1.0 - a * a).sqrt();
+        for x in &mut self.x {
+            *x = a * *x + b * rng.normal();
+        }
+    }
+}
+
+/// Streaming simulator: iterate it to get the session's records.
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    cfg: SimConfig,
+    seed: u64,
+    subject: Subject,
+    leg: Leg,
+    duration_s: f64,
+    n_ticks: u64,
+    period_ns: f64,
+    gonio_offset_ns: u64,
+    events: Vec<PlannedEvent>,
+    next_event: usize,
+    k: u64,
+    queue: VecDeque<Record>,
+    finished: bool,
+    // Noise streams, one per consumer so that they never shift one another.
+    rng_accel: [Rng; 2],
+    rng_gyro: [Rng; 2],
+    rng_ref: Rng,
+    gonio: TextileGoniometer,
+    rng_shock: Rng,
+    ref_common: GaussMarkov3,
+    ref_ind: [GaussMarkov3; 2],
+    transients: Vec<Transient>,
+    prev_gait: Option<(usize, f64)>,
+    phase_cursor: usize,
+    slip_segment: Option<Segment>,
+}
+
+fn fmt_list(v: &[f64]) -> String {
+    v.iter()
+        .map(|x| format!("{x}"))
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+impl Simulator {
+    /// Builds a simulator; validates the configuration and lays out the protocol.
+    pub fn new(cfg: SimConfig) -> Result<Self, SimError> {
+        if !cfg.rate_hz.is_finite() || !(10.0..=1000.0).contains(&cfg.rate_hz) {
+            return Err(SimError::InvalidRate(cfg.rate_hz));
+        }
+        if let Some(d) = cfg.duration_s
+            && (!d.is_finite() || d <= 0.0 || d > 691_200.0)
+        {
+            return Err(SimError::InvalidDuration(d));
+        }
+        let seed = cfg.seed.unwrap_or_else(|| default_seed(cfg.subject));
+        let mut subject =
+            Subject::generate(cfg.subject, seed).ok_or(SimError::UnknownSubject(cfg.subject))?;
+        let mut rng_leg = Rng::new(seed, 2);
+        let mut leg = Leg::new(&subject, &mut rng_leg);
+        subject.reference_s = npose_reference_s(&subject, &leg);
+        let mut rng_protocol = Rng::new(seed, 3);
+        let duration_s = match cfg.protocol {
+            Protocol::Tognetti2015 => {
+                protocol::tognetti2015(&mut leg, &subject, &mut rng_protocol);
+                let natural = leg.end();
+                let d = cfg.duration_s.unwrap_or(natural);
+                if d > natural {
+                    leg.push(d - natural, motion::Motion::Stand, None, String::new());
+                }
+                d
+            }
+            Protocol::Daily => {
+                let d = cfg.duration_s.unwrap_or(DAILY_DEFAULT_DURATION_S);
+                protocol::daily(&mut leg, &mut rng_protocol, d);
+                d
+            }
+        };
+        let n_ticks = (duration_s * cfg.rate_hz).round().max(1.0) as u64;
+        let period_ns = 1e9 / cfg.rate_hz;
+        let gonio_offset_ns = subject.gonio.phase_offset_ns.min((0.35 * period_ns) as u64);
+        let to_k = |t: f64| ((t * cfg.rate_hz).round() as u64).min(n_ticks);
+        let mut events = Vec::new();
+        for p in &leg.phases {
+            let Some(label) = &p.label else { continue };
+            let k0 = (p.t0 * cfg.rate_hz).round() as u64;
+            if k0 >= n_ticks {
+                break;
+            }
+            let k1 = to_k(p.t1);
+            let truncated = (p.t1 * cfg.rate_hz).round() as u64 > n_ticks;
+            events.push(PlannedEvent {
+                k: k0,
+                kind: EventKind::Begin,
+                label: label.clone(),
+                detail: p.detail.clone(),
+            });
+            let detail = if truncated {
+                "truncated".to_owned()
+            } else {
+                String::new()
+            };
+            events.push(PlannedEvent {
+                k: k1,
+                kind: EventKind::End,
+                label: label.clone(),
+                detail,
+            });
+        }
+        // Ends before begins at the same instant keeps intervals from overlapping.
+        events.sort_by_key(|e| (e.k, e.kind != EventKind::End));
+        let gonio = TextileGoniometer::new(subject.gonio.clone(), seed);
+        Ok(Self {
+            cfg,
+            seed,
+            subject,
+            leg,
+            duration_s,
+            n_ticks,
+            period_ns,
+            gonio_offset_ns,
+            events,
+            next_event: 0,
+            k: 0,
+            queue: VecDeque::with_capacity(16),
+            finished: false,
+            rng_accel: [Rng::new(seed, 10), Rng::new(seed, 11)],
+            rng_gyro: [Rng::new(seed, 12), Rng::new(seed, 13)],
+            rng_ref: Rng::new(seed, 14),
+            gonio,
+            rng_shock: Rng::new(seed, 16),
+            ref_common: GaussMarkov3::default(),
+            ref_ind: [GaussMarkov3::default(); 2],
+            transients: Vec::new(),
+            prev_gait: None,
+            phase_cursor: 0,
+            slip_segment: None,
+        })
+    }
+
+    /// Makes one IMU slip in its pocket at `t_s` (seconds from the start): from then on
+    /// its true sensor-to-segment rotation is `exp(rotation_deg) R_a`, the rotation vector
+    /// given in the segment frame, degrees. The slip is instantaneous, the producer's S and
+    /// the metadata's `*_mount_rotation` keep the pre-slip values (the `slip_*` truth keys
+    /// give the new one), and a `Mark` event `sensor_slip` is emitted. For testing the
+    /// alignment-health monitoring; must be called before iterating.
+    pub fn with_sensor_slip(
+        mut self,
+        segment: Segment,
+        t_s: f64,
+        rotation_deg: [f64; 3],
+    ) -> Result<Self, SimError> {
+        if self.k > 0 || !self.queue.is_empty() {
+            return Err(SimError::InvalidSlip(
+                "the stream has already started".to_owned(),
+            ));
+        }
+        if !t_s.is_finite() || t_s <= 0.0 || t_s >= self.duration_s {
+            return Err(SimError::InvalidSlip(format!(
+                "time {t_s} s is outside the session (0, {})",
+                self.duration_s
+            )));
+        }
+        let norm_deg = math::norm(&rotation_deg);
+        if !norm_deg.is_finite() || norm_deg > 90.0 {
+            return Err(SimError::InvalidSlip(format!(
+                "rotation of {norm_deg} deg (at most 90)"
+            )));
+        }
+        // Snap to the sample grid so the raw channels, the kinematics and the event agree.
+        let k = (t_s * self.cfg.rate_hz).ceil() as u64;
+        let t_snap = (self.imu_time_ns(k) - EPOCH_NS) as f64 * 1e-9;
+        let seg = match segment {
+            Segment::Thigh => 0,
+            Segment::Shank => 1,
+        };
+        let before = if seg == 0 {
+            self.subject.thigh_mount.rotation
+        } else {
+            self.subject.shank_mount.rotation
+        };
+        let after = mm(&exp_so3(&rotation_deg.map(f64::to_radians)), &before);
+        self.leg.slip = Some((t_snap, seg, after));
+        self.slip_segment = Some(segment);
+        let detail = format!(
+            "segment={} rotation_deg={}",
+            segment.as_str(),
+            fmt_list(&rotation_deg)
+        );
+        self.events.push(PlannedEvent {
+            k,
+            kind: EventKind::Mark,
+            label: "sensor_slip".to_owned(),
+            detail,
+        });
+        self.events.sort_by_key(|e| (e.k, e.kind != EventKind::End));
+        Ok(self)
+    }
+
+    /// Session length, s.
+    pub fn duration_s(&self) -> f64 {
+        self.duration_s
+    }
+
+    /// The subject (anthropometrics, mountings, error parameters) of this session.
+    pub fn subject(&self) -> &Subject {
+        &self.subject
+    }
+
+    /// The configuration this simulator was built from.
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    /// The seed actually used.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Number of IMU sample ticks in the session.
+    pub fn tick_count(&self) -> u64 {
+        self.n_ticks
+    }
+
+    /// Exact number of records the full stream yields (8 per tick plus the events), for
+    /// progress bars.
+    pub fn record_count(&self) -> u64 {
+        8 * self.n_ticks + self.events.len() as u64
+    }
+
+    /// Timestamp (ns since the Unix epoch) of IMU tick `k`.
+    pub fn imu_time_ns(&self, k: u64) -> u64 {
+        EPOCH_NS + (k as f64 * self.period_ns).round() as u64
+    }
+
+    /// Exact, noise-free kinematics at `t_s` seconds after the session start (no
+    /// heel-strike transients: those are a sensor-level artefact, see docs/simulator.md).
+    pub fn kinematics_at(&self, t_s: f64) -> Kinematics {
+        let pose = self.leg.pose(t_s);
+        self.leg.kinematics(t_s, &pose)
+    }
+
+    /// True knee flexion (degrees) at `t_ns` (ns since the Unix epoch).
+    pub fn knee_angle_at(&self, t_ns: u64) -> f64 {
+        let t = t_ns.saturating_sub(EPOCH_NS) as f64 * 1e-9;
+        self.leg.pose(t).theta.v.to_degrees()
+    }
+
+    /// Nominal goniometer calibration (Eq. 4) from the bench readings: (c1, c2) in
+    /// deg/ohm and deg, so theta_g = c1 dR + c2.
+    pub fn nominal_calibration(&self) -> (f64, f64) {
+        let (r1, r2) = self.subject.gonio.bench_readings;
+        let (t1, t2) = (0.0, 90.0);
+        ((t1 - t2) / (r1 - r2), (r1 * t2 - r2 * t1) / (r1 - r2))
+    }
+
+    /// Session metadata records: `kneelog.session`, `kneelog.goniometer_calibration`,
+    /// `kneelog.reference_alignment`, `kneelog.truth`.
+    pub fn metadata(&self) -> Vec<(String, BTreeMap<String, String>)> {
+        let s = &self.subject;
+        let g = &s.gonio;
+        let mut session = BTreeMap::new();
+        let put = |m: &mut BTreeMap<String, String>, k: &str, v: String| {
+            m.insert(k.to_owned(), v);
+        };
+        put(&mut session, "subject", format!("S{}", s.id));
+        put(&mut session, "side", s.side.as_str().to_owned());
+        put(
+            &mut session,
+            "protocol",
+            self.cfg.protocol.as_str().to_owned(),
+        );
+        put(
+            &mut session,
+            "nominal_rate_hz",
+            format!("{}", self.cfg.rate_hz),
+        );
+        put(
+            &mut session,
+            "software_version",
+            env!("CARGO_PKG_VERSION").to_owned(),
+        );
+        put(&mut session, "source", "sim".to_owned());
+        put(&mut session, "height_m", format!("{}", s.height_m));
+        put(
+            &mut session,
+            "thigh_length_m",
+            format!("{}", s.thigh_length_m),
+        );
+        put(
+            &mut session,
+            "shank_length_m",
+            format!("{}", s.shank_length_m),
+        );
+        put(
+            &mut session,
+            "thigh_sensor_offset_m",
+            format!("{}", s.thigh_sensor_offset_m()),
+        );
+        put(
+            &mut session,
+            "shank_sensor_offset_m",
+            format!("{}", s.shank_sensor_offset_m()),
+        );
+        put(&mut session, "seed", format!("{}", self.seed));
+        put(&mut session, "duration_s", format!("{}", self.duration_s));
+        put(&mut session, "epoch_ns", format!("{EPOCH_NS}"));
+
+        let mut cal = BTreeMap::new();
+        put(&mut cal, "theta1_deg", "0".to_owned());
+        put(&mut cal, "delta_r1", format!("{}", g.bench_readings.0));
+        put(&mut cal, "theta2_deg", "90".to_owned());
+        put(&mut cal, "delta_r2", format!("{}", g.bench_readings.1));
+
+        let mut align = BTreeMap::new();
+        put(&mut align, "thigh_s", fmt_list(&flat(&s.reference_s[0])));
+        put(&mut align, "shank_s", fmt_list(&flat(&s.reference_s[1])));
+
+        let mut truth = BTreeMap::new();
+        put(
+            &mut truth,
+            "thigh_mount_rotation",
+            fmt_list(&flat(&s.thigh_mount.rotation)),
+        );
+        put(
+            &mut truth,
+            "shank_mount_rotation",
+            fmt_list(&flat(&s.shank_mount.rotation)),
+        );
+        put(
+            &mut truth,
+            "thigh_mount_position_m",
+            fmt_list(&s.thigh_mount.position_m),
+        );
+        put(
+            &mut truth,
+            "shank_mount_position_m",
+            fmt_list(&s.shank_mount.position_m),
+        );
+        put(
+            &mut truth,
+            "thigh_mount_angle_deg",
+            format!("{}", s.thigh_mount.angle_deg),
+        );
+        put(
+            &mut truth,
+            "shank_mount_angle_deg",
+            format!("{}", s.shank_mount.angle_deg),
+        );
+        put(
+            &mut truth,
+            "gonio_sensitivity_ohm_per_deg",
+            format!("{}", g.sensitivity),
+        );
+        put(&mut truth, "gonio_offset_ohm", format!("{}", g.offset));
+        put(
+            &mut truth,
+            "gonio_bench_sensitivity_ohm_per_deg",
+            format!("{}", g.bench_sensitivity),
+        );
+        put(
+            &mut truth,
+            "gonio_bench_offset_ohm",
+            format!("{}", g.bench_offset),
+        );
+        put(
+            &mut truth,
+            "gonio_sensitivity_drift_fraction",
+            format!("{}", g.sensitivity_drift),
+        );
+        put(
+            &mut truth,
+            "gonio_offset_drift_deg",
+            format!("{}", g.offset_drift_deg),
+        );
+        put(
+            &mut truth,
+            "gonio_drift_tau_s",
+            format!("{}", g.drift_tau_s),
+        );
+        put(
+            &mut truth,
+            "gonio_wander_sensitivity_fraction",
+            format!("{}", g.wander_sensitivity),
+        );
+        put(
+            &mut truth,
+            "gonio_wander_offset_deg",
+            format!("{}", g.wander_offset_deg),
+        );
+        put(
+            &mut truth,
+            "gonio_hysteresis_width_deg",
+            format!("{}", g.hysteresis_deg),
+        );
+        put(
+            &mut truth,
+            "gonio_creep_fraction",
+            format!("{}", g.creep_fraction),
+        );
+        put(
+            &mut truth,
+            "gonio_creep_tau_s",
+            format!("{}", g.creep_tau_s),
+        );
+        put(&mut truth, "gonio_noise_deg", format!("{}", g.noise_deg));
+        put(
+            &mut truth,
+            "gonio_nonlinearity",
+            format!("{}", g.nonlinearity),
+        );
+        put(
+            &mut truth,
+            "gonio_phase_offset_ns",
+            format!("{}", self.gonio_offset_ns),
+        );
+        for (name, imu) in [("thigh", &s.thigh_imu), ("shank", &s.shank_imu)] {
+            put(
+                &mut truth,
+                &format!("{name}_accel_bias_m_s2"),
+                fmt_list(&imu.accel_bias),
+            );
+            put(
+                &mut truth,
+                &format!("{name}_accel_scale"),
+                fmt_list(&imu.accel_scale),
+            );
+            put(
+                &mut truth,
+                &format!("{name}_gyro_bias_rad_s"),
+                fmt_list(&imu.gyro_bias),
+            );
+            put(
+                &mut truth,
+                &format!("{name}_accel_noise_density"),
+                format!("{}", imu.accel_noise_density),
+            );
+            put(
+                &mut truth,
+                &format!("{name}_gyro_noise_density"),
+                format!("{}", imu.gyro_noise_density),
+            );
+        }
+        put(
+            &mut truth,
+            "standing_knee_deg",
+            format!("{}", s.standing_knee_deg),
+        );
+        put(&mut truth, "leg_roll_deg", format!("{}", s.leg_roll_deg));
+        put(&mut truth, "leg_yaw_deg", format!("{}", s.leg_yaw_deg));
+        put(&mut truth, "walk_speeds_m_s", fmt_list(&s.walk_speeds_m_s));
+        if let (Some((ts, _, after)), Some(seg)) = (&self.leg.slip, self.slip_segment) {
+            put(&mut truth, "slip_t_s", format!("{ts}"));
+            put(&mut truth, "slip_segment", seg.as_str().to_owned());
+            put(
+                &mut truth,
+                "slip_mount_rotation_after",
+                fmt_list(&flat(after)),
+            );
+        }
+        vec![
+            ("kneelog.session".to_owned(), session),
+            ("kneelog.goniometer_calibration".to_owned(), cal),
+            ("kneelog.reference_alignment".to_owned(), align),
+            ("kneelog.truth".to_owned(), truth),
+        ]
+    }
+
+    fn gonio_sample(&mut self, t: f64, theta_deg: f64, dt: f64) -> f64 {
+        self.gonio.sample(t, theta_deg, dt)
+    }
+
+    fn detect_heel_strike(&mut self, idx: usize, t: f64, gs: Option<GaitState>, dt: f64) {
+        let Some(gs) = gs else {
+            self.prev_gait = None;
+            return;
+        };
+        if let Some((pidx, pphase)) = self.prev_gait
+            && pidx == idx
+            && gs.phase_cycles.floor() > pphase.floor()
+            && gs.envelope > 0.5
+        {
+            let n = gs.phase_cycles.floor();
+            let frac = ((n - pphase) / (gs.phase_cycles - pphase)).clamp(0.0, 1.0);
+            let t0 = t - dt + frac * dt;
+            let r = &mut self.rng_shock;
+            let axial = gs.shock_g * G * gs.envelope * r.range(0.85, 1.15);
+            self.transients.push(Transient {
+                t0,
+                axial,
+                dur: r.range(0.02, 0.03),
+                wobble: axial * r.range(0.12, 0.2),
+                wobble_hz: r.range(12.0, 18.0),
+                wobble_tau: r.range(0.03, 0.05),
+            });
+        }
+        self.prev_gait = Some((idx, gs.phase_cycles));
+    }
+
+    /// Transient specific force (segment frame) on the shank and thigh at time t.
+    fn transient_force(&mut self, t: f64) -> [V3; 2] {
+        let mut out = [[0.0; 3]; 2];
+        self.transients
+            .retain(|tr| t - tr.t0 < tr.dur.max(6.0 * tr.wobble_tau) + THIGH_SHOCK_DELAY_S);
+        for tr in &self.transients {
+            for (seg, (gain, delay)) in [
+                (1usize, (1.0, 0.0)),
+                (0usize, (THIGH_SHOCK_GAIN, THIGH_SHOCK_DELAY_S)),
+            ] {
+                let s = t - tr.t0 - delay;
+                if s < 0.0 {
+                    continue;
+                }
+                let ax = if s < tr.dur {
+                    tr.axial * (PI * s / tr.dur).sin()
+                } else {
+                    0.0
+                };
+                let wb = tr.wobble * (-s / tr.wobble_tau).exp() * (TAU * tr.wobble_hz * s).sin();
+                for i in 0..3 {
+                    out[seg][i] += gain * (ax * SHOCK_DIR[i] + wb * WOBBLE_DIR[i]);
+                }
+            }
+        }
+        out
+    }
+
+    fn generate_tick(&mut self) {
+        let k = self.k;
+        let t_ns = self.imu_time_ns(k);
+        let t = (t_ns - EPOCH_NS) as f64 * 1e-9;
+        let dt = 1.0 / self.cfg.rate_hz;
+        while self.phase_cursor + 1 < self.leg.phases.len()
+            && self.leg.phases[self.phase_cursor + 1].t0 <= t
+        {
+            self.phase_cursor += 1;
+        }
+        let idx = self.phase_cursor;
+        let pose = self.leg.pose_in(idx, t);
+        let kin = self.leg.kinematics(t, &pose);
+        self.detect_heel_strike(idx, t, pose.gait, dt);
+        let shock = self.transient_force(t);
+        let lat = self.subject.side.lateral_sign();
+
+        // Reference orientation errors: a common (world-frame) part that cancels in the
+        // knee angle and an independent part per sensor; both grow with motion intensity.
+        let re = self.subject.reference_errors.clone();
+        let a_c = (-dt / re.common_tau_s).exp();
+        let a_i = (-dt / re.independent_tau_s).exp();
+        self.ref_common.step(a_c, &mut self.rng_ref);
+        for s in 0..2 {
+            self.ref_ind[s].step(a_i, &mut self.rng_ref);
+        }
+        let segs = [(Segment::Thigh, &kin.thigh), (Segment::Shank, &kin.shank)];
+        let mut accel = [[0.0; 3]; 2];
+        let mut gyro = [[0.0; 3]; 2];
+        let mut quat = [[0.0; 4]; 2];
+        for (i, (_, sk)) in segs.iter().enumerate() {
+            let mut mount: &M3 = if i == 0 {
+                &self.subject.thigh_mount.rotation
+            } else {
+                &self.subject.shank_mount.rotation
+            };
+            if let Some((ts, seg, after)) = &self.leg.slip
+                && *seg == i
+                && t >= *ts
+            {
+                mount = after;
+            }
+            let imu: &ImuErrors = if i == 0 {
+                &self.subject.thigh_imu
+            } else {
+                &self.subject.shank_imu
+            };
+            let sh = [shock[i][0], shock[i][1], shock[i][2] * lat];
+            let sh_sensor = math::mtv(mount, &sh);
+            let sa = imu.accel_noise_density * (self.cfg.rate_hz / 2.0).sqrt();
+            let sg = imu.gyro_noise_density * (self.cfg.rate_hz / 2.0).sqrt();
+            for ax in 0..3 {
+                let f = sk.specific_force[ax] + sh_sensor[ax];
+                accel[i][ax] =
+                    imu.accel_scale[ax] * f + imu.accel_bias[ax] + sa * self.rng_accel[i].normal();
+                gyro[i][ax] = sk.gyro[ax] + imu.gyro_bias[ax] + sg * self.rng_gyro[i].normal();
+            }
+            let m = motion::intensity(sk);
+            let ind_sigma = re.independent_static_deg + m * re.independent_dynamic_deg;
+            let e: V3 = std::array::from_fn(|ax| {
+                let common =
+                    (re.common_static_deg[ax] + m * re.common_dynamic_deg) * self.ref_common.x[ax];
+                (common + ind_sigma * self.ref_ind[i].x[ax]).to_radians()
+            });
+            quat[i] = quat_from_matrix(&mm(&exp_so3(&e), &sk.sensor_orientation));
+        }
+        for (i, (seg, _)) in segs.iter().enumerate() {
+            self.queue.push_back(Record::Accel {
+                segment: *seg,
+                t_ns,
+                v: accel[i],
+                sequence: k,
+            });
+        }
+        for (i, (seg, _)) in segs.iter().enumerate() {
+            self.queue.push_back(Record::Gyro {
+                segment: *seg,
+                t_ns,
+                v: gyro[i],
+                sequence: k,
+            });
+        }
+        for (i, (seg, _)) in segs.iter().enumerate() {
+            self.queue.push_back(Record::Orientation {
+                segment: *seg,
+                t_ns,
+                q: quat[i],
+            });
+        }
+
+        let tg_ns = t_ns + self.gonio_offset_ns;
+        let tg = (tg_ns - EPOCH_NS) as f64 * 1e-9;
+        let theta_g = self
+            .leg
+            .pose_in(self.leg.phase_index(tg), tg)
+            .theta
+            .v
+            .to_degrees();
+        let delta_r = self.gonio_sample(tg, theta_g, dt);
+        self.queue.push_back(Record::Goniometer {
+            t_ns: tg_ns,
+            delta_r,
+            sequence: k,
+        });
+        self.queue.push_back(Record::Truth {
+            t_ns: tg_ns,
+            degrees: theta_g,
+        });
+    }
+
+    fn push_events_upto(&mut self, k: u64) {
+        while let Some(e) = self.events.get(self.next_event) {
+            if e.k > k {
+                break;
+            }
+            let t_ns = self.imu_time_ns(e.k);
+            self.queue.push_back(Record::Event {
+                t_ns,
+                kind: e.kind,
+                label: e.label.clone(),
+                detail: e.detail.clone(),
+            });
+            self.next_event += 1;
+        }
+    }
+}
+
+impl Iterator for Simulator {
+    type Item = Record;
+
+    fn next(&mut self) -> Option<Record> {
+        loop {
+            if let Some(r) = self.queue.pop_front() {
+                return Some(r);
+            }
+            if self.finished {
+                return None;
+            }
+            if self.k < self.n_ticks {
+                self.push_events_upto(self.k);
+                self.generate_tick();
+                self.k += 1;
+            } else {
+                self.push_events_upto(u64::MAX);
+                self.finished = true;
+            }
+        }
+    }
+}
+
+/// The reference IMUs' sensor-to-segment matrices as the producer's N-pose calibration
+/// makes them: the standing segments are *assumed* upright, so each S carries the segment's
+/// real standing tilt (a few degrees) on top of the true mounting and the calibration
+/// noise already drawn in `Subject::generate`. This is why the reference angle and the
+/// accelerometer alignment (paper Eq. 5 makes the same assumption) agree on zero in
+/// standing, while the truth reads the real standing knee angle.
+fn npose_reference_s(subject: &Subject, leg: &Leg) -> [math::M3; 2] {
+    let t = 5.0; // inside the opening static stand
+    let pose = leg.pose(t);
+    let k = leg.kinematics(t, &pose);
+    let mounts = [&subject.thigh_mount.rotation, &subject.shank_mount.rotation];
+    let segs = [&k.thigh.orientation, &k.shank.orientation];
+    let mut out = subject.reference_s;
+    for i in 0..2 {
+        // World up in true segment coordinates, and the least rotation taking it onto +x.
+        let u = math::mtv(segs[i], &[0.0, 0.0, 1.0]);
+        let axis = math::cross(&u, &[1.0, 0.0, 0.0]);
+        let s = math::norm(&axis);
+        let angle = s.atan2(u[0]);
+        let tilt = if s > 1e-12 {
+            math::exp_so3(&[
+                axis[0] / s * angle,
+                axis[1] / s * angle,
+                axis[2] / s * angle,
+            ])
+        } else {
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        };
+        // S = noise * R_a as drawn; insert the tilt: noise * tilt * R_a.
+        let noise = math::mm(&subject.reference_s[i], &math::tr(mounts[i]));
+        out[i] = math::mm(&noise, &math::mm(&tilt, mounts[i]));
+    }
+    out
+}
