@@ -1,0 +1,922 @@
+//! Sends a [`SessionData`] to a Rerun recording stream, columnar (`send_columns`), with the
+//! entity tree of docs/viewer.md.
+
+use std::collections::BTreeMap;
+
+use glam::{DMat3, DQuat, DVec3, Vec3};
+use rerun::{
+    Arrows3D, Boxes3D, Capsules3D, Color, LineStrips3D, RecordingStream, Scalars, SeriesLines,
+    SeriesPoints, TextLog, TimeColumn, Transform3D, TransformAxes3D, ViewCoordinates,
+    components::MarkerShape,
+};
+
+use crate::ViewError;
+use crate::model;
+use crate::session::{AlignmentInfo, EventKind, Series, SessionData, innovation_col as ic};
+
+/// Timeline of session (MCAP log) time, a duration from the first message.
+pub const TIMELINE_SESSION: &str = "session";
+/// Timeline of the sensors' own timestamps.
+pub const TIMELINE_SENSOR: &str = "sensor";
+
+/// Entity paths, so the blueprint, the tests and the docs agree.
+pub mod paths {
+    /// 3D space root (z up).
+    pub const WORLD: &str = "world";
+    /// Gravity arrow.
+    pub const GRAVITY: &str = "world/gravity";
+    /// Floor grid.
+    pub const FLOOR: &str = "world/floor";
+    /// Thigh segment frame (origin at the hip); its transform places the leg.
+    pub const THIGH: &str = "world/leg/thigh";
+    /// Thigh capsule.
+    pub const THIGH_BODY: &str = "world/leg/thigh/body";
+    /// Knee flexion axis arrow.
+    pub const KNEE_AXIS: &str = "world/leg/thigh/knee_axis";
+    /// Shank segment frame (origin at the knee), rotated by theta_hy.
+    pub const SHANK: &str = "world/leg/thigh/shank";
+    /// Shank capsule.
+    pub const SHANK_BODY: &str = "world/leg/thigh/shank/body";
+    /// Faint shank at the reference angle.
+    pub const SHANK_REFERENCE: &str = "world/leg/thigh/shank_reference";
+    /// Its capsule.
+    pub const SHANK_REFERENCE_BODY: &str = "world/leg/thigh/shank_reference/body";
+    /// Thigh accelerometer mount point (axes = segment frame, i.e. after alignment).
+    pub const THIGH_ACCEL: &str = "world/leg/thigh/thigh_accel";
+    /// Thigh accelerometer's own frame (before alignment).
+    pub const THIGH_ACCEL_SENSOR: &str = "world/leg/thigh/thigh_accel/sensor_frame";
+    /// Its measured specific force.
+    pub const THIGH_ACCEL_VECTOR: &str = "world/leg/thigh/thigh_accel/sensor_frame/measured";
+    /// Shank accelerometer mount point.
+    pub const SHANK_ACCEL: &str = "world/leg/thigh/shank/shank_accel";
+    /// Shank accelerometer's own frame.
+    pub const SHANK_ACCEL_SENSOR: &str = "world/leg/thigh/shank/shank_accel/sensor_frame";
+    /// Its measured specific force.
+    pub const SHANK_ACCEL_VECTOR: &str = "world/leg/thigh/shank/shank_accel/sensor_frame/measured";
+    /// Fused knee angle theta_HY.
+    pub const ANGLE_FUSED: &str = "angles/fused";
+    /// Goniometer knee angle theta_G.
+    pub const ANGLE_GONIOMETER: &str = "angles/goniometer";
+    /// Accelerometer knee angle theta_ACC.
+    pub const ANGLE_ACCEL: &str = "angles/accelerometers";
+    /// Reference knee angle theta_R.
+    pub const ANGLE_REFERENCE: &str = "angles/reference";
+    /// Event markers (shown in the angle view).
+    pub const MARKERS: &str = "angles/events";
+    /// Calibration c1.
+    pub const C1: &str = "calibration/c1";
+    /// Calibration c2.
+    pub const C2: &str = "calibration/c2";
+    /// Innovation x and y.
+    pub const ZETA: &str = "innovation/zeta";
+    /// Normalised innovation squared.
+    pub const NIS: &str = "innovation/nis";
+    /// Gated (skipped) updates, as markers at their NIS.
+    pub const GATED: &str = "innovation/gated";
+    /// | ||eta2|| - ||eta1|| |.
+    pub const NORM_DIFFERENCE: &str = "innovation/norm_difference";
+    /// Misalignment health figure.
+    pub const MISALIGNMENT: &str = "misalignment/value";
+    /// Misalignment tilt, degrees.
+    pub const MISALIGNMENT_TILT: &str = "misalignment/tilt_deg";
+    /// Goniometer delta R.
+    pub const DELTA_R: &str = "raw/goniometer/delta_r";
+    /// Thigh acceleration x, y, z.
+    pub const RAW_THIGH_ACCEL: &str = "raw/thigh/accel";
+    /// Shank acceleration x, y, z.
+    pub const RAW_SHANK_ACCEL: &str = "raw/shank/accel";
+    /// Labelled windows as 0/1 steps (`windows/<label>`).
+    pub const WINDOWS: &str = "windows";
+    /// Events as a text log.
+    pub const EVENTS: &str = "events";
+}
+
+/// Stable colours (RGB) of the four angles, shared by the plots and the 3D model.
+pub mod colors {
+    /// Fused theta_HY: blue.
+    pub const FUSED: [u8; 3] = [30, 144, 255];
+    /// Goniometer theta_G: orange.
+    pub const GONIOMETER: [u8; 3] = [255, 140, 0];
+    /// Accelerometers theta_ACC: green.
+    pub const ACCEL: [u8; 3] = [50, 205, 50];
+    /// Reference theta_R: light grey.
+    pub const REFERENCE: [u8; 3] = [220, 220, 220];
+    /// Thigh segment.
+    pub const THIGH: [u8; 3] = [205, 170, 125];
+    /// Gravity.
+    pub const GRAVITY: [u8; 3] = [200, 60, 200];
+    /// Gated updates and warnings.
+    pub const WARN: [u8; 3] = [230, 40, 40];
+}
+
+/// How much to send.
+#[derive(Debug, Clone)]
+pub struct LogOptions {
+    /// Session-time window shown at full rate (`--trial`, `--from/--to`); `None` for all.
+    pub window: Option<(i64, i64)>,
+    /// Sessions longer than this are decimated outside `window`.
+    pub full_rate_limit_ns: i64,
+    /// Number of overview bins across the session when decimating.
+    pub overview_bins: i64,
+    /// Pose rate of the 3D model outside `window` when decimating, Hz.
+    pub overview_pose_hz: f64,
+    /// Scale of the accelerometer arrows, m per m/s^2.
+    pub arrow_scale: f64,
+}
+
+impl Default for LogOptions {
+    fn default() -> Self {
+        Self {
+            window: None,
+            full_rate_limit_ns: 10 * 60 * 1_000_000_000,
+            overview_bins: 4000,
+            overview_pose_hz: 10.0,
+            arrow_scale: 0.02,
+        }
+    }
+}
+
+/// What was sent: temporal rows per entity path, and the entities logged static.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LogSummary {
+    /// Temporal rows sent per entity path.
+    pub rows: BTreeMap<String, usize>,
+    /// Entities with static data (scene geometry, legends, fixed transforms).
+    pub static_entities: std::collections::BTreeSet<String>,
+    /// True when series were min/max-decimated outside the full-rate window.
+    pub decimated: bool,
+    /// The full-rate window, session ns.
+    pub window: Option<(i64, i64)>,
+    /// Total temporal rows sent.
+    pub total_rows: usize,
+}
+
+impl LogSummary {
+    fn add(&mut self, path: &str, rows: usize) {
+        *self.rows.entry(path.to_owned()).or_insert(0) += rows;
+        self.total_rows += rows;
+    }
+
+    fn add_static(&mut self, path: &str) {
+        self.static_entities.insert(path.to_owned());
+    }
+}
+
+fn color(c: [u8; 3]) -> Color {
+    Color::from_rgb(c[0], c[1], c[2])
+}
+
+fn faint(c: [u8; 3], alpha: u8) -> Color {
+    Color::from_unmultiplied_rgba(c[0], c[1], c[2], alpha)
+}
+
+fn v3(v: DVec3) -> Vec3 {
+    v.as_vec3()
+}
+
+fn times(s: &Series) -> [TimeColumn; 2] {
+    [
+        TimeColumn::new_duration_nanos(TIMELINE_SESSION, s.session_ns.iter().copied()),
+        TimeColumn::new_duration_nanos(TIMELINE_SENSOR, s.sensor_ns.iter().copied()),
+    ]
+}
+
+/// Sends columns `cols` of `s` as one Scalars entity (one row per sample, `cols.len()`
+/// scalars per row), with its legend names and colours logged once, static.
+fn send_scalars(
+    rec: &RecordingStream,
+    sum: &mut LogSummary,
+    path: &str,
+    s: &Series,
+    cols: &[usize],
+    names: &[&str],
+    colors: &[[u8; 3]],
+) -> Result<(), ViewError> {
+    if s.is_empty() {
+        return Ok(());
+    }
+    sum.add_static(path);
+    rec.log_static(
+        path,
+        &SeriesLines::new()
+            .with_names(names.iter().map(|n| n.to_string()))
+            .with_colors(colors.iter().map(|c| color(*c)))
+            .with_widths(std::iter::repeat_n(2.0_f32, names.len())),
+    )?;
+    let mut flat = Vec::with_capacity(s.len() * cols.len());
+    for i in 0..s.len() {
+        let row = s.row(i);
+        flat.extend(cols.iter().map(|&c| row[c]));
+    }
+    rec.send_columns(
+        path,
+        times(s),
+        Scalars::update_fields()
+            .with_scalars(flat)
+            .columns(std::iter::repeat_n(cols.len(), s.len()))?,
+    )?;
+    sum.add(path, s.len());
+    Ok(())
+}
+
+/// Sends a per-row rotation (and constant translation) of a child frame.
+fn send_poses(
+    rec: &RecordingStream,
+    sum: &mut LogSummary,
+    path: &str,
+    s: &Series,
+    translation: DVec3,
+    quats: &[DQuat],
+) -> Result<(), ViewError> {
+    if s.is_empty() {
+        return Ok(());
+    }
+    let q: Vec<rerun::Quaternion> = quats
+        .iter()
+        .map(|q| rerun::Quaternion::from_xyzw(q.as_quat().to_array()))
+        .collect();
+    rec.send_columns(
+        path,
+        times(s),
+        Transform3D::update_fields()
+            .with_many_translation(std::iter::repeat_n(v3(translation), s.len()))
+            .with_many_quaternion(q)
+            .columns_of_unit_batches()?,
+    )?;
+    sum.add(path, s.len());
+    Ok(())
+}
+
+/// The series as the viewer gets them: full rate, or decimated outside the window.
+struct Reducer {
+    decimate: bool,
+    bin_ns: i64,
+    pose_step_ns: i64,
+    keep: Option<(i64, i64)>,
+}
+
+impl Reducer {
+    fn new(data: &SessionData, opts: &LogOptions) -> Self {
+        let decimate = data.duration_ns > opts.full_rate_limit_ns;
+        let bins = opts.overview_bins.max(1);
+        Self {
+            decimate,
+            bin_ns: (data.duration_ns / bins).max(1),
+            pose_step_ns: (1e9 / opts.overview_pose_hz.max(0.01)) as i64,
+            keep: opts.window,
+        }
+    }
+
+    fn series(&self, s: &Series) -> Series {
+        if self.decimate {
+            s.decimate_minmax(self.bin_ns, self.keep)
+        } else {
+            s.clone()
+        }
+    }
+
+    fn poses(&self, s: &Series) -> Series {
+        if self.decimate {
+            s.subsample(self.pose_step_ns, self.keep)
+        } else {
+            s.clone()
+        }
+    }
+}
+
+/// Logs the whole session. The blueprint is sent separately (see [`crate::blueprint`]).
+pub fn log_session(
+    rec: &RecordingStream,
+    data: &SessionData,
+    opts: &LogOptions,
+) -> Result<LogSummary, ViewError> {
+    data.validate()?;
+    if let Some((a, b)) = opts.window
+        && a > b
+    {
+        return Err(ViewError::BadWindow(format!(
+            "the window starts ({:.3} s) after it ends ({:.3} s)",
+            a as f64 * 1e-9,
+            b as f64 * 1e-9
+        )));
+    }
+    let red = Reducer::new(data, opts);
+    let mut sum = LogSummary {
+        decimated: red.decimate,
+        window: opts.window,
+        ..LogSummary::default()
+    };
+    log_static_scene(rec, data, &mut sum)?;
+    log_model(rec, data, opts, &red, &mut sum)?;
+    log_time_series(rec, data, &red, &mut sum)?;
+    log_events(rec, data, &mut sum)?;
+    Ok(sum)
+}
+
+fn log_static_scene(
+    rec: &RecordingStream,
+    data: &SessionData,
+    sum: &mut LogSummary,
+) -> Result<(), ViewError> {
+    let a = data.anthropometrics();
+    let (l1, l2) = (a.thigh_length_m, a.shank_length_m);
+    let (r1, r2) = (0.075_f64, 0.055_f64);
+    rec.log_static(paths::WORLD, &ViewCoordinates::RIGHT_HAND_Z_UP())?;
+    sum.add_static(paths::WORLD);
+
+    let hip_z = l1 + l2;
+    rec.log_static(
+        paths::GRAVITY,
+        &Arrows3D::from_vectors([Vec3::new(0.0, 0.0, -0.25)])
+            .with_origins([Vec3::new(-0.35, 0.0, hip_z as f32)])
+            .with_colors([color(colors::GRAVITY)])
+            .with_labels(["gravity"]),
+    )?;
+    sum.add_static(paths::GRAVITY);
+
+    // A 1 m floor grid at foot level gives the eye a horizon.
+    let mut strips = Vec::new();
+    for k in -5..=5 {
+        let c = k as f32 * 0.1;
+        strips.push(vec![[c, -0.5, 0.0], [c, 0.5, 0.0]]);
+        strips.push(vec![[-0.5, c, 0.0], [0.5, c, 0.0]]);
+    }
+    rec.log_static(
+        paths::FLOOR,
+        &LineStrips3D::new(strips)
+            .with_colors([faint([128, 128, 128], 90)])
+            .with_radii([0.001_f32]),
+    )?;
+    sum.add_static(paths::FLOOR);
+
+    rec.log_static(
+        paths::THIGH_BODY,
+        &Capsules3D::from_endpoints_and_radii(
+            [Vec3::ZERO],
+            [Vec3::new(-l1 as f32, 0.0, 0.0)],
+            [r1 as f32],
+        )
+        .with_colors([faint(colors::THIGH, 200)])
+        .with_labels(["thigh"]),
+    )?;
+    sum.add_static(paths::THIGH_BODY);
+    rec.log_static(
+        paths::KNEE_AXIS,
+        &Arrows3D::from_vectors([Vec3::new(0.0, 0.0, 0.22)])
+            .with_origins([Vec3::new(-l1 as f32, 0.0, -0.11)])
+            .with_colors([faint([255, 255, 255], 160)])
+            .with_labels(["knee axis (z, left)"]),
+    )?;
+    sum.add_static(paths::KNEE_AXIS);
+
+    rec.log_static(
+        paths::SHANK_BODY,
+        &Capsules3D::from_endpoints_and_radii(
+            [Vec3::ZERO],
+            [Vec3::new(-l2 as f32, 0.0, 0.0)],
+            [r2 as f32],
+        )
+        .with_colors([faint(colors::FUSED, 220)])
+        .with_labels([if data.is_fused() {
+            "shank (fused angle)"
+        } else {
+            "shank (accelerometers)"
+        }]),
+    )?;
+    sum.add_static(paths::SHANK_BODY);
+
+    if !reference_angle(data).is_empty() {
+        rec.log_static(
+            paths::SHANK_REFERENCE_BODY,
+            &Capsules3D::from_endpoints_and_radii(
+                [Vec3::ZERO],
+                [Vec3::new(-l2 as f32, 0.0, 0.0)],
+                [(r2 * 1.02) as f32],
+            )
+            .with_colors([faint(colors::REFERENCE, 70)])
+            .with_labels(["reference"]),
+        )?;
+        sum.add_static(paths::SHANK_REFERENCE_BODY);
+    }
+
+    // Accelerometers on the front (y, anterior) surface, just above and below the knee.
+    let mounts = [
+        (
+            paths::THIGH_ACCEL,
+            DVec3::new(-l1 + a.thigh_sensor_offset_m, r1, 0.0),
+        ),
+        (
+            paths::SHANK_ACCEL,
+            DVec3::new(-a.shank_sensor_offset_m, r2, 0.0),
+        ),
+    ];
+    for (path, at) in mounts {
+        rec.log_static(path, &Transform3D::from_translation(v3(at)))?;
+        // The mount's own axes are the segment axes: the frame data are in after alignment.
+        rec.log_static(path, &TransformAxes3D::new(0.10_f32))?;
+        sum.add_static(path);
+    }
+    for path in [paths::THIGH_ACCEL_SENSOR, paths::SHANK_ACCEL_SENSOR] {
+        rec.log_static(
+            format!("{path}/box"),
+            &Boxes3D::from_half_sizes([(0.02_f32, 0.012, 0.006)])
+                .with_colors([faint([240, 240, 240], 200)]),
+        )?;
+        sum.add_static(&format!("{path}/box"));
+    }
+    Ok(())
+}
+
+/// The reference angle to draw and plot: the fused `/reference/theta_r`, else the raw
+/// external reference channel.
+fn reference_angle(data: &SessionData) -> &Series {
+    if data.theta_r.is_empty() {
+        &data.reference_knee_angle
+    } else {
+        &data.theta_r
+    }
+}
+
+/// Applies a sensor-to-segment rotation to every accelerometer row.
+fn to_segment(s: &Series, r: &DMat3) -> Vec<DVec3> {
+    (0..s.len())
+        .map(|i| {
+            let v = s.row(i);
+            *r * DVec3::new(v[0], v[1], v[2])
+        })
+        .collect()
+}
+
+/// Segment inclinations (rad) from an accelerometer, smoothed over ~50 ms; rows where the
+/// inclination is undefined take the last good value (0 before the first).
+fn inclinations(s: &Series, r: &DMat3) -> Vec<f64> {
+    let mut last = 0.0;
+    let raw: Vec<f64> = to_segment(s, r)
+        .into_iter()
+        .map(|v| {
+            if let Some(p) = model::inclination_from_specific_force(v) {
+                last = p;
+            }
+            last
+        })
+        .collect();
+    model::smooth(&raw, 2)
+}
+
+fn alignment_rotations(al: Option<&AlignmentInfo>) -> (DMat3, DMat3) {
+    match al {
+        Some(al) => {
+            let (t, s) = (
+                model::mat_from_row_major(&al.thigh),
+                model::mat_from_row_major(&al.shank),
+            );
+            // A non-rotation (corrupt file) is not drawn as one: fall back to identity.
+            let ok = |m: DMat3| {
+                if model::is_rotation(&m, 1e-3) {
+                    m
+                } else {
+                    DMat3::IDENTITY
+                }
+            };
+            (ok(t), ok(s))
+        }
+        None => (DMat3::IDENTITY, DMat3::IDENTITY),
+    }
+}
+
+fn log_model(
+    rec: &RecordingStream,
+    data: &SessionData,
+    opts: &LogOptions,
+    red: &Reducer,
+    sum: &mut LogSummary,
+) -> Result<(), ViewError> {
+    let a = data.anthropometrics();
+    let hip = DVec3::new(0.0, 0.0, a.thigh_length_m + a.shank_length_m);
+    let (ra1, ra2) = alignment_rotations(data.alignment.as_ref());
+
+    // Thigh: fused segment orientation, else the reference IMU (S taken as identity), else
+    // the accelerometer's inclination in the sagittal plane.
+    let (thigh_src, thigh_q): (Series, Vec<DQuat>) = if !data.thigh_segment.is_empty() {
+        quats_of(&red.poses(&data.thigh_segment))
+    } else if !data.thigh_orientation.is_empty() {
+        quats_of(&red.poses(&data.thigh_orientation))
+    } else if !data.thigh_accel.is_empty() {
+        let phi = inclinations(&data.thigh_accel, &ra1);
+        let mut s = Series::new(1);
+        s.session_ns.clone_from(&data.thigh_accel.session_ns);
+        s.sensor_ns.clone_from(&data.thigh_accel.sensor_ns);
+        s.values = phi;
+        let s = red.poses(&s);
+        let q = s
+            .values
+            .iter()
+            .map(|&p| model::inclined_segment_to_world(p))
+            .collect();
+        (s, q)
+    } else {
+        (Series::new(1), Vec::new())
+    };
+    if thigh_src.is_empty() {
+        rec.log_static(
+            paths::THIGH,
+            &Transform3D::from_translation_rotation(
+                v3(hip),
+                rerun::Quaternion::from_xyzw(
+                    model::inclined_segment_to_world(0.0).as_quat().to_array(),
+                ),
+            ),
+        )?;
+        sum.add_static(paths::THIGH);
+    } else {
+        send_poses(rec, sum, paths::THIGH, &thigh_src, hip, &thigh_q)?;
+    }
+
+    // Shank: theta_hy when fused, else the accelerometers' relative inclination.
+    let knee = DVec3::new(-a.thigh_length_m, 0.0, 0.0);
+    let shank_angle = if data.is_fused() {
+        red.poses(&data.theta_hy)
+    } else if !data.thigh_accel.is_empty() && !data.shank_accel.is_empty() {
+        red.poses(&accel_knee_angle(data, &ra1, &ra2))
+    } else {
+        red.poses(reference_angle(data))
+    };
+    let q: Vec<DQuat> = shank_angle
+        .values
+        .iter()
+        .map(|&t| model::shank_in_thigh(t))
+        .collect();
+    if shank_angle.is_empty() {
+        rec.log_static(paths::SHANK, &Transform3D::from_translation(v3(knee)))?;
+        sum.add_static(paths::SHANK);
+    } else {
+        send_poses(rec, sum, paths::SHANK, &shank_angle, knee, &q)?;
+    }
+    let reference = red.poses(reference_angle(data));
+    let q: Vec<DQuat> = reference
+        .values
+        .iter()
+        .map(|&t| model::shank_in_thigh(t))
+        .collect();
+    send_poses(rec, sum, paths::SHANK_REFERENCE, &reference, knee, &q)?;
+
+    // Sensor frames: identity until the alignment is known, then R_a (sensor to segment).
+    for (path, r) in [
+        (paths::THIGH_ACCEL_SENSOR, ra1),
+        (paths::SHANK_ACCEL_SENSOR, ra2),
+    ] {
+        rec.log_static(path, &TransformAxes3D::new(0.06_f32))?;
+        sum.add_static(path);
+        let mut s = Series::new(1);
+        s.push(0, 0, &[0.0])?;
+        let mut q = vec![DQuat::IDENTITY];
+        if let Some(al) = &data.alignment {
+            s.push(al.session_ns.max(0), al.sensor_ns, &[0.0])?;
+            q.push(DQuat::from_mat3(&r));
+        }
+        send_poses(rec, sum, path, &s, DVec3::ZERO, &q)?;
+    }
+
+    // Measured specific force, drawn in the sensor's own frame.
+    for (path, s) in [
+        (paths::THIGH_ACCEL_VECTOR, &data.thigh_accel),
+        (paths::SHANK_ACCEL_VECTOR, &data.shank_accel),
+    ] {
+        let s = red.poses(s);
+        if s.is_empty() {
+            continue;
+        }
+        rec.log_static(
+            path,
+            &Arrows3D::update_fields().with_colors([color([255, 215, 0])]),
+        )?;
+        sum.add_static(path);
+        let k = opts.arrow_scale;
+        let vectors: Vec<Vec3> = (0..s.len())
+            .map(|i| {
+                let v = s.row(i);
+                Vec3::new((v[0] * k) as f32, (v[1] * k) as f32, (v[2] * k) as f32)
+            })
+            .collect();
+        rec.send_columns(
+            path,
+            times(&s),
+            Arrows3D::update_fields()
+                .with_vectors(vectors)
+                .columns_of_unit_batches()?,
+        )?;
+        sum.add(path, s.len());
+    }
+    Ok(())
+}
+
+fn quats_of(s: &Series) -> (Series, Vec<DQuat>) {
+    let mut idx = Vec::new();
+    let mut q = Vec::new();
+    for i in 0..s.len() {
+        if let Some(x) = model::quat_from_wxyz(s.row(i)) {
+            idx.push(i);
+            q.push(x);
+        }
+    }
+    (s.select(&idx), q)
+}
+
+/// theta = phi2 - phi1 from the two accelerometers (the raw-session stand-in for theta_hy),
+/// evaluated at the shank accelerometer's rows with the thigh's latest inclination.
+fn accel_knee_angle(data: &SessionData, ra1: &DMat3, ra2: &DMat3) -> Series {
+    let phi1 = inclinations(&data.thigh_accel, ra1);
+    let phi2 = inclinations(&data.shank_accel, ra2);
+    let mut out = Series::new(1);
+    let mut j = 0;
+    for (i, p2) in phi2.iter().enumerate() {
+        let t = data.shank_accel.session_ns[i];
+        while j + 1 < phi1.len() && data.thigh_accel.session_ns[j + 1] <= t {
+            j += 1;
+        }
+        if phi1.is_empty() {
+            break;
+        }
+        let theta = (p2 - phi1[j]).to_degrees();
+        let theta = (theta + 180.0).rem_euclid(360.0) - 180.0;
+        out.session_ns.push(t);
+        out.sensor_ns.push(data.shank_accel.sensor_ns[i]);
+        out.values.push(theta);
+    }
+    out
+}
+
+fn log_time_series(
+    rec: &RecordingStream,
+    data: &SessionData,
+    red: &Reducer,
+    sum: &mut LogSummary,
+) -> Result<(), ViewError> {
+    let angles: [(&str, &Series, &str, [u8; 3]); 4] = [
+        (
+            paths::ANGLE_FUSED,
+            &data.theta_hy,
+            "θ_HY fused",
+            colors::FUSED,
+        ),
+        (
+            paths::ANGLE_GONIOMETER,
+            &data.theta_g,
+            "θ_G goniometer",
+            colors::GONIOMETER,
+        ),
+        (
+            paths::ANGLE_ACCEL,
+            &data.theta_acc,
+            "θ_ACC accelerometers",
+            colors::ACCEL,
+        ),
+        (
+            paths::ANGLE_REFERENCE,
+            reference_angle(data),
+            "θ_R reference",
+            colors::REFERENCE,
+        ),
+    ];
+    for (path, s, name, c) in angles {
+        send_scalars(rec, sum, path, &red.series(s), &[0], &[name], &[c])?;
+    }
+
+    send_scalars(
+        rec,
+        sum,
+        paths::C1,
+        &red.series(&data.calibration),
+        &[0],
+        &["c1 (deg/Ω)"],
+        &[[0, 200, 200]],
+    )?;
+    send_scalars(
+        rec,
+        sum,
+        paths::C2,
+        &red.series(&data.calibration),
+        &[1],
+        &["c2 (deg)"],
+        &[[200, 200, 0]],
+    )?;
+
+    let inn = red.series(&data.innovation);
+    send_scalars(
+        rec,
+        sum,
+        paths::ZETA,
+        &inn,
+        &[ic::ZETA_X, ic::ZETA_Y],
+        &["ζ x (m/s²)", "ζ y (m/s²)"],
+        &[[255, 99, 71], [135, 206, 250]],
+    )?;
+    send_scalars(
+        rec,
+        sum,
+        paths::NIS,
+        &inn,
+        &[ic::NIS],
+        &["NIS"],
+        &[[186, 85, 211]],
+    )?;
+    send_scalars(
+        rec,
+        sum,
+        paths::NORM_DIFFERENCE,
+        &inn,
+        &[ic::NORM_DIFFERENCE],
+        &["| ‖η2‖ − ‖η1‖ | (m/s²)"],
+        &[[160, 160, 160]],
+    )?;
+    // Gated updates: every one of them (from the full-rate data, so none is lost to the
+    // decimation), as red crosses at their NIS.
+    let gated_idx: Vec<usize> = (0..data.innovation.len())
+        .filter(|&i| data.innovation.row(i)[ic::GATED] != 0.0)
+        .collect();
+    let gated = data.innovation.select(&gated_idx);
+    if !gated.is_empty() {
+        sum.add_static(paths::GATED);
+        rec.log_static(
+            paths::GATED,
+            &SeriesPoints::new()
+                .with_names(["gated (update skipped)"])
+                .with_colors([color(colors::WARN)])
+                .with_markers([MarkerShape::Cross])
+                .with_marker_sizes([4.0_f32]),
+        )?;
+        let nis = gated.column(ic::NIS);
+        rec.send_columns(
+            paths::GATED,
+            times(&gated),
+            Scalars::update_fields()
+                .with_scalars(nis)
+                .columns_of_unit_batches()?,
+        )?;
+        sum.add(paths::GATED, gated.len());
+    }
+
+    let mis = red.series(&data.misalignment);
+    send_scalars(
+        rec,
+        sum,
+        paths::MISALIGNMENT,
+        &mis,
+        &[0],
+        &["misalignment (RMS z / g)"],
+        &[[255, 165, 0]],
+    )?;
+    send_scalars(
+        rec,
+        sum,
+        paths::MISALIGNMENT_TILT,
+        &mis,
+        &[1],
+        &["tilt off knee axis (deg)"],
+        &[[255, 105, 180]],
+    )?;
+
+    send_scalars(
+        rec,
+        sum,
+        paths::DELTA_R,
+        &red.series(&data.delta_r),
+        &[0],
+        &["ΔR (Ω)"],
+        &[colors::GONIOMETER],
+    )?;
+    let xyz = [[230, 60, 60], [60, 200, 60], [70, 110, 255]];
+    send_scalars(
+        rec,
+        sum,
+        paths::RAW_THIGH_ACCEL,
+        &red.series(&data.thigh_accel),
+        &[0, 1, 2],
+        &["thigh x", "thigh y", "thigh z"],
+        &xyz,
+    )?;
+    send_scalars(
+        rec,
+        sum,
+        paths::RAW_SHANK_ACCEL,
+        &red.series(&data.shank_accel),
+        &[0, 1, 2],
+        &["shank x", "shank y", "shank z"],
+        &xyz,
+    )?;
+    Ok(())
+}
+
+/// An entity-path-safe name for a window label (`trial:walk 1` -> `trial_walk_1`).
+pub fn window_entity(label: &str) -> String {
+    let name: String = label
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+    format!("{}/{name}", paths::WINDOWS)
+}
+
+fn log_events(
+    rec: &RecordingStream,
+    data: &SessionData,
+    sum: &mut LogSummary,
+) -> Result<(), ViewError> {
+    if !data.events.is_empty() {
+        let mut s = Series::new(1);
+        let mut texts = Vec::with_capacity(data.events.len());
+        let mut levels = Vec::with_capacity(data.events.len());
+        for e in &data.events {
+            s.push(e.session_ns, e.sensor_ns, &[-10.0])?;
+            let kind = match e.kind {
+                EventKind::Begin => "BEGIN",
+                EventKind::End => "END",
+                EventKind::Mark => "MARK",
+            };
+            let text = if e.detail.is_empty() {
+                format!("{kind} {}", e.label)
+            } else {
+                format!("{kind} {} ({})", e.label, e.detail)
+            };
+            texts.push(text);
+            levels.push(match e.kind {
+                EventKind::Mark => rerun::components::TextLogLevel::WARN,
+                _ => rerun::components::TextLogLevel::INFO,
+            });
+        }
+        rec.send_columns(
+            paths::EVENTS,
+            times(&s),
+            TextLog::update_fields()
+                .with_many_text(texts)
+                .with_many_level(levels)
+                .columns_of_unit_batches()?,
+        )?;
+        sum.add(paths::EVENTS, s.len());
+        sum.add_static(paths::MARKERS);
+        rec.log_static(
+            paths::MARKERS,
+            &SeriesPoints::new()
+                .with_names(["events"])
+                .with_colors([color([255, 255, 255])])
+                .with_markers([MarkerShape::Down])
+                .with_marker_sizes([5.0_f32]),
+        )?;
+        rec.send_columns(
+            paths::MARKERS,
+            times(&s),
+            Scalars::update_fields()
+                .with_scalars(s.values.clone())
+                .columns_of_unit_batches()?,
+        )?;
+        sum.add(paths::MARKERS, s.len());
+    }
+
+    // Windows as 0/1 steps: the calibration windows (from the events, else from the
+    // alignment record) and the trials.
+    let mut windows: Vec<(String, i64, i64)> = data
+        .windows()
+        .into_iter()
+        .map(|w| (w.label, w.start_ns, w.end_ns))
+        .collect();
+    if let Some(al) = &data.alignment {
+        for (label, w) in [
+            ("static_stand", al.static_window),
+            ("calibration_flexions", al.flexion_window),
+        ] {
+            if let Some((a, b)) = w
+                && !windows.iter().any(|x| x.0 == label)
+            {
+                windows.push((label.to_owned(), a, b));
+            }
+        }
+    }
+    windows.sort();
+    let mut by_entity: BTreeMap<String, Series> = BTreeMap::new();
+    for (label, a, b) in &windows {
+        let s = by_entity
+            .entry(window_entity(label))
+            .or_insert_with(|| Series::new(1));
+        // Sensor time is not known for a window edge: session time stands in.
+        // Edges 1 ms wide, so the plot's per-pixel aggregation keeps them square.
+        for (t, v) in [
+            (*a - 1_000_000, 0.0),
+            (*a, 1.0),
+            (*b, 1.0),
+            (*b + 1_000_000, 0.0),
+        ] {
+            s.push(t, t, &[v])?;
+        }
+    }
+    for (path, mut s) in by_entity {
+        s.sort_by_session_time();
+        let label = path.trim_start_matches("windows/").to_owned();
+        send_scalars(rec, sum, &path, &s, &[0], &[&label], &[[120, 200, 255]])?;
+        // Averaging the two rows of an edge that share a pixel would draw a ramp.
+        rec.log_static(
+            path.as_str(),
+            &SeriesLines::update_fields()
+                .with_aggregation_policy(rerun::components::AggregationPolicy::Off),
+        )?;
+    }
+    Ok(())
+}

@@ -1,0 +1,209 @@
+//! End-to-end: `kneelog view FILE --save OUT.rrd` on a session written here, raw and with
+//! fused channels; the .rrd is checked with `rerun rrd verify` (rerun-sdk 0.36.3) when
+//! installed (PATH or tests/.venv-rerun/bin/rerun), skipped with a note otherwise.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use kneelog_mcap::{SessionWriter, WriterOptions, topics};
+use kneelog_schema::{
+    Acceleration, GoniometerSample, KneeAngle, SessionEvent, session_event, timestamp_from_ns,
+};
+use kneelog_tests::{kneelog, repo_root};
+
+/// Writes a 20 s, 100 Hz session: flexions 0-60 deg, consistent accelerations, events, and
+/// (when `fused`) a /fusion/theta_hy channel.
+fn write_session(path: &Path, fused: bool) {
+    let mut w = SessionWriter::create(path, WriterOptions::default()).unwrap();
+    let mut meta = BTreeMap::new();
+    meta.insert("subject".to_owned(), "e2e".to_owned());
+    meta.insert("height_m".to_owned(), "1.80".to_owned());
+    w.write_metadata("kneelog.session", &meta).unwrap();
+    let t0 = 1_700_000_000_000_000_000_u64;
+    for i in 0..2000_u64 {
+        let t = t0 + i * 10_000_000;
+        let s = i as f64 * 0.01;
+        let theta = 30.0 - 30.0 * (std::f64::consts::PI * s).cos();
+        let th = theta.to_radians();
+        let ts = Some(timestamp_from_ns(t));
+        w.write(
+            topics::GONIOMETER,
+            t,
+            &GoniometerSample {
+                timestamp: ts,
+                delta_r: theta / 0.9,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        w.write(
+            topics::THIGH_ACCEL,
+            t,
+            &Acceleration {
+                timestamp: ts,
+                x: 9.81,
+                y: 0.0,
+                z: 0.0,
+                sequence: i,
+            },
+        )
+        .unwrap();
+        w.write(
+            topics::SHANK_ACCEL,
+            t,
+            &Acceleration {
+                timestamp: ts,
+                x: 9.81 * th.cos(),
+                y: -9.81 * th.sin(),
+                z: 0.0,
+                sequence: i,
+            },
+        )
+        .unwrap();
+        if fused {
+            w.write(
+                topics::FUSION_THETA_HY,
+                t,
+                &KneeAngle {
+                    timestamp: ts,
+                    degrees: theta,
+                    valid: true,
+                },
+            )
+            .unwrap();
+        }
+    }
+    for (s, kind, label) in [
+        (2.0, session_event::Kind::Begin, "trial:bend"),
+        (12.0, session_event::Kind::End, "trial:bend"),
+    ] {
+        let t = t0 + (s * 1e9) as u64;
+        w.write(
+            topics::EVENTS,
+            t,
+            &SessionEvent {
+                timestamp: Some(timestamp_from_ns(t)),
+                kind: kind as i32,
+                label: label.to_owned(),
+                detail: String::new(),
+            },
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+}
+
+fn view_available() -> bool {
+    let out = kneelog(&["view", "--help"]);
+    if !out.status.success() {
+        println!("note: this kneelog binary has no `view` subcommand yet: skipped");
+        return false;
+    }
+    true
+}
+
+fn rerun_cli() -> Option<PathBuf> {
+    let venv = repo_root().join("tests/.venv-rerun/bin/rerun");
+    if venv.is_file() {
+        return Some(venv);
+    }
+    std::env::var_os("PATH").and_then(|p| {
+        std::env::split_paths(&p)
+            .map(|d| d.join("rerun"))
+            .find(|p| p.is_file())
+    })
+}
+
+fn verify(rrd: &Path) {
+    let Some(cli) = rerun_cli() else {
+        println!(
+            "note: no `rerun` CLI (pip install rerun-sdk==0.36.3): skipped `rerun rrd verify`"
+        );
+        return;
+    };
+    let o = Command::new(cli)
+        .args(["rrd", "verify"])
+        .arg(rrd)
+        .env("RERUN_ANALYTICS", "0")
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "rrd verify: {}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn view_saves_raw_and_fused_sessions() {
+    if !view_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    for fused in [false, true] {
+        let mcap = dir.path().join(format!("s{fused}.mcap"));
+        write_session(&mcap, fused);
+        for layout in ["clinician", "alignment"] {
+            let rrd = dir.path().join(format!("s{fused}-{layout}.rrd"));
+            let out = kneelog(&[
+                "view",
+                mcap.to_str().unwrap(),
+                "--save",
+                rrd.to_str().unwrap(),
+                "--layout",
+                layout,
+                "--trial",
+                "bend",
+            ]);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(out.status.success(), "{err}");
+            assert!(err.contains("rows on"), "{err}");
+            assert!(std::fs::metadata(&rrd).unwrap().len() > 10_000);
+            verify(&rrd);
+        }
+    }
+}
+
+#[test]
+fn view_reports_bad_trials_and_windows() {
+    if !view_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mcap = dir.path().join("s.mcap");
+    write_session(&mcap, false);
+    let rrd = dir.path().join("x.rrd");
+    let out = kneelog(&[
+        "view",
+        mcap.to_str().unwrap(),
+        "--save",
+        rrd.to_str().unwrap(),
+        "--trial",
+        "nope",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("bend"),
+        "lists the trials"
+    );
+    let out = kneelog(&[
+        "view",
+        mcap.to_str().unwrap(),
+        "--save",
+        rrd.to_str().unwrap(),
+        "--from",
+        "9",
+        "--to",
+        "3",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let out = kneelog(&[
+        "view",
+        dir.path().join("missing.mcap").to_str().unwrap(),
+        "--save",
+        rrd.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+}
