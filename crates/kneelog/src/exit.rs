@@ -2,8 +2,6 @@
 
 use std::process::ExitCode;
 
-/// Success.
-pub const OK: u8 = 0;
 /// Any failure not listed below (I/O, corrupt input, internal error).
 pub const FAILURE: u8 = 1;
 /// Bad usage (clap's own code for unknown flags and missing arguments).

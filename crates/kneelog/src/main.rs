@@ -9,6 +9,8 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 mod exit;
+mod progress;
+mod topics_derived;
 
 /// Wearable knee-band sessions: record, fuse, evaluate and inspect.
 #[derive(Debug, Parser)]
@@ -31,6 +33,24 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Simulate, fuse and evaluate the five default subjects: the first thing to run.
     Demo(cmd::demo::Args),
+    /// Check a file's structure and meaning; non-zero exit on errors.
+    Doctor(cmd::doctor::Args),
+    /// Save every intact chunk and message of a damaged file into a valid session.
+    Recover(cmd::recover::Args),
+    /// Print messages decoded with the embedded schemas.
+    Cat(cmd::cat::Args),
+    /// Cut a time window (and optionally a subset of topics) out of a session.
+    Trim(cmd::trim::Args),
+    /// Join two recordings made separately (e.g. goniometer and IMUs) on time.
+    Merge(cmd::merge::Args),
+    /// Write a session as CSV v1 (docs/format.md), with the fused angles when present.
+    Export(cmd::export::Args),
+    /// Send a session over UDP as the devices would (docs/protocol.md).
+    Replay(cmd::replay::Args),
+    /// Show a session in the Rerun viewer (spawn, save an .rrd, or stream to a viewer).
+    View(cmd::view::Args),
+    /// Write a self-contained HTML report of a fused session for clinicians.
+    Report(cmd::report::Args),
 }
 
 fn main() -> ExitCode {
@@ -41,6 +61,15 @@ fn main() -> ExitCode {
         Command::Fuse(a) => cmd::fuse::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Demo(a) => cmd::demo::run(a),
+        Command::Doctor(a) => cmd::doctor::run(a),
+        Command::Recover(a) => cmd::recover::run(a),
+        Command::Cat(a) => cmd::cat::run(a),
+        Command::Trim(a) => cmd::trim::run(a),
+        Command::Merge(a) => cmd::merge::run(a),
+        Command::Export(a) => cmd::export::run(a),
+        Command::Replay(a) => cmd::replay::run(a),
+        Command::View(a) => cmd::view::run(a),
+        Command::Report(a) => cmd::report::run(a),
     };
     match result {
         Ok(code) => code,

@@ -1,15 +1,126 @@
-//! `kneelog demo`.
+//! `kneelog demo`: simulate the five default subjects, fuse them, evaluate them against the
+//! paper's Table 1 and say where the files are. Needs no hardware.
 
+use std::path::PathBuf;
 use std::process::ExitCode;
+
+use anyhow::Context;
+use rayon::prelude::*;
+
+use super::{eval, fuse, record, report};
+use crate::progress;
 
 /// Arguments of `kneelog demo`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Input files.
-    pub files: Vec<std::path::PathBuf>,
+    /// Output folder for `<subject>.raw.mcap`, `<subject>.fused.mcap`, `eval.json`.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    /// Parallel jobs (default: all cores). Output does not depend on it.
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Open the Rerun viewer on subject S1's fused session when done.
+    #[arg(long)]
+    pub spawn: bool,
 }
 
+/// Number of default subjects the simulator provides.
+const SUBJECTS: u32 = 5;
+
 /// Runs `kneelog demo`.
-pub fn run(_args: Args) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`kneelog demo` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.jobs.unwrap_or(0))
+        .build()
+        .context("thread pool")?;
+    let steps = u64::from(SUBJECTS) * 3 + 1;
+    let bar = progress::bar(true, steps, "demo");
+
+    let fused: Vec<PathBuf> = pool.install(|| {
+        (1..=SUBJECTS)
+            .into_par_iter()
+            .map(|s| -> anyhow::Result<PathBuf> {
+                let name = format!("S{s}");
+                let raw = args.out.join(format!("{name}.raw.mcap"));
+                let out = args.out.join(format!("{name}.fused.mcap"));
+                bar.set_message(format!("simulate {name}"));
+                record::record_sim(
+                    &record::SimArgs {
+                        protocol: "tognetti2015".into(),
+                        subject: s,
+                        seed: None,
+                        duration: None,
+                        output: raw.clone(),
+                    },
+                    false,
+                )
+                .with_context(|| format!("simulating subject {s}"))?;
+                bar.inc(1);
+                bar.set_message(format!("fuse {name}"));
+                fuse::fuse_file(&raw, &out, &fuse::FuseOptions::default())
+                    .with_context(|| format!("fusing {}", raw.display()))?;
+                bar.inc(1);
+                bar.set_message(format!("report {name}"));
+                let html_path = args.out.join(format!("{name}.report.html"));
+                let html = report::render(
+                    &out,
+                    &report::Args::with_defaults(out.clone(), html_path.clone()),
+                )
+                .with_context(|| format!("reporting {}", out.display()))?;
+                std::fs::write(&html_path, html)
+                    .with_context(|| format!("writing {}", html_path.display()))?;
+                bar.inc(1);
+                Ok(out)
+            })
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
+
+    bar.set_message("evaluate");
+    let sessions = fused
+        .iter()
+        .map(|f| eval::evaluate_session(f))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let report = eval::summarise(sessions, eval::Against::Reference);
+    let json_path = args.out.join("eval.json");
+    std::fs::write(&json_path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", json_path.display()))?;
+    bar.inc(1);
+    bar.set_message("viewer file");
+    let first = fused
+        .first()
+        .ok_or_else(|| anyhow::anyhow!("no session was fused"))?;
+    let rrd = args.out.join("S1.rrd");
+    kneelog_rerun::view_file(
+        first,
+        &kneelog_rerun::Sink::Save(rrd.clone()),
+        &kneelog_rerun::ViewOptions::default(),
+    )
+    .with_context(|| format!("writing {}", rrd.display()))?;
+    bar.finish_and_clear();
+
+    print!("{}", eval::render_table(&report));
+    println!("\nFiles in {}:", args.out.display());
+    for s in 1..=SUBJECTS {
+        println!("  S{s}.raw.mcap  S{s}.fused.mcap  S{s}.report.html");
+    }
+    println!("  eval.json  (kneelog eval --json of the five fused sessions)");
+    println!(
+        "  S1.rrd     (S1 for the Rerun viewer: `rerun {}`)",
+        rrd.display()
+    );
+    println!(
+        "Next: kneelog info {0}/S1.fused.mcap; kneelog eval --against truth {0}/*.fused.mcap",
+        args.out.display()
+    );
+    if args.spawn {
+        kneelog_rerun::view_file(
+            first,
+            &kneelog_rerun::Sink::Spawn,
+            &kneelog_rerun::ViewOptions::default(),
+        )
+        .map_err(|e| anyhow::anyhow!("{e}: {}", kneelog_rerun::INSTALL_HINT))?;
+    }
+    Ok(ExitCode::SUCCESS)
 }

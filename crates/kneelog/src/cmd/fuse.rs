@@ -1,15 +1,661 @@
-//! `kneelog fuse`.
+//! `kneelog fuse`: the paper's method end to end. Aligns the accelerometers from the static
+//! and calibration-flexion windows, runs the Kalman filter over every frame, and writes a
+//! copy of the session with the derived channels added (replaced, when the input was fused).
 
+use std::collections::{BTreeMap, VecDeque};
+use std::io::Read;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
+use anyhow::Context;
+use kneelog_fusion::goniometer::TwoPointCalibration;
+use kneelog_fusion::health::HealthReport;
+use kneelog_fusion::method::{Method, MethodFuser};
+use kneelog_fusion::params::Params;
+use kneelog_fusion::pipeline::{self, AlignmentResult, FusedFrame, SensorFrame};
+use kneelog_fusion::{hinge, metrics};
+use kneelog_mcap::{
+    AlignOptions, Aligner, EventKind, Filter, Frame, SessionReader, SessionWriter, WriterOptions,
+    meta,
+};
+use kneelog_schema as schema;
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use sha2::{Digest, Sha256};
+
+use crate::exit;
+use crate::topics_derived as derived;
 
 /// Arguments of `kneelog fuse`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Input files.
-    pub files: Vec<std::path::PathBuf>,
+    /// Input session (raw or already fused).
+    pub input: PathBuf,
+    /// Output session: every input channel and metadata record plus the derived channels.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Fusion parameters (TOML; see docs/fusion.md). Defaults are documented there.
+    #[arg(long)]
+    pub params: Option<PathBuf>,
+    /// Static standing window, seconds from the session start, `FROM..TO` (default: the
+    /// `static_stand` event window).
+    #[arg(long, value_parser = parse_window)]
+    pub static_window: Option<(f64, f64)>,
+    /// Calibration flexion window, seconds from the session start, `FROM..TO` (default: the
+    /// `calibration_flexions` event window).
+    #[arg(long, value_parser = parse_window)]
+    pub flexion_window: Option<(f64, f64)>,
+    /// Continue when an alignment check fails (the result is flagged in the output).
+    #[arg(long)]
+    pub force: bool,
+    /// Fusion method: `kneelog` (default: robust updates, hysteresis-aware goniometer,
+    /// offline smoothing) or `tognetti2015` (the paper's filter, unchanged).
+    #[arg(long, default_value = "kneelog")]
+    pub method: Method,
+}
+
+/// Options of one fuse job (what the CLI flags become).
+#[derive(Debug, Clone, Default)]
+pub struct FuseOptions {
+    /// Parameters (defaults when not given).
+    pub params: Params,
+    /// Static window override, seconds from the session start.
+    pub static_window: Option<(f64, f64)>,
+    /// Flexion window override, seconds from the session start.
+    pub flexion_window: Option<(f64, f64)>,
+    /// Continue past a failed alignment check.
+    pub force: bool,
+    /// Which fusion method runs after the alignment.
+    pub method: Method,
+}
+
+/// What a fuse job did.
+#[derive(Debug, Clone, Default)]
+pub struct FuseSummary {
+    /// Frames fused.
+    pub frames: u64,
+    /// Input messages copied.
+    pub copied: u64,
+    /// Derived messages of the input dropped (they are derived again).
+    pub replaced: u64,
+    /// Measurement updates skipped by the gate.
+    pub gated: u64,
+}
+
+/// Parses `FROM..TO` (seconds) into a window.
+pub fn parse_window(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("`{s}`: expected FROM..TO in seconds, e.g. 2.5..11"))?;
+    let a: f64 = a
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{a}` is not a number"))?;
+    let b: f64 = b
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{b}` is not a number"))?;
+    if !(a.is_finite() && b.is_finite() && a >= 0.0 && b > a) {
+        return Err(format!("`{s}`: need 0 <= FROM < TO"));
+    }
+    Ok((a, b))
 }
 
 /// Runs `kneelog fuse`.
-pub fn run(_args: Args) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`kneelog fuse` is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let params = match &args.params {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading parameters {}", p.display()))?;
+            Params::from_toml_str(&text).with_context(|| format!("parameters {}", p.display()))?
+        }
+        None => Params::default(),
+    };
+    let opts = FuseOptions {
+        params,
+        static_window: args.static_window,
+        flexion_window: args.flexion_window,
+        force: args.force,
+        method: args.method,
+    };
+    let s = fuse_file(&args.input, &args.output, &opts)?;
+    eprintln!(
+        "wrote {}: {} frames fused, {} messages copied, {} derived messages replaced, {} updates gated",
+        args.output.display(),
+        s.frames,
+        s.copied,
+        s.replaced,
+        s.gated
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// SHA-256 of a file, hex, streamed.
+pub fn sha256_file(path: &Path) -> anyhow::Result<String> {
+    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+fn parse_f64(m: &BTreeMap<String, String>, key: &str, record: &str) -> anyhow::Result<f64> {
+    let v = m.get(key).ok_or_else(|| {
+        exit::coded(
+            exit::MISSING_INPUT,
+            format!("metadata `{record}` has no `{key}`"),
+        )
+    })?;
+    v.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|x| x.is_finite())
+        .ok_or_else(|| {
+            anyhow::anyhow!("metadata `{record}`.`{key}` = `{v}` is not a finite number")
+        })
+}
+
+/// Parses a row-major 3x3 matrix written as 9 comma-separated numbers.
+pub fn parse_matrix(s: &str) -> Option<Matrix3<f64>> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .ok()?;
+    (v.len() == 9 && v.iter().all(|x| x.is_finite())).then(|| Matrix3::from_row_slice(&v))
+}
+
+/// Formats a matrix row-major as metadata does.
+fn format_matrix(m: &Matrix3<f64>) -> String {
+    (0..3)
+        .flat_map(|r| (0..3).map(move |c| (r, c)))
+        .map(|(r, c)| format!("{}", m[(r, c)]))
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+fn to_sensor_frame(f: &Frame) -> SensorFrame {
+    SensorFrame {
+        t_ns: f.t_ns,
+        delta_r: f.delta_r,
+        acc_thigh: f.thigh_acc,
+        acc_shank: f.shank_acc,
+        q_thigh: f.thigh_q,
+        q_shank: f.shank_q,
+    }
+}
+
+/// Frames of `[start, end)` ns, aligned in time (with a margin so edges interpolate).
+fn frames_in(reader: &SessionReader, start: u64, end: u64) -> anyhow::Result<Vec<SensorFrame>> {
+    let margin = 200_000_000;
+    let mut aligner = Aligner::new(AlignOptions::default());
+    let mut out = Vec::new();
+    let mut keep = |f: Frame| {
+        if f.t_ns >= start && f.t_ns < end {
+            out.push(to_sensor_frame(&f));
+        }
+    };
+    for s in reader.samples(&Filter {
+        topics: None,
+        start_ns: Some(start.saturating_sub(margin)),
+        end_ns: Some(end.saturating_add(margin)),
+    })? {
+        aligner.push(s?, &mut keep);
+    }
+    aligner.finish(&mut keep);
+    Ok(out)
+}
+
+/// Fuses `input` into `output`. The fusion itself is in kneelog-fusion; this is the I/O.
+pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Result<FuseSummary> {
+    anyhow::ensure!(
+        input.canonicalize().ok() != output.canonicalize().ok(),
+        "the output must not be the input file"
+    );
+    let reader =
+        SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
+    let input_sha = sha256_file(input)?;
+
+    // Nominal goniometer calibration (Eq. 4): without it there is no theta_g to fuse.
+    let cal = reader
+        .metadata_record(meta::GONIOMETER_CALIBRATION)?
+        .ok_or_else(|| {
+            exit::coded(
+                exit::MISSING_INPUT,
+                format!(
+                    "{}: no `{}` metadata record: the goniometer's two-point calibration (theta1_deg, delta_r1, theta2_deg, delta_r2) is needed",
+                    input.display(),
+                    meta::GONIOMETER_CALIBRATION
+                ),
+            )
+        })?;
+    let rec = meta::GONIOMETER_CALIBRATION;
+    let calib = TwoPointCalibration {
+        theta1_deg: parse_f64(&cal, "theta1_deg", rec)?,
+        delta_r1: parse_f64(&cal, "delta_r1", rec)?,
+        theta2_deg: parse_f64(&cal, "theta2_deg", rec)?,
+        delta_r2: parse_f64(&cal, "delta_r2", rec)?,
+    };
+
+    let reference_s = reader
+        .metadata_record(meta::REFERENCE_ALIGNMENT)?
+        .and_then(|m| {
+            let s1 = parse_matrix(m.get("thigh_s")?)?;
+            let s2 = parse_matrix(m.get("shank_s")?)?;
+            Some((s1, s2))
+        });
+
+    // The windows: from the flags, else from the events.
+    let info = reader.info()?;
+    let t0 = info.start_ns.unwrap_or(0);
+    let events = kneelog_mcap::events(&reader)?;
+    let window_of = |label: &str| -> Option<(u64, u64)> {
+        let b = events
+            .iter()
+            .find(|e| e.kind == EventKind::Begin && e.label == label)?;
+        let e = events
+            .iter()
+            .find(|e| e.kind == EventKind::End && e.label == label && e.t_ns > b.t_ns)?;
+        Some((b.t_ns, e.t_ns))
+    };
+    let secs = |w: (f64, f64)| {
+        (
+            t0 + (w.0 * 1e9).round() as u64,
+            t0 + (w.1 * 1e9).round() as u64,
+        )
+    };
+    let static_w = opts
+        .static_window
+        .map(secs)
+        .or_else(|| window_of("static_stand"));
+    let flex_w = opts
+        .flexion_window
+        .map(secs)
+        .or_else(|| window_of("calibration_flexions"));
+    let Some(static_w) = static_w else {
+        return Err(exit::coded(
+            exit::ALIGNMENT,
+            "alignment failed: no static standing window (no `static_stand` begin/end in /events). \
+             Choose one by hand with --static-window FROM..TO (seconds from the session start), \
+             e.g. from `kneelog info`.",
+        ));
+    };
+    let Some(flex_w) = flex_w else {
+        return Err(exit::coded(
+            exit::ALIGNMENT,
+            "alignment failed: no calibration flexion window (no `calibration_flexions` begin/end in /events). \
+             Choose one by hand with --flexion-window FROM..TO (seconds from the session start).",
+        ));
+    };
+    let static_frames = frames_in(&reader, static_w.0, static_w.1)?;
+    let flex_frames = frames_in(&reader, flex_w.0, flex_w.1)?;
+    let mut forced = false;
+    let alignment: AlignmentResult = match pipeline::align(
+        &static_frames,
+        &flex_frames,
+        &calib,
+        &opts.params,
+    ) {
+        Ok(a) => a,
+        Err(e) if opts.force => {
+            eprintln!("warning: {e}\n  continuing because of --force");
+            forced = true;
+            static_only_alignment(&static_frames)
+        }
+        Err(e) => {
+            return Err(exit::coded(
+                exit::ALIGNMENT,
+                format!(
+                    "alignment failed: {e}\n  windows used: static {:.2}..{:.2} s, flexions {:.2}..{:.2} s from the start.\n  \
+                         Choose them by hand with --static-window / --flexion-window, or continue anyway with --force.",
+                    (static_w.0 - t0) as f64 / 1e9,
+                    (static_w.1 - t0) as f64 / 1e9,
+                    (flex_w.0 - t0) as f64 / 1e9,
+                    (flex_w.1 - t0) as f64 / 1e9
+                ),
+            ));
+        }
+    };
+
+    let mut fuser = MethodFuser::new(opts.method, &alignment, &calib, &opts.params, reference_s)
+        .context("starting the filter")?;
+
+    let mut w = SessionWriter::create(output, WriterOptions::default())
+        .with_context(|| format!("creating {}", output.display()))?;
+    for (name, fields) in reader.metadata()? {
+        if name != meta::FUSION {
+            w.write_metadata(&name, &fields)?;
+        }
+    }
+    let mut fusion_meta = BTreeMap::new();
+    fusion_meta.insert("software_version".into(), env!("CARGO_PKG_VERSION").into());
+    fusion_meta.insert("method".into(), opts.method.as_str().into());
+    fusion_meta.insert(
+        "params".into(),
+        opts.params
+            .to_toml_string()
+            .context("serialising parameters")?,
+    );
+    fusion_meta.insert("input_sha256".into(), input_sha);
+    fusion_meta.insert(
+        "static_window_ns".into(),
+        format!("{}..{}", static_w.0, static_w.1),
+    );
+    fusion_meta.insert(
+        "flexion_window_ns".into(),
+        format!("{}..{}", flex_w.0, flex_w.1),
+    );
+    fusion_meta.insert(
+        "thigh_rotation".into(),
+        format_matrix(&alignment.thigh.rotation),
+    );
+    fusion_meta.insert(
+        "shank_rotation".into(),
+        format_matrix(&alignment.shank.rotation),
+    );
+    fusion_meta.insert("forced".into(), forced.to_string());
+    w.write_metadata(meta::FUSION, &fusion_meta)?;
+    // Attachments travel with the session (one at a time: they may be large).
+    for a in reader.attachments() {
+        let data = reader
+            .attachment_data(a)
+            .with_context(|| format!("reading attachment `{}`", a.name))?;
+        w.write_attachment(&a.name, &a.media_type, a.log_time_ns, &data)?;
+    }
+
+    let mut sink = DerivedWriter {
+        s_thigh: reference_s.map(|s| s.0),
+    };
+    sink.alignment(
+        &mut w,
+        &alignment,
+        reference_s.as_ref(),
+        flex_w.1,
+        (static_w, flex_w),
+    )?;
+
+    let mut summary = FuseSummary::default();
+    let mut aligner = Aligner::new(AlignOptions::default());
+    let mut pending: Vec<Frame> = Vec::new();
+    // A smoothing method emits frames late: the inputs wait here until their output comes.
+    let mut inputs: VecDeque<SensorFrame> = VecDeque::new();
+    let mut outputs: Vec<FusedFrame> = Vec::new();
+    let emit = |w: &mut SessionWriter<_>,
+                inputs: &mut VecDeque<SensorFrame>,
+                outputs: &mut Vec<FusedFrame>,
+                sink: &mut DerivedWriter|
+     -> anyhow::Result<()> {
+        for out in outputs.drain(..) {
+            let input = inputs
+                .pop_front()
+                .filter(|i| i.t_ns == out.t_ns)
+                .ok_or_else(|| {
+                    anyhow::anyhow!("internal: fused frame {} ns has no input", out.t_ns)
+                })?;
+            sink.frame(w, &input, &out)?;
+        }
+        Ok(())
+    };
+    for m in reader.messages(&Filter::default())? {
+        let m = m?;
+        if derived::ALL.contains(&m.channel.topic.as_str()) {
+            summary.replaced += 1;
+            continue;
+        }
+        w.write_raw(&m.channel, m.log_time_ns, m.publish_time_ns, &m.data)?;
+        summary.copied += 1;
+        if let Some(s) = kneelog_mcap::decode_sample(&m)? {
+            aligner.push(s, &mut |f| pending.push(f));
+        }
+        for f in pending.drain(..) {
+            let input = to_sensor_frame(&f);
+            inputs.push_back(input);
+            fuser.push(&input, &mut outputs);
+            summary.frames += 1;
+        }
+        emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
+    }
+    aligner.finish(&mut |f| pending.push(f));
+    for f in pending.drain(..) {
+        let input = to_sensor_frame(&f);
+        inputs.push_back(input);
+        fuser.push(&input, &mut outputs);
+        summary.frames += 1;
+    }
+    let last_health = fuser.finish(&mut outputs);
+    emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
+    if let Some(h) = last_health {
+        sink.health(&mut w, &h)?;
+    }
+    summary.gated = fuser.gated();
+    w.finish().context("finishing the output")?;
+    Ok(summary)
+}
+
+/// Sensor-to-segment rotations from the static step alone (Eq. 5), alpha = 0: the
+/// `--force` fallback when the flexion step cannot be trusted.
+fn static_only_alignment(static_frames: &[SensorFrame]) -> AlignmentResult {
+    let mean = |pick: fn(&SensorFrame) -> Option<[f64; 3]>| -> Option<Vector3<f64>> {
+        let mut sum = Vector3::zeros();
+        let mut n = 0usize;
+        for v in static_frames.iter().filter_map(pick) {
+            if v.iter().all(|x| x.is_finite()) {
+                sum += Vector3::from(v);
+                n += 1;
+            }
+        }
+        (n > 0 && sum.norm() > 0.0).then(|| sum / n as f64)
+    };
+    let rot = |m: Option<Vector3<f64>>| {
+        m.map_or_else(Matrix3::identity, |v| {
+            let (b, g) = hinge::static_angles(&v);
+            hinge::rs(b, g)
+        })
+    };
+    AlignmentResult::from_rotations(rot(mean(|f| f.acc_thigh)), rot(mean(|f| f.acc_shank)))
+}
+
+/// Orientation of the thigh segment in the world: from the reference IMU when present,
+/// otherwise its inclination from the aligned thigh accelerometer (sagittal plane).
+fn thigh_pose(
+    q_thigh: Option<[f64; 4]>,
+    s_thigh: Option<&Matrix3<f64>>,
+    acc_segment: Option<[f64; 3]>,
+) -> Option<Matrix3<f64>> {
+    if let (Some(q), Some(s)) = (q_thigh, s_thigh)
+        && let Some(r) = hinge::quat_to_matrix(&q)
+    {
+        return Some(r * s.transpose());
+    }
+    let a = acc_segment?;
+    let phi = a[1].atan2(a[0]);
+    // Standing segment axes in world coordinates (docs/fusion.md): x_i up, y_i forward, z_i left.
+    let m0 = Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0);
+    Some(m0 * rz(-phi))
+}
+
+/// Active rotation about z (the knee axis) by `a` radians.
+fn rz(a: f64) -> Matrix3<f64> {
+    let (s, c) = a.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+}
+
+fn quaternion(m: &Matrix3<f64>) -> schema::Quaternion {
+    let q = UnitQuaternion::from_matrix(m);
+    schema::Quaternion {
+        w: q.w,
+        x: q.i,
+        y: q.j,
+        z: q.k,
+    }
+}
+
+/// Turns the fusion's outputs into derived channel messages.
+struct DerivedWriter {
+    s_thigh: Option<Matrix3<f64>>,
+}
+
+impl DerivedWriter {
+    fn alignment<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+        a: &AlignmentResult,
+        reference_s: Option<&(Matrix3<f64>, Matrix3<f64>)>,
+        t_ns: u64,
+        windows: ((u64, u64), (u64, u64)),
+    ) -> anyhow::Result<()> {
+        let seg = |name: &str,
+                   s: &kneelog_fusion::alignment::SegmentAlignment,
+                   refs: Option<&Matrix3<f64>>| {
+            schema::SegmentAlignment {
+                segment: name.into(),
+                alpha_deg: s.alpha_deg,
+                beta_deg: s.beta_deg,
+                gamma_deg: s.gamma_deg,
+                rotation: s.rotation.transpose().as_slice().to_vec(),
+                mis_s: refs.map_or(f64::NAN, |r| metrics::mis_s(&s.rotation, r)),
+                mis_s_identity: refs.map_or(f64::NAN, |r| metrics::mis_s(&Matrix3::identity(), r)),
+            }
+        };
+        let msg = schema::Alignment {
+            timestamp: Some(schema::timestamp_from_ns(t_ns)),
+            segments: vec![
+                seg("thigh", &a.thigh, reference_s.map(|r| &r.0)),
+                seg("shank", &a.shank, reference_s.map(|r| &r.1)),
+            ],
+            residual_rms: a.residual_rms_mps2,
+            alpha1_sd_deg: a.alpha1_sd_deg,
+            alpha2_sd_deg: a.alpha2_sd_deg,
+            static_start_ns: windows.0.0,
+            static_end_ns: windows.0.1,
+            flexion_start_ns: windows.1.0,
+            flexion_end_ns: windows.1.1,
+        };
+        w.write(derived::ALIGNMENT, t_ns, &msg)?;
+        Ok(())
+    }
+
+    fn frame<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+        input: &SensorFrame,
+        out: &FusedFrame,
+    ) -> anyhow::Result<()> {
+        let t = out.t_ns;
+        let ts = Some(schema::timestamp_from_ns(t));
+        let angle = |v: Option<f64>| schema::KneeAngle {
+            timestamp: ts,
+            degrees: v.unwrap_or(f64::NAN),
+            valid: v.is_some(),
+        };
+        w.write(derived::THETA_HY, t, &angle(out.theta_hy_deg))?;
+        w.write(derived::THETA_G, t, &angle(out.theta_g_deg))?;
+        w.write(derived::THETA_ACC, t, &angle(out.theta_acc_deg))?;
+        if out.theta_r_deg.is_some() || input.q_thigh.is_some() {
+            w.write(derived::THETA_R, t, &angle(out.theta_r_deg))?;
+        }
+        let c = &out.calibration;
+        w.write(
+            derived::CALIBRATION,
+            t,
+            &schema::Calibration {
+                timestamp: ts,
+                c1: c.c1,
+                c2: c.c2,
+                p11: c.p[0][0],
+                p12: c.p[0][1],
+                p22: c.p[1][1],
+            },
+        )?;
+        if let Some(i) = &out.innovation {
+            w.write(
+                derived::INNOVATION,
+                t,
+                &schema::Innovation {
+                    timestamp: ts,
+                    zeta_x: i.zeta[0],
+                    zeta_y: i.zeta[1],
+                    zeta_z: i.zeta[2],
+                    s_xx: i.s[0][0],
+                    s_xy: i.s[0][1],
+                    s_yy: i.s[1][1],
+                    nis: i.nis,
+                    r_used: i.r_used,
+                    gated: i.gated,
+                    norm_difference: i.norm_difference,
+                },
+            )?;
+        }
+        if let Some(h) = &out.health {
+            self.health(w, h)?;
+        }
+        if let (Some(th), Some(thigh)) = (
+            out.theta_hy_deg,
+            thigh_pose(input.q_thigh, self.s_thigh.as_ref(), out.acc_thigh_segment),
+        ) {
+            let tf = |parent: &str, child: &str, r: &Matrix3<f64>| schema::FrameTransform {
+                timestamp: ts,
+                parent_frame_id: parent.into(),
+                child_frame_id: child.into(),
+                translation: Some(schema::Vector3::default()),
+                rotation: Some(quaternion(r)),
+            };
+            w.write(derived::SEGMENTS, t, &tf("world", "thigh", &thigh))?;
+            w.write(
+                derived::SEGMENTS,
+                t,
+                &tf("thigh", "shank", &rz(th.to_radians())),
+            )?;
+        }
+        Ok(())
+    }
+
+    fn health<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+        h: &HealthReport,
+    ) -> anyhow::Result<()> {
+        if let Some(f) = &h.figures {
+            let t = h.t_end_ns;
+            w.write(
+                derived::MISALIGNMENT,
+                t,
+                &schema::Misalignment {
+                    timestamp: Some(schema::timestamp_from_ns(t)),
+                    value: f.value,
+                    tilt_deg: f.tilt_deg,
+                    frames: h.frames,
+                },
+            )?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn windows_parse_and_reject_nonsense() {
+        assert_eq!(parse_window("2.5..11"), Ok((2.5, 11.0)));
+        assert!(parse_window("11..2").is_err());
+        assert!(parse_window("a..b").is_err());
+        assert!(parse_window("5").is_err());
+    }
+
+    #[test]
+    fn matrices_parse_row_major() {
+        let m = parse_matrix("1,2,3,4,5,6,7,8,9").expect("parses");
+        assert_eq!(m[(0, 1)], 2.0);
+        assert_eq!(m[(1, 0)], 4.0);
+        assert_eq!(parse_matrix(&format_matrix(&m)), Some(m));
+        assert!(parse_matrix("1,2,3").is_none());
+        assert!(parse_matrix("1,2,3,4,5,6,7,8,NaN").is_none());
+    }
 }

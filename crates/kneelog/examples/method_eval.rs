@@ -1,0 +1,298 @@
+//! Compares `--method tognetti2015` and `--method kneelog` on raw simulated sessions:
+//! per-trial RMSE of theta_hy against the reference-IMU angle theta_r.
+//!
+//! `cargo run --release -p kneelog --example method_eval -- [params.toml] s1.raw.mcap ...`
+//! (a `.toml` argument replaces the default parameters of both methods).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use kneelog_fusion::goniometer::TwoPointCalibration;
+use kneelog_fusion::method::{Method, MethodFuser};
+use kneelog_fusion::params::Params;
+use kneelog_fusion::pipeline::{self, FusedFrame, SensorFrame};
+use kneelog_mcap::{AlignOptions, Aligner, EventKind, Filter, Frame, SessionReader, meta};
+use nalgebra::Matrix3;
+use rayon::prelude::*;
+
+fn to_sensor_frame(f: &Frame) -> SensorFrame {
+    SensorFrame {
+        t_ns: f.t_ns,
+        delta_r: f.delta_r,
+        acc_thigh: f.thigh_acc,
+        acc_shank: f.shank_acc,
+        q_thigh: f.thigh_q,
+        q_shank: f.shank_q,
+    }
+}
+
+fn all_frames(reader: &SessionReader) -> anyhow::Result<Vec<SensorFrame>> {
+    let mut aligner = Aligner::new(AlignOptions::default());
+    let mut out = Vec::new();
+    for s in reader.samples(&Filter::default())? {
+        aligner.push(s?, &mut |f: Frame| out.push(to_sensor_frame(&f)));
+    }
+    aligner.finish(&mut |f: Frame| out.push(to_sensor_frame(&f)));
+    Ok(out)
+}
+
+fn parse_matrix(s: &str) -> Option<Matrix3<f64>> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .ok()?;
+    (v.len() == 9).then(|| Matrix3::from_row_slice(&v))
+}
+
+struct Session {
+    trials: Vec<(String, u64, u64)>,
+    /// Per trial: (method -> RMSE).
+    rmse: Vec<[f64; 3]>,
+}
+
+fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
+    let reader =
+        SessionReader::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let cal = reader
+        .metadata_record(meta::GONIOMETER_CALIBRATION)?
+        .context("no goniometer calibration")?;
+    let num = |k: &str| -> anyhow::Result<f64> {
+        Ok(cal
+            .get(k)
+            .context("calibration field")?
+            .trim()
+            .parse::<f64>()?)
+    };
+    let calib = TwoPointCalibration {
+        theta1_deg: num("theta1_deg")?,
+        delta_r1: num("delta_r1")?,
+        theta2_deg: num("theta2_deg")?,
+        delta_r2: num("delta_r2")?,
+    };
+    let reference_s = reader
+        .metadata_record(meta::REFERENCE_ALIGNMENT)?
+        .and_then(|m| {
+            Some((
+                parse_matrix(m.get("thigh_s")?)?,
+                parse_matrix(m.get("shank_s")?)?,
+            ))
+        });
+    let events = kneelog_mcap::events(&reader)?;
+    let window_of = |label: &str| -> Option<(u64, u64)> {
+        let b = events
+            .iter()
+            .find(|e| e.kind == EventKind::Begin && e.label == label)?;
+        let e = events
+            .iter()
+            .find(|e| e.kind == EventKind::End && e.label == label && e.t_ns > b.t_ns)?;
+        Some((b.t_ns, e.t_ns))
+    };
+    let mut trials: Vec<(String, u64, u64)> = events
+        .iter()
+        .filter(|e| e.kind == EventKind::Begin && e.label.starts_with("trial:"))
+        .filter_map(|e| window_of(&e.label).map(|w| (e.label.clone(), w.0, w.1)))
+        .collect();
+    trials.sort_by_key(|t| t.1);
+    let frames = all_frames(&reader)?;
+    let sw = window_of("static_stand").context("static window")?;
+    let fw = window_of("calibration_flexions").context("flexion window")?;
+    let in_w = |w: (u64, u64)| -> Vec<SensorFrame> {
+        frames
+            .iter()
+            .filter(|f| f.t_ns >= w.0 && f.t_ns < w.1)
+            .copied()
+            .collect()
+    };
+    let alignment = pipeline::align(&in_w(sw), &in_w(fw), &calib, params)?;
+    if std::env::var("ORACLE").is_ok() {
+        oracle(&frames, &calib, &alignment, reference_s, params, &trials)?;
+    }
+    let mut rmse = vec![[0.0; 3]; trials.len()];
+    for (mi, method) in [Method::Tognetti2015, Method::Kneelog]
+        .into_iter()
+        .enumerate()
+    {
+        let mut fuser = MethodFuser::new(method, &alignment, &calib, params, reference_s)?;
+        let mut out: Vec<FusedFrame> = Vec::with_capacity(frames.len());
+        for f in &frames {
+            fuser.push(f, &mut out);
+        }
+        fuser.finish(&mut out);
+        if let (MethodFuser::Kneelog(k), true) = (&fuser, std::env::var("STATE").is_ok()) {
+            let x = k.forward_state();
+            let truth = reader
+                .metadata()?
+                .into_iter()
+                .flat_map(|(_, m)| m.into_iter())
+                .filter(|(k, _)| k.starts_with("gonio_"))
+                .map(|(k, v)| format!("{k}={v}"))
+                .collect::<Vec<_>>()
+                .join(" ");
+            eprintln!(
+                "{}: final x = {:.4?}  truth: {truth}",
+                path.display(),
+                x.as_slice()
+            );
+        }
+        anyhow::ensure!(
+            out.len() == frames.len(),
+            "{method}: {} frames out of {}",
+            out.len(),
+            frames.len()
+        );
+        for (a, b) in out.iter().zip(&frames) {
+            anyhow::ensure!(a.t_ns == b.t_ns, "{method}: frame order changed");
+        }
+        let mut acc = vec![(0.0f64, 0usize, 0.0f64); trials.len()];
+        for o in &out {
+            if let Some(ti) = trials.iter().position(|t| o.t_ns >= t.1 && o.t_ns < t.2) {
+                if let (Some(h), Some(r)) = (o.theta_hy_deg, o.theta_r_deg) {
+                    acc[ti].0 += (h - r).powi(2);
+                    acc[ti].1 += 1;
+                }
+                if let (0, Some(g), Some(r)) = (mi, o.theta_g_deg, o.theta_r_deg) {
+                    acc[ti].2 += (g - r).powi(2);
+                }
+            }
+        }
+        for (ti, a) in acc.iter().enumerate() {
+            rmse[ti][mi] = (a.0 / a.1.max(1) as f64).sqrt();
+            if mi == 0 {
+                rmse[ti][2] = (a.2 / a.1.max(1) as f64).sqrt();
+            }
+        }
+    }
+    Ok(Session { trials, rmse })
+}
+
+fn main() -> anyhow::Result<()> {
+    let mut params = Params::default();
+    let mut files: Vec<PathBuf> = Vec::new();
+    for a in std::env::args().skip(1) {
+        if a.ends_with(".toml") {
+            params = Params::from_toml_str(&std::fs::read_to_string(&a)?)?;
+        } else {
+            files.push(a.into());
+        }
+    }
+    anyhow::ensure!(
+        !files.is_empty(),
+        "usage: method_eval [params.toml] SESSION.raw.mcap..."
+    );
+    let results: Vec<anyhow::Result<Session>> =
+        files.par_iter().map(|f| eval(f, &params)).collect();
+    // trial -> per method list of RMSEs over subjects
+    let mut table: BTreeMap<(u64, String), Vec<[f64; 3]>> = BTreeMap::new();
+    let mut order: Vec<String> = Vec::new();
+    for (f, r) in files.iter().zip(results) {
+        let s = r.with_context(|| format!("{}", f.display()))?;
+        print!(
+            "{:>24}",
+            f.file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().into())
+        );
+        for (t, v) in s.trials.iter().zip(&s.rmse) {
+            print!(
+                "  {}: {:.2}/{:.2}",
+                t.0.trim_start_matches("trial:"),
+                v[0],
+                v[1]
+            );
+            if !order.contains(&t.0) {
+                order.push(t.0.clone());
+            }
+            let i = order.iter().position(|o| o == &t.0).unwrap_or(0) as u64;
+            table.entry((i, t.0.clone())).or_default().push(*v);
+        }
+        println!();
+    }
+    println!(
+        "\n| method | {} | mean |",
+        order
+            .iter()
+            .map(|o| o.trim_start_matches("trial:"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
+    for (mi, name) in ["tognetti2015 (hy)", "kneelog (hy)", "goniometer g"]
+        .iter()
+        .enumerate()
+    {
+        let means: Vec<f64> = table
+            .values()
+            .map(|v| v.iter().map(|x| x[mi]).sum::<f64>() / v.len() as f64)
+            .collect();
+        let mean = means.iter().sum::<f64>() / means.len().max(1) as f64;
+        println!(
+            "| {name} | {} | {mean:.2} |",
+            means
+                .iter()
+                .map(|m| format!("{m:.2}"))
+                .collect::<Vec<_>>()
+                .join(" | ")
+        );
+    }
+    let worst = table
+        .values()
+        .flat_map(|v| v.iter().map(|x| x[1] - x[0]))
+        .fold(f64::NEG_INFINITY, f64::max);
+    println!("worst per-subject-trial (kneelog - paper): {worst:+.2} deg");
+    Ok(())
+}
+
+/// Least-squares floor of regressor sets per trial (diagnostic).
+fn oracle(
+    frames: &[SensorFrame],
+    calib: &TwoPointCalibration,
+    alignment: &pipeline::AlignmentResult,
+    reference_s: Option<(Matrix3<f64>, Matrix3<f64>)>,
+    params: &Params,
+    trials: &[(String, u64, u64)],
+) -> anyhow::Result<()> {
+    let mut p = params.clone();
+    p.kneelog.smoother = false;
+    let mut fuser = kneelog_fusion::KneelogFuser::new(alignment, calib, &p, reference_s)?;
+    let mut rows: Vec<(u64, [f64; kneelog_fusion::method::N_STATES], f64)> = Vec::new();
+    let mut out = Vec::new();
+    for f in frames {
+        fuser.push(f, &mut out);
+        for o in out.drain(..) {
+            if let (Some(phi), Some(r)) = (fuser.last_regressor(o.t_ns), o.theta_r_deg) {
+                rows.push((o.t_ns, phi, r));
+            }
+        }
+    }
+    let sets: [(&str, &[usize]); 5] = [
+        ("c1c2", &[0, 1]),
+        ("+h", &[0, 1, 2]),
+        ("+h+k", &[0, 1, 2, 3]),
+        ("+h+k+a", &[0, 1, 2, 3, 4]),
+        ("+k+a", &[0, 1, 3, 4]),
+    ];
+    for t in trials {
+        let sel: Vec<_> = rows.iter().filter(|r| r.0 >= t.1 && r.0 < t.2).collect();
+        print!("  oracle {:>16}", t.0);
+        for (name, idx) in sets {
+            let n = idx.len();
+            let mut a = nalgebra::DMatrix::<f64>::zeros(sel.len(), n);
+            let mut b = nalgebra::DVector::<f64>::zeros(sel.len());
+            for (i, r) in sel.iter().enumerate() {
+                for (j, &k) in idx.iter().enumerate() {
+                    a[(i, j)] = r.1[k];
+                }
+                b[i] = r.2;
+            }
+            let x = a
+                .clone()
+                .svd(true, true)
+                .solve(&b, 1e-12)
+                .map_err(anyhow::Error::msg)?;
+            let res = (&a * &x - &b).norm() / (sel.len().max(1) as f64).sqrt();
+            print!("  {name}: {res:.2}");
+        }
+        println!();
+    }
+    Ok(())
+}

@@ -1,0 +1,176 @@
+//! `kneelog record import ...`: sessions from files that existing hardware produces.
+
+use std::collections::BTreeMap;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use kneelog_ingest::csv::{self, CsvOptions};
+use kneelog_ingest::gonio_synth::GonioSynth;
+use kneelog_ingest::xsens::{self, XsensOptions};
+use kneelog_mcap::{SessionWriter, WriterOptions, meta};
+
+/// File formats that can be imported.
+#[derive(Debug, clap::Subcommand)]
+pub enum ImportCommand {
+    /// CSV v1 (docs/format.md).
+    Csv(CsvArgs),
+    /// Xsens MT Manager text exports, one per sensor (docs/protocol.md, "Xsens import").
+    Xsens(XsensArgs),
+}
+
+/// Options shared by the importers.
+#[derive(Debug, clap::Args)]
+pub struct Common {
+    /// Output MCAP file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Goniometer two-point calibration `0:<dR at 0 deg>,90:<dR at 90 deg>` (overrides the
+    /// file's).
+    #[arg(long, value_parser = kneelog_ingest::parse_gonio_cal)]
+    pub gonio_cal: Option<(f64, f64, f64, f64)>,
+    /// Synthesise the goniometer from the reference angle with the simulator's textile
+    /// model (off by default; the session then says `synthetic_goniometer = true`).
+    #[arg(long)]
+    pub synth_goniometer: bool,
+    /// Simulated subject (1..5) whose goniometer parameters the synthesis uses.
+    #[arg(long, default_value_t = 1)]
+    pub synth_subject: u32,
+    /// Seed of the synthetic goniometer's noise (default: the subject's own).
+    #[arg(long)]
+    pub synth_seed: Option<u64>,
+}
+
+/// Arguments of `kneelog record import csv`.
+#[derive(Debug, clap::Args)]
+pub struct CsvArgs {
+    /// Input CSV file.
+    pub file: PathBuf,
+    /// Shared options.
+    #[command(flatten)]
+    pub common: Common,
+}
+
+/// Arguments of `kneelog record import xsens`.
+#[derive(Debug, clap::Args)]
+pub struct XsensArgs {
+    /// Export of the thigh sensor.
+    #[arg(long)]
+    pub thigh: PathBuf,
+    /// Export of the shank sensor.
+    #[arg(long)]
+    pub shank: PathBuf,
+    /// A goniometer recorded alongside: CSV with `gonio_delta_r` and `PacketCounter` or `t_s`.
+    #[arg(long)]
+    pub goniometer: Option<PathBuf>,
+    /// Subject identifier.
+    #[arg(long, default_value = "unknown")]
+    pub subject: String,
+    /// Instrumented side, `left` or `right`.
+    #[arg(long, default_value = "right", value_parser = ["left", "right"])]
+    pub side: String,
+    /// Protocol name.
+    #[arg(long, default_value = "xsens")]
+    pub protocol: String,
+    /// Shared options.
+    #[command(flatten)]
+    pub common: Common,
+}
+
+fn synth(c: &Common) -> anyhow::Result<Option<GonioSynth>> {
+    Ok(if c.synth_goniometer {
+        Some(GonioSynth::new(c.synth_subject, c.synth_seed)?)
+    } else {
+        None
+    })
+}
+
+/// Writes into `out` through `f`; removes the half-written file when `f` fails.
+fn write_session<T>(
+    out: &Path,
+    f: impl FnOnce(&mut SessionWriter<std::io::BufWriter<std::fs::File>>) -> anyhow::Result<T>,
+) -> anyhow::Result<T> {
+    let mut w = SessionWriter::create(out, WriterOptions::default())
+        .with_context(|| format!("creating {}", out.display()))?;
+    match f(&mut w) {
+        Ok(v) => {
+            w.finish().context("finishing the MCAP file")?;
+            Ok(v)
+        }
+        Err(e) => {
+            drop(w);
+            let _ = std::fs::remove_file(out);
+            Err(e)
+        }
+    }
+}
+
+/// Runs `kneelog record import ...`.
+pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
+    match cmd {
+        ImportCommand::Csv(a) => {
+            let file = std::fs::File::open(&a.file)
+                .with_context(|| format!("opening {}", a.file.display()))?;
+            let opts = CsvOptions {
+                gonio_cal: a.common.gonio_cal,
+                synth: synth(&a.common)?,
+            };
+            let label = a.file.display().to_string();
+            let r = write_session(&a.common.output, |w| {
+                Ok(csv::import(BufReader::new(file), &label, w, opts)?)
+            })?;
+            eprintln!(
+                "kneelog: wrote {} ({} rows, {} samples)",
+                a.common.output.display(),
+                r.rows,
+                r.samples
+            );
+        }
+        ImportCommand::Xsens(a) => {
+            let thigh = xsens::read(&a.thigh)?;
+            let shank = xsens::read(&a.shank)?;
+            let mut session = BTreeMap::new();
+            session.insert(meta::session::SUBJECT.to_string(), a.subject.clone());
+            session.insert(meta::session::SIDE.to_string(), a.side.clone());
+            session.insert(meta::session::PROTOCOL.to_string(), a.protocol.clone());
+            let goniometer = match &a.goniometer {
+                None => None,
+                Some(p) => {
+                    let text = std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?;
+                    Some(xsens::read_goniometer_csv(
+                        &text,
+                        &p.display().to_string(),
+                        thigh.report.rate_hz,
+                        a.common.gonio_cal,
+                    )?)
+                }
+            };
+            if goniometer.is_none() && !a.common.synth_goniometer {
+                eprintln!(
+                    "kneelog: note: no --goniometer and no --synth-goniometer: the session has no /goniometer channel"
+                );
+            }
+            let opts = XsensOptions {
+                session,
+                goniometer,
+                synth: synth(&a.common)?,
+            };
+            let r = write_session(&a.common.output, |w| {
+                Ok(xsens::import(&thigh, &shank, w, opts)?)
+            })?;
+            for l in r.lines() {
+                eprintln!("kneelog: {l}");
+            }
+            eprintln!(
+                "kneelog: wrote {} ({} samples, {} reference angles, {} goniometer samples)",
+                a.common.output.display(),
+                r.samples,
+                r.reference_angles,
+                r.goniometer_samples
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,167 @@
+//! `kneelog record udp`: record live devices speaking the datagram protocol of
+//! docs/protocol.md into a session file. Ctrl-C or SIGTERM finishes the file properly.
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::Context;
+use kneelog_ingest::recorder::{Recorder, RecorderOptions};
+use kneelog_ingest::udp::{self, LoopOptions};
+use kneelog_mcap::{SessionWriter, WriterOptions, meta};
+
+/// Arguments of `kneelog record udp`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Address to listen on; loopback unless another address is given explicitly.
+    #[arg(long, default_value = "127.0.0.1:7447")]
+    pub bind: SocketAddr,
+    /// Output MCAP file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Stream to the live viewer while recording (needs kneelog-rerun's live sink).
+    #[arg(long)]
+    pub view: bool,
+    /// Subject identifier written into `kneelog.session`.
+    #[arg(long, default_value = "unknown")]
+    pub subject: String,
+    /// Instrumented side, `left` or `right`.
+    #[arg(long, default_value = "right", value_parser = ["left", "right"])]
+    pub side: String,
+    /// Protocol name written into `kneelog.session`.
+    #[arg(long, default_value = "live")]
+    pub protocol: String,
+    /// Nominal sampling rate of the devices, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    pub rate_hz: f64,
+    /// Goniometer two-point calibration, `0:<dR at 0 deg>,90:<dR at 90 deg>`.
+    #[arg(long, value_parser = kneelog_ingest::parse_gonio_cal)]
+    pub gonio_cal: Option<(f64, f64, f64, f64)>,
+    /// How long a packet waits for a missing earlier one, ms.
+    #[arg(long, default_value_t = 200)]
+    pub reorder_ms: u64,
+    /// UDP receive buffer to ask the kernel for, bytes.
+    #[arg(long, default_value_t = 8 << 20)]
+    pub recv_buffer: usize,
+    /// Stop after this long (e.g. `90s`, `2h`).
+    #[arg(long, value_parser = super::record::parse_duration_s)]
+    pub duration: Option<f64>,
+    /// Stop once nothing has arrived for this long, after the first packet (e.g. `3s`).
+    #[arg(long, value_parser = super::record::parse_duration_s)]
+    pub idle_stop: Option<f64>,
+    /// No status line.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// Runs `kneelog record udp`.
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    if a.view {
+        eprintln!(
+            "kneelog: --view: live view needs a streaming sink in crates/kneelog-rerun, which \
+             this build does not have yet; recording without it (show the file afterwards with \
+             `kneelog view {}`)",
+            a.output.display()
+        );
+    }
+    if !(a.rate_hz.is_finite() && a.rate_hz > 0.0) {
+        anyhow::bail!("--rate-hz must be a positive number");
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("installing the Ctrl-C / SIGTERM handler")?;
+    }
+    let (socket, granted) =
+        udp::bind(a.bind, a.recv_buffer).with_context(|| format!("binding {}", a.bind))?;
+    let local = socket.local_addr()?;
+    let writer = SessionWriter::create(&a.output, WriterOptions::default())
+        .with_context(|| format!("creating {}", a.output.display()))?;
+    let mut session = BTreeMap::new();
+    session.insert(meta::session::SUBJECT.to_string(), a.subject.clone());
+    session.insert(meta::session::SIDE.to_string(), a.side.clone());
+    session.insert(meta::session::PROTOCOL.to_string(), a.protocol.clone());
+    session.insert(
+        meta::session::NOMINAL_RATE_HZ.to_string(),
+        format!("{:?}", a.rate_hz),
+    );
+    session.insert(meta::session::SOURCE.to_string(), "udp".to_string());
+    session.insert(
+        meta::session::SYNTHETIC_GONIOMETER.to_string(),
+        "false".to_string(),
+    );
+    let opts = RecorderOptions {
+        reorder_window_ns: a.reorder_ms * 1_000_000,
+        session,
+        gonio_calibration: a.gonio_cal,
+        ..RecorderOptions::default()
+    };
+    let recorder = Recorder::new(writer, opts)?;
+    // Tests and scripts read this line to learn the port when binding port 0.
+    eprintln!(
+        "kneelog: recording on {local} (receive buffer {granted} bytes) into {}",
+        a.output.display()
+    );
+    let loop_opts = LoopOptions {
+        duration: a.duration.map(Duration::from_secs_f64),
+        idle_stop: a.idle_stop.map(Duration::from_secs_f64),
+        ..LoopOptions::default()
+    };
+    let tty = std::io::stderr().is_terminal();
+    let out_path = a.output.clone();
+    let quiet = a.quiet;
+    let report = udp::record(socket, recorder, &stop, &loop_opts, |s| {
+        if quiet {
+            return;
+        }
+        let size = std::fs::metadata(&out_path).map(|m| m.len()).unwrap_or(0);
+        let line = format!(
+            "{:>7.1} s  {:>7.0} pkt/s  {:>7.0} samples/s  missing {}  dup {}  late {}  malformed {}  foreign {}  buffered {}  file {:.2} MB",
+            s.elapsed.as_secs_f64(),
+            s.datagram_rate,
+            s.sample_rate,
+            s.counts.missing(),
+            s.counts.duplicates(),
+            s.counts.late(),
+            s.counts.malformed,
+            s.counts.foreign,
+            s.buffered,
+            size as f64 / 1e6
+        );
+        if tty {
+            eprint!("\r{line}\x1b[K");
+        } else {
+            eprintln!("{line}");
+        }
+    })?;
+    if tty && !quiet {
+        eprintln!();
+    }
+    eprintln!(
+        "kneelog: wrote {} ({} samples; {})",
+        a.output.display(),
+        report.counts.samples_written,
+        report.counts.summary_line()
+    );
+    for c in &report.clocks {
+        eprintln!(
+            "  clock domain {}{}: offset {:.3} ms, drift {:.2} ppm ({} packets)",
+            c.domain,
+            if Some(c.domain) == report.master_domain {
+                " (master)"
+            } else {
+                ""
+            },
+            c.offset_ns * 1e-6,
+            c.drift_ppm,
+            c.points
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
