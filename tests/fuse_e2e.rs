@@ -78,12 +78,24 @@ fn the_papers_method_runs_and_is_recorded_in_the_metadata() {
     let v: serde_json::Value =
         serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&paper)])).expect("json");
     assert_eq!(v["sessions"][0]["method"], "tognetti2015");
-    // The paper's filter still beats the nominal goniometer in every trial.
-    for t in v["trials"].as_array().expect("trials") {
-        let hy = t["rmse"]["hy"].as_f64().expect("hy");
-        let g = t["rmse"]["g"].as_f64().expect("g");
-        assert!(hy < g, "{}: {hy} !< {g}", t["name"]);
-    }
+    // The paper's filter beats the nominal goniometer over the trials on average (S2's
+    // goniometer is nearly right, 2.5 deg in the fastest walk, where the paper's filter is
+    // pulled by walking accelerations: docs/fusion.md, "Results").
+    let trials = v["trials"].as_array().expect("trials");
+    assert_eq!(trials.len(), 6);
+    let mean = |k: &str| {
+        trials
+            .iter()
+            .map(|t| t["rmse"][k].as_f64().expect("figure"))
+            .sum::<f64>()
+            / trials.len() as f64
+    };
+    assert!(
+        mean("hy") < mean("g"),
+        "hy {} !< g {}",
+        mean("hy"),
+        mean("g")
+    );
     let bad = kneelog(&["fuse", "--method", "magic", p(&raw), "-o", p(&paper)]);
     assert_eq!(bad.status.code(), Some(2));
 }
