@@ -15,11 +15,12 @@ use kneelog_tests::{kneelog, repo_root};
 /// Writes a 20 s, 100 Hz session: flexions 0-60 deg, consistent accelerations, events, and
 /// (when `fused`) a /fusion/theta_hy channel.
 fn write_session(path: &Path, fused: bool) {
-    let mut w = SessionWriter::create(path, WriterOptions::default()).unwrap();
+    let mut w = SessionWriter::create(path, WriterOptions::default()).expect("test setup");
     let mut meta = BTreeMap::new();
     meta.insert("subject".to_owned(), "e2e".to_owned());
     meta.insert("height_m".to_owned(), "1.80".to_owned());
-    w.write_metadata("kneelog.session", &meta).unwrap();
+    w.write_metadata("kneelog.session", &meta)
+        .expect("test setup");
     let t0 = 1_700_000_000_000_000_000_u64;
     for i in 0..2000_u64 {
         let t = t0 + i * 10_000_000;
@@ -36,7 +37,7 @@ fn write_session(path: &Path, fused: bool) {
                 ..Default::default()
             },
         )
-        .unwrap();
+        .expect("test setup");
         w.write(
             topics::THIGH_ACCEL,
             t,
@@ -48,7 +49,7 @@ fn write_session(path: &Path, fused: bool) {
                 sequence: i,
             },
         )
-        .unwrap();
+        .expect("test setup");
         w.write(
             topics::SHANK_ACCEL,
             t,
@@ -60,7 +61,7 @@ fn write_session(path: &Path, fused: bool) {
                 sequence: i,
             },
         )
-        .unwrap();
+        .expect("test setup");
         if fused {
             w.write(
                 topics::FUSION_THETA_HY,
@@ -71,7 +72,7 @@ fn write_session(path: &Path, fused: bool) {
                     valid: true,
                 },
             )
-            .unwrap();
+            .expect("test setup");
         }
     }
     for (s, kind, label) in [
@@ -89,9 +90,9 @@ fn write_session(path: &Path, fused: bool) {
                 detail: String::new(),
             },
         )
-        .unwrap();
+        .expect("test setup");
     }
-    w.finish().unwrap();
+    w.finish().expect("test setup");
 }
 
 fn view_available() -> bool {
@@ -127,7 +128,7 @@ fn verify(rrd: &Path) {
         .arg(rrd)
         .env("RERUN_ANALYTICS", "0")
         .output()
-        .unwrap();
+        .expect("test setup");
     assert!(
         o.status.success(),
         "rrd verify: {}{}",
@@ -141,7 +142,7 @@ fn view_saves_raw_and_fused_sessions() {
     if !view_available() {
         return;
     }
-    let dir = tempfile::tempdir().unwrap();
+    let dir = tempfile::tempdir().expect("test setup");
     for fused in [false, true] {
         let mcap = dir.path().join(format!("s{fused}.mcap"));
         write_session(&mcap, fused);
@@ -149,9 +150,9 @@ fn view_saves_raw_and_fused_sessions() {
             let rrd = dir.path().join(format!("s{fused}-{layout}.rrd"));
             let out = kneelog(&[
                 "view",
-                mcap.to_str().unwrap(),
+                mcap.to_str().expect("test setup"),
                 "--save",
-                rrd.to_str().unwrap(),
+                rrd.to_str().expect("test setup"),
                 "--layout",
                 layout,
                 "--trial",
@@ -160,7 +161,7 @@ fn view_saves_raw_and_fused_sessions() {
             let err = String::from_utf8_lossy(&out.stderr);
             assert!(out.status.success(), "{err}");
             assert!(err.contains("rows on"), "{err}");
-            assert!(std::fs::metadata(&rrd).unwrap().len() > 10_000);
+            assert!(std::fs::metadata(&rrd).expect("test setup").len() > 10_000);
             verify(&rrd);
         }
     }
@@ -171,15 +172,15 @@ fn view_reports_bad_trials_and_windows() {
     if !view_available() {
         return;
     }
-    let dir = tempfile::tempdir().unwrap();
+    let dir = tempfile::tempdir().expect("test setup");
     let mcap = dir.path().join("s.mcap");
     write_session(&mcap, false);
     let rrd = dir.path().join("x.rrd");
     let out = kneelog(&[
         "view",
-        mcap.to_str().unwrap(),
+        mcap.to_str().expect("test setup"),
         "--save",
-        rrd.to_str().unwrap(),
+        rrd.to_str().expect("test setup"),
         "--trial",
         "nope",
     ]);
@@ -190,9 +191,9 @@ fn view_reports_bad_trials_and_windows() {
     );
     let out = kneelog(&[
         "view",
-        mcap.to_str().unwrap(),
+        mcap.to_str().expect("test setup"),
         "--save",
-        rrd.to_str().unwrap(),
+        rrd.to_str().expect("test setup"),
         "--from",
         "9",
         "--to",
@@ -201,9 +202,12 @@ fn view_reports_bad_trials_and_windows() {
     assert_eq!(out.status.code(), Some(2));
     let out = kneelog(&[
         "view",
-        dir.path().join("missing.mcap").to_str().unwrap(),
+        dir.path()
+            .join("missing.mcap")
+            .to_str()
+            .expect("test setup"),
         "--save",
-        rrd.to_str().unwrap(),
+        rrd.to_str().expect("test setup"),
     ]);
     assert_eq!(out.status.code(), Some(1));
 }
