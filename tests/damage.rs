@@ -101,6 +101,15 @@ fn chunks(data: &[u8]) -> (Vec<(u64, u64, Vec<Msg>)>, u64) {
                 opcode: 0x0F,
                 ..
             } => data_end = offset,
+            // Channel records sit outside chunks in kneelog's files (docs/format.md).
+            ScanEvent::Record {
+                opcode: 0x04, body, ..
+            } => {
+                let id = u16::from_le_bytes([body[0], body[1]]);
+                let n = u32::from_le_bytes([body[4], body[5], body[6], body[7]]) as usize;
+                let topic = String::from_utf8(body[8..8 + n].to_vec()).expect("utf8");
+                topics_by_id.insert(id, topic);
+            }
             _ => {}
         }
     }

@@ -56,9 +56,21 @@ fn fuse_is_byte_identical_and_refusing_replaces_derived_channels() {
     assert_eq!(counts(&ia), counts(&ic), "re-fusing changed the channels");
     let derived = counts(&ia)
         .into_iter()
-        .filter(|(t, _)| t.starts_with("/fusion/") || t == "/reference/theta_r")
-        .count();
-    assert!(derived >= 8, "expected the derived channels, got {derived}");
+        .filter(|(t, _)| t.starts_with("/fusion/"))
+        .map(|(t, _)| t)
+        .collect::<Vec<_>>();
+    // theta_hy per frame, the columnar frames, the alignment and the health windows (a
+    // session with its operator's windows has no /fusion/events).
+    assert_eq!(
+        derived,
+        [
+            "/fusion/alignment",
+            "/fusion/frames",
+            "/fusion/misalignment",
+            "/fusion/theta_hy"
+        ],
+        "derived channels"
+    );
     // Every raw channel is copied with its count.
     for (topic, n) in counts(&iraw) {
         assert!(
@@ -126,4 +138,154 @@ fn alignment_failure_names_the_check_and_exits_3() {
         err.contains("--static-window"),
         "message gives no way out: {err}"
     );
+}
+
+/// The fused angle of a session, `(t_ns, degrees)` of the valid frames.
+fn theta_hy(path: &Path) -> Vec<(u64, f64)> {
+    use kneelog_schema::prost::Message as _;
+    let r = kneelog_mcap::SessionReader::open(path).expect("open");
+    r.messages(&kneelog_mcap::Filter::topics([
+        kneelog_mcap::topics::FUSION_THETA_HY,
+    ]))
+    .expect("iter")
+    .filter_map(|m| {
+        let m = m.expect("message");
+        let a = kneelog_schema::KneeAngle::decode(m.data.as_slice()).expect("decodes");
+        a.valid.then_some((m.log_time_ns, a.degrees))
+    })
+    .collect()
+}
+
+#[test]
+fn without_events_fuse_finds_the_windows_itself() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("s1.raw.mcap");
+    let bare = dir.path().join("s1.noevents.mcap");
+    let with = dir.path().join("with.fused.mcap");
+    let auto = dir.path().join("auto.fused.mcap");
+    sim(1, &raw);
+    // The same recording without the operator's marks: every channel but /events.
+    {
+        let r = kneelog_mcap::SessionReader::open(&raw).expect("open");
+        let mut w = kneelog_mcap::SessionWriter::create(&bare, Default::default()).expect("w");
+        for (name, fields) in r.metadata().expect("metadata") {
+            w.write_metadata(&name, &fields).expect("meta");
+        }
+        for m in r.messages(&kneelog_mcap::Filter::default()).expect("iter") {
+            let m = m.expect("message");
+            if m.channel.topic != kneelog_mcap::topics::EVENTS {
+                w.write_raw(&m.channel, m.log_time_ns, m.publish_time_ns, &m.data)
+                    .expect("copy");
+            }
+        }
+        w.finish().expect("finish");
+    }
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&with)]);
+    kneelog_ok(&["fuse", p(&bare), "-o", p(&auto)]);
+
+    let r = kneelog_mcap::SessionReader::open(&auto).expect("open");
+    let fusion = r
+        .metadata_record(kneelog_mcap::meta::FUSION)
+        .expect("read")
+        .expect("fusion record");
+    assert_eq!(fusion["windows_source"], "detected");
+    let marks: Vec<kneelog_schema::SessionEvent> = r
+        .messages(&kneelog_mcap::Filter::topics([
+            kneelog_mcap::topics::FUSION_EVENTS,
+        ]))
+        .expect("iter")
+        .map(|m| {
+            use kneelog_schema::prost::Message as _;
+            let m = m.expect("message");
+            kneelog_schema::SessionEvent::decode(m.data.as_slice()).expect("decodes")
+        })
+        .collect();
+    assert_eq!(marks.len(), 1, "one auto_windows mark: {marks:?}");
+    assert_eq!(marks[0].label, "auto_windows");
+    assert!(marks[0].detail.contains("static"), "{}", marks[0].detail);
+    // The detected windows are as good as the operator's: the angles agree closely.
+    let (a, b) = (theta_hy(&with), theta_hy(&auto));
+    assert_eq!(a.len(), b.len());
+    let rms = (a
+        .iter()
+        .zip(&b)
+        .map(|((ta, x), (tb, y))| {
+            assert_eq!(ta, tb);
+            (x - y).powi(2)
+        })
+        .sum::<f64>()
+        / a.len() as f64)
+        .sqrt();
+    assert!(
+        rms < 0.5,
+        "auto windows change theta_hy by {rms:.3} deg RMS"
+    );
+    println!("theta_hy with detected vs operator windows: {rms:.4} deg RMS");
+}
+
+/// Real Xsens MTw walking (right leg, tests/data/xsens) with a synthetic goniometer: both
+/// methods against the orientation-derived reference. There are no calibration flexions in
+/// this trial, so the alignment uses the first second (the N-pose) and Eq. 6 over the walk,
+/// with the residual limit raised (docs/fusion.md, "Real data").
+#[test]
+fn real_xsens_walking_both_methods_against_the_reference() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = kneelog_tests::repo_root().join("tests/data/xsens");
+    let raw = dir.path().join("right.raw.mcap");
+    kneelog_ok(&[
+        "record",
+        "import",
+        "xsens",
+        "--thigh",
+        p(&data.join("MT_012005D6_009-001_00B4227C.txt")),
+        "--shank",
+        p(&data.join("MT_012005D6_009-001_00B4227D.txt")),
+        "--synth-goniometer",
+        "--side",
+        "right",
+        "-o",
+        p(&raw),
+    ]);
+    let params = dir.path().join("walk.toml");
+    std::fs::write(&params, "[alignment]\nmax_residual_rms_mps2 = 5.0\n").expect("params");
+    let mut hy = Vec::new();
+    let mut g = None;
+    for method in ["kneelog", "tognetti2015"] {
+        let out = dir.path().join(format!("right.{method}.mcap"));
+        kneelog_ok(&[
+            "fuse",
+            p(&raw),
+            "-o",
+            p(&out),
+            "--method",
+            method,
+            "--static-window",
+            "0..1",
+            "--flexion-window",
+            "1..24",
+            "--params",
+            p(&params),
+        ]);
+        let json: serde_json::Value =
+            serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+        let t = &json["trials"][0];
+        assert_eq!(t["name"], "whole_session");
+        hy.push(t["rmse"]["hy"].as_f64().expect("hy"));
+        g = t["rmse"]["g"].as_f64();
+    }
+    let g = g.expect("g");
+    println!(
+        "xsens right: hy kneelog {:.2}, tognetti2015 {:.2}, g {g:.2}",
+        hy[0], hy[1]
+    );
+    // Measured 1.94 / 3.71 / 3.50 deg: the kneelog method improves on the goniometer alone
+    // on real walking, the paper's filter does not.
+    assert!(hy[0] < g, "kneelog {:.2} !< goniometer {g:.2}", hy[0]);
+    assert!(
+        hy[0] < hy[1],
+        "kneelog {:.2} !< tognetti2015 {:.2}",
+        hy[0],
+        hy[1]
+    );
+    assert!(hy[0] < 2.5, "kneelog {:.2} deg on real walking", hy[0]);
 }

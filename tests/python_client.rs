@@ -12,7 +12,7 @@ use kneelog_mcap::{
     EventKind, Filter, Sample, Segment, SessionReader, SessionWriter, WriterOptions, meta, topics,
 };
 use kneelog_schema::{
-    Alignment, Calibration, Innovation, Misalignment, SegmentAlignment, timestamp_from_ns,
+    Alignment, FusedFrames, FusedRow, Misalignment, SegmentAlignment, timestamp_from_ns,
 };
 use prost_reflect::{DescriptorPool, DynamicMessage, ReflectMessage, Value as PValue};
 use serde_json::{Value, json};
@@ -92,30 +92,20 @@ fn write_session(path: &Path) -> kneelog_mcap::WriteStats {
         }
         if i % 100 == 0 {
             let ts = Some(timestamp_from_ns(t));
-            w.write(
-                topics::FUSION_CALIBRATION,
-                t,
-                &Calibration {
-                    timestamp: ts,
+            // Columnar frames: packed repeated doubles, bools and fixed64, NaN included.
+            let mut block = FusedFrames::default();
+            for k in 0..3u64 {
+                block.push(&FusedRow {
+                    t_ns: t + k,
+                    theta_hy_deg: x + k as f64,
                     c1: x,
                     c2: -x,
-                    p11: 1.0,
-                    p12: 0.0,
-                    p22: 2.0,
-                },
-            )
-            .expect("cal");
-            w.write(
-                topics::FUSION_INNOVATION,
-                t,
-                &Innovation {
-                    timestamp: ts,
-                    nis: f64::NAN,
-                    gated: i % 200 == 0,
-                    ..Default::default()
-                },
-            )
-            .expect("inn");
+                    p: [1.0, 0.0, 2.0],
+                    gated: i % 200 == 0 && k == 1,
+                    ..FusedRow::default()
+                });
+            }
+            w.write(topics::FUSION_FRAMES, t, &block).expect("frames");
             w.write(
                 topics::FUSION_MISALIGNMENT,
                 t,
@@ -315,7 +305,11 @@ fn python_mcap_client_decodes_every_message_kneelog_wrote() {
         got_topics[topics::FUSION_ALIGNMENT]["last"]["segments"][1]["mis_s"],
         "inf"
     );
-    assert_eq!(got_topics[topics::FUSION_INNOVATION]["first"]["nis"], "NaN");
+    let frames = &got_topics[topics::FUSION_FRAMES]["first"];
+    assert_eq!(frames["nis"], json!(["NaN", "NaN", "NaN"]));
+    assert_eq!(frames["t_ns"], json!([3, 4, 5]));
+    assert_eq!(frames["gated"], json!([false, true, false]));
+    assert_eq!(frames["theta_hy_deg"], json!([0.0, 1.0, 2.0]));
     println!(
         "python client agrees on {} messages over {} topics",
         stats.messages,

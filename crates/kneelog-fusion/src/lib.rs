@@ -6,6 +6,7 @@
 
 pub mod alignment;
 pub mod baselines;
+pub mod detect;
 pub mod goniometer;
 pub mod health;
 pub mod hinge;
@@ -14,11 +15,16 @@ pub mod method;
 pub mod metrics;
 pub mod params;
 pub mod pipeline;
+pub mod realign;
+pub mod seel;
 
 pub use alignment::{AlignmentError, AlignmentResult, Segment, SegmentAlignment, align};
+pub use detect::{CalibrationChoice, DetectParams, DetectedWindow, Detector, WindowKind};
 pub use goniometer::{CalibrationError, Coefficients, TwoPointCalibration};
 pub use health::{HealthFigures, HealthMonitor, HealthReport};
 pub use kalman::{CalibrationState, GateReason, InnovationRecord, KalmanFilter};
 pub use method::{KneelogFuser, KneelogParams, Method, MethodFuser};
 pub use params::{Params, ParamsError};
 pub use pipeline::{FrameFlags, FusedFrame, Fuser, FuserStats, FusionError, SensorFrame};
+pub use realign::{RealignParams, RealignReason, Realigner, RealignmentEvent};
+pub use seel::{JointAxes, SeelBaseline, SeelError, SeelOutput, SeelParams};

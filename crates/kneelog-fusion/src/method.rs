@@ -331,6 +331,11 @@ struct Filtered {
     xf: StateVector,
     pf: StateMatrix,
     innovation: Option<InnovationRecord>,
+    /// RTS gain toward the next frame, `Pf(k) Pp(k+1)^-1`, once that frame is filtered
+    /// (`None`: not yet, or `Pp(k+1)` singular, when the state passes through). It depends
+    /// only on forward quantities, so it is computed once per frame, not once per smoother
+    /// pass over the frame (that inverse was a fifth of a whole `kneelog fuse`).
+    gain: Option<StateMatrix>,
 }
 
 /// Counters of the kneelog method over a run.
@@ -452,6 +457,22 @@ impl KneelogFuser {
         self.stats
     }
 
+    /// Current sensor-to-segment rotations (thigh, shank) of the front end.
+    pub fn alignment(&self) -> (Matrix3<f64>, Matrix3<f64>) {
+        self.inner.alignment()
+    }
+
+    /// Replaces the sensor-to-segment rotations for the frames pushed from now on (the
+    /// front end aligns each frame as it arrives, so delayed output frames already in the
+    /// buffer keep the old alignment).
+    pub fn set_alignment(
+        &mut self,
+        thigh: Matrix3<f64>,
+        shank: Matrix3<f64>,
+    ) -> Result<(), FusionError> {
+        self.inner.set_alignment(thigh, shank)
+    }
+
     /// Regressor of the most recently filtered frame if its time is `t_ns` (diagnostics).
     pub fn last_regressor(&self, t_ns: u64) -> Option<[f64; N_STATES]> {
         self.last_phi
@@ -532,6 +553,9 @@ impl KneelogFuser {
             return;
         };
         let rec = self.forward_step(&c, rate, accel);
+        if let Some(prev) = self.filtered.back_mut() {
+            prev.gain = rec.pp.try_inverse().map(|ppi| prev.pf * ppi);
+        }
         self.filtered.push_back(rec);
         self.next += 1;
         if self.next > self.cfg.deriv_half_frames {
@@ -604,6 +628,7 @@ impl KneelogFuser {
             xf: self.x,
             pf: self.p,
             innovation,
+            gain: None,
         }
     }
 
@@ -758,8 +783,7 @@ impl KneelogFuser {
         for i in (0..n - 1).rev() {
             let (cur, next) = (&self.filtered[i], &self.filtered[i + 1]);
             // A = I: G = Pf(k) Pp(k+1)^-1; a singular Pp (nothing moved) passes through.
-            if let Some(ppi) = next.pp.try_inverse() {
-                let g = cur.pf * ppi;
+            if let Some(g) = cur.gain {
                 xs = cur.xf + g * (xs - next.xp);
                 let p = cur.pf + g * (ps - next.pp) * g.transpose();
                 ps = (p + p.transpose()) * 0.5;
@@ -850,6 +874,26 @@ impl MethodFuser {
         match self {
             MethodFuser::Tognetti2015(x) => x.finish(),
             MethodFuser::Kneelog(x) => x.finish(out),
+        }
+    }
+
+    /// Current sensor-to-segment rotations (thigh, shank).
+    pub fn alignment(&self) -> (Matrix3<f64>, Matrix3<f64>) {
+        match self {
+            MethodFuser::Tognetti2015(x) => x.alignment(),
+            MethodFuser::Kneelog(x) => x.alignment(),
+        }
+    }
+
+    /// Replaces the sensor-to-segment rotations for the frames pushed from now on.
+    pub fn set_alignment(
+        &mut self,
+        thigh: Matrix3<f64>,
+        shank: Matrix3<f64>,
+    ) -> Result<(), FusionError> {
+        match self {
+            MethodFuser::Tognetti2015(x) => x.set_alignment(thigh, shank),
+            MethodFuser::Kneelog(x) => x.set_alignment(thigh, shank),
         }
     }
 

@@ -39,6 +39,12 @@ pub struct Params {
     /// Settings of `--method kneelog` (robust updates, goniometer model, smoother);
     /// unused by the paper's method.
     pub kneelog: crate::method::KneelogParams,
+    /// Operator-free detection of static standing windows and flexion episodes.
+    pub detect: crate::detect::DetectParams,
+    /// Re-alignment after a sensor slip, driven by the health monitor.
+    pub realign: crate::realign::RealignParams,
+    /// Gyro baseline (Seel et al. 2014).
+    pub seel: crate::seel::SeelParams,
 }
 
 /// Error-state Kalman filter settings.
@@ -125,6 +131,9 @@ impl Default for Params {
             alignment: AlignmentParams::default(),
             health: HealthParams::default(),
             kneelog: crate::method::KneelogParams::default(),
+            detect: crate::detect::DetectParams::default(),
+            realign: crate::realign::RealignParams::default(),
+            seel: crate::seel::SeelParams::default(),
         }
     }
 }
@@ -300,6 +309,9 @@ impl Params {
             h.max_gravity_deviation_mps2,
         )?;
         self.kneelog.validate()?;
+        self.detect.validate()?;
+        self.realign.validate()?;
+        self.seel.validate()?;
         Ok(())
     }
 }
@@ -334,6 +346,28 @@ mod tests {
         assert_eq!(p.filter.r0_mps2, 0.3);
         assert_eq!(p.alignment, AlignmentParams::default());
         assert_eq!(Params::from_toml_str("").expect("empty"), Params::default());
+    }
+
+    #[test]
+    fn operator_free_and_gyro_sections() {
+        let p = Params::from_toml_str(
+            "[detect]\nstatic_min_s = 3.0\n[realign]\nthreshold_tilt_deg = 4.0\n[seel]\nweight = 0.02\n",
+        )
+        .expect("parse");
+        assert_eq!(p.detect.static_min_s, 3.0);
+        assert_eq!(p.realign.threshold_tilt_deg, 4.0);
+        assert_eq!(p.seel.weight, 0.02);
+        for bad in [
+            "[detect]\nstatic_max_s = 1.0\n",
+            "[realign]\nconsecutive_blocks = 0\n",
+            "[seel]\nweight = 1.5\n",
+            "[detect]\nwindow_s = -1.0\n",
+        ] {
+            assert!(
+                matches!(Params::from_toml_str(bad), Err(ParamsError::Invalid { .. })),
+                "{bad}"
+            );
+        }
     }
 
     #[test]

@@ -7,6 +7,7 @@ use crate::goniometer::{CalibrationError, Coefficients, TwoPointCalibration};
 use crate::health::{HealthMonitor, HealthReport};
 use crate::kalman::{CalibrationState, InnovationRecord, KalmanFilter};
 use crate::params::{Params, ParamsError};
+use crate::seel::SeelBaseline;
 
 pub use crate::alignment::{AlignmentError, AlignmentResult, align};
 
@@ -25,6 +26,10 @@ pub struct SensorFrame {
     pub q_thigh: Option<[f64; 4]>,
     /// Shank reference IMU orientation `[w, x, y, z]`, sensor to world.
     pub q_shank: Option<[f64; 4]>,
+    /// Thigh gyroscope, rad/s, sensor frame (used only by the gyro baseline, `seel`).
+    pub gyro_thigh: Option<[f64; 3]>,
+    /// Shank gyroscope, rad/s, sensor frame.
+    pub gyro_shank: Option<[f64; 3]>,
 }
 
 /// Why a [`Fuser`] could not be built.
@@ -88,6 +93,10 @@ pub struct FusedFrame {
     pub theta_acc_deg: Option<f64>,
     /// Reference-IMU angle, degrees (needs both quaternions and the reference S matrices).
     pub theta_r_deg: Option<f64>,
+    /// Gyro baseline (Seel et al. 2014, `seel`), degrees: needs both gyroscopes and comes
+    /// only after the joint axes were identified on the first `seel.identify_motion_s` of
+    /// motion.
+    pub theta_gyro_deg: Option<f64>,
     /// Coefficients and covariance after this frame.
     pub calibration: CalibrationState,
     /// The measurement step, when both accelerations were present.
@@ -128,6 +137,7 @@ pub struct Fuser {
     last_t: Option<u64>,
     health: HealthMonitor,
     stats: FuserStats,
+    seel: Option<SeelBaseline>,
 }
 
 fn check_rotation(what: &'static str, r: &Matrix3<f64>) -> Result<(), FusionError> {
@@ -166,7 +176,28 @@ impl Fuser {
             check_rotation("reference S1", s1)?;
             check_rotation("reference S2", s2)?;
         }
+        // theta = 0 of the gyro baseline: the static window's raw readings (or, for an
+        // alignment given as rotations, the sensor-frame direction of the segment x axis).
+        let up = |sa: &crate::alignment::SegmentAlignment| {
+            if sa.static_mean.iter().all(|v| v.is_finite()) {
+                sa.static_mean
+            } else {
+                let v = sa.rotation.transpose() * Vector3::x();
+                [v.x, v.y, v.z]
+            }
+        };
+        let seel = if params.seel.enabled {
+            Some(SeelBaseline::new(
+                &params.seel,
+                params.gravity_mps2,
+                up(&alignment.thigh),
+                up(&alignment.shank),
+            )?)
+        } else {
+            None
+        };
         Ok(Self {
+            seel,
             r1: alignment.thigh.rotation,
             r2: alignment.shank.rotation,
             nominal,
@@ -191,6 +222,31 @@ impl Fuser {
     /// Counters so far.
     pub fn stats(&self) -> FuserStats {
         self.stats
+    }
+
+    /// Current sensor-to-segment rotations (thigh, shank).
+    pub fn alignment(&self) -> (Matrix3<f64>, Matrix3<f64>) {
+        (self.r1, self.r2)
+    }
+
+    /// The gyro baseline's identified joint axes, once available.
+    pub fn joint_axes(&self) -> Option<crate::seel::JointAxes> {
+        self.seel.as_ref().and_then(|s| s.axes().copied())
+    }
+
+    /// Replaces the sensor-to-segment rotations mid-stream (a re-alignment after a sensor
+    /// slip, see `realign`). The filter state is kept: a slip that the filter absorbed as a
+    /// goniometer offset is then pulled back by the following updates.
+    pub fn set_alignment(
+        &mut self,
+        thigh: Matrix3<f64>,
+        shank: Matrix3<f64>,
+    ) -> Result<(), FusionError> {
+        check_rotation("thigh alignment", &thigh)?;
+        check_rotation("shank alignment", &shank)?;
+        self.r1 = thigh;
+        self.r2 = shank;
+        Ok(())
     }
 
     /// Processes one frame: time update, prior (Eq. 12), measurement and angle update
@@ -235,6 +291,10 @@ impl Fuser {
             theta_r = theta_r_deg(&q1, &q2, s1, s2);
             flags.non_finite_quat = theta_r.is_none();
         }
+        let theta_gyro = self
+            .seel
+            .as_mut()
+            .and_then(|s| s.push(f, theta_g).theta_gyro_deg);
         let mut health = None;
         if let (Some((a, b)), Some(th), false) = (both, theta_hy, out_of_order) {
             health = self.health.push(f.t_ns, &a, &b, th);
@@ -249,6 +309,7 @@ impl Fuser {
             theta_g_deg: theta_g,
             theta_acc_deg: theta_acc,
             theta_r_deg: theta_r,
+            theta_gyro_deg: theta_gyro,
             calibration: self.kf.state(),
             innovation,
             health,

@@ -193,7 +193,11 @@ pub struct Recorder<W: Write + Seek> {
     first_host_ns: Option<u64>,
     last_t_ns: u64,
     scratch: Vec<Release<Packet>>,
+    tap: Option<SampleTap>,
 }
+
+/// Sees every sample right after it is written (a live viewer); it must not block.
+pub type SampleTap = Box<dyn FnMut(&Sample) + Send>;
 
 impl<W: Write + Seek> Recorder<W> {
     /// Starts a recording: writes `kneelog.session` (and the calibration when given) first,
@@ -224,7 +228,22 @@ impl<W: Write + Seek> Recorder<W> {
             first_host_ns: None,
             last_t_ns: 0,
             scratch: Vec::new(),
+            tap: None,
         })
+    }
+
+    /// Hands every sample written from now on to `tap` too (in file order).
+    pub fn set_tap(&mut self, tap: SampleTap) {
+        self.tap = Some(tap);
+    }
+
+    /// Writes `s` and shows it to the tap.
+    fn put(&mut self, s: &Sample) -> Result<(), Error> {
+        s.write_to(&mut self.writer)?;
+        if let Some(tap) = self.tap.as_mut() {
+            tap(s);
+        }
+        Ok(())
     }
 
     /// Counters so far.
@@ -363,7 +382,7 @@ impl<W: Write + Seek> Recorder<W> {
             label: SUMMARY_LABEL.into(),
             detail: counts.summary_line(),
         };
-        summary.write_to(&mut self.writer)?;
+        self.put(&summary)?;
         self.writer
             .write_metadata(INGEST_RECORD, &counts.to_fields())?;
         let clocks = self.clock.estimates();
@@ -490,7 +509,7 @@ impl<W: Write + Seek> Recorder<W> {
                     label: GAP_LABEL.into(),
                     detail: format!("device={device} first_missing={first} missing={count}"),
                 };
-                ev.write_to(&mut self.writer)?;
+                self.put(&ev)?;
                 Ok(())
             }
         }
@@ -515,12 +534,11 @@ impl<W: Write + Seek> Recorder<W> {
         let mut n = 0;
         match p.payload {
             Payload::Goniometer { delta_r } => {
-                Sample::Goniometer {
+                self.put(&Sample::Goniometer {
                     t_ns,
                     delta_r,
                     sequence,
-                }
-                .write_to(&mut self.writer)?;
+                })?;
                 n += 1;
             }
             Payload::Imu {
@@ -530,27 +548,25 @@ impl<W: Write + Seek> Recorder<W> {
                 orientation,
             } => {
                 if let Some(v) = accel {
-                    Sample::Accel {
+                    self.put(&Sample::Accel {
                         segment,
                         t_ns,
                         v,
                         sequence,
-                    }
-                    .write_to(&mut self.writer)?;
+                    })?;
                     n += 1;
                 }
                 if let Some(v) = gyro {
-                    Sample::Gyro {
+                    self.put(&Sample::Gyro {
                         segment,
                         t_ns,
                         v,
                         sequence,
-                    }
-                    .write_to(&mut self.writer)?;
+                    })?;
                     n += 1;
                 }
                 if let Some(q) = orientation {
-                    Sample::Orientation { segment, t_ns, q }.write_to(&mut self.writer)?;
+                    self.put(&Sample::Orientation { segment, t_ns, q })?;
                     n += 1;
                 }
             }

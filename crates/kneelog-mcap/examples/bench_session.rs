@@ -1,11 +1,16 @@
 //! Throwaway benchmark (not a test): `cargo run --release -p kneelog-mcap --example
-//! bench_session -- write|read|samples FILE [HOURS]`. Writes a 5-channel 100 Hz session
-//! (goniometer, 2 accelerations, 2 orientations) or reads one back, printing sizes and rates.
+//! bench_session -- write|read|samples|copy|copy-msgs|chunks FILE [HOURS]`. Writes a
+//! 5-channel 100 Hz session (goniometer, 2 accelerations, 2 orientations) or reads one back,
+//! printing sizes and rates. `copy` copies FILE to FILE.copy verbatim, chunk by chunk
+//! (decompressing each chunk once and viewing its messages, as `fuse` would); `copy-msgs`
+//! copies it message by message (re-compressing); `chunks` only walks the chunks and
+//! materialises their messages.
 //! Peak RSS: run the `read` step under `/usr/bin/time -v`.
 
 use std::path::Path;
 use std::time::Instant;
 
+use kneelog_mcap::copy::CopyWriter;
 use kneelog_mcap::{Filter, Sample, Segment, SessionReader, SessionWriter, WriterOptions};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -119,7 +124,64 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 t0.elapsed().as_secs_f64()
             );
         }
-        _ => return Err("mode: write|read|samples|window|info".into()),
+        "copy" | "copy-msgs" => {
+            let t0 = Instant::now();
+            let r = SessionReader::open(file)?;
+            let out = file.with_extension("copy.mcap");
+            let mut w = CopyWriter::create(&out)?;
+            let mut n = 0u64;
+            if mode == "copy" && r.chunks_in_time_order() {
+                w.adopt_channels(&r.channel_ids())?;
+                for c in r.chunks() {
+                    let c = c?;
+                    // What fuse does: look at every message (borrowed, not copied).
+                    n += c.message_views()?.len() as u64;
+                    w.copy_chunk(&c)?;
+                }
+            } else {
+                let ids: std::collections::BTreeMap<u16, u16> =
+                    r.channel_ids().iter().map(|(c, s, _)| (*c, *s)).collect();
+                for m in r.messages(&Filter::default())? {
+                    let m = m?;
+                    let want = ids.get(&m.channel_id).map(|s| (m.channel_id, *s));
+                    w.write(
+                        &m.channel,
+                        want,
+                        m.sequence,
+                        m.log_time_ns,
+                        m.publish_time_ns,
+                        &m.data,
+                    )?;
+                    n += 1;
+                }
+            }
+            for (name, md) in r.metadata()? {
+                w.write_metadata(&name, &md)?;
+            }
+            let (_, st) = w.finish()?;
+            let secs = t0.elapsed().as_secs_f64();
+            println!(
+                "{mode}: {n} messages ({} counted), {} chunks, {} bytes in {secs:.3} s: {:.2} M msgs/s",
+                st.messages,
+                st.chunks,
+                std::fs::metadata(&out)?.len(),
+                n as f64 / secs / 1e6
+            );
+        }
+        "chunks" => {
+            let t0 = Instant::now();
+            let r = SessionReader::open(file)?;
+            let mut n = 0u64;
+            for c in r.chunks() {
+                n += c?.messages()?.len() as u64;
+            }
+            let secs = t0.elapsed().as_secs_f64();
+            println!(
+                "chunks: {n} messages in {secs:.3} s: {:.2} M msgs/s",
+                n as f64 / secs / 1e6
+            );
+        }
+        _ => return Err("mode: write|read|samples|window|info|copy|copy-msgs|chunks".into()),
     }
     Ok(())
 }

@@ -3,18 +3,21 @@
 //! Same layout as [`SessionWriter`](crate::SessionWriter) (zstd chunks closed every second of
 //! log time, every index, CRCs, deterministic bytes), but messages keep their MCAP sequence
 //! numbers and, on request, their channel and schema ids, so a copy of an intact file reads
-//! back record for record.
+//! back record for record. Whole chunks can be copied verbatim
+//! ([`CopyWriter::adopt_channels`], [`CopyWriter::copy_chunk`]).
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Seek, Write};
+use std::io::{BufWriter, Write};
 use std::path::Path;
 use std::sync::Arc;
 
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::reader::ChannelSpec;
+use crate::reader::{ChannelSpec, Chunk};
+use crate::wcore::McapWriter;
+use crate::writer::WriterOptions;
 
 /// What a [`CopyWriter`] wrote.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
@@ -35,12 +38,10 @@ pub struct CopyStats {
 type SchemaKey = (String, String, Arc<[u8]>);
 
 /// Copies messages, metadata and attachments into a new MCAP file.
-pub struct CopyWriter<W: Write + Seek> {
-    inner: mcap::Writer<W>,
+pub struct CopyWriter<W: Write> {
+    inner: McapWriter<W>,
     channels: Vec<(Arc<ChannelSpec>, Option<u16>, u16)>,
     schemas: Vec<(SchemaKey, Option<u16>, u16)>,
-    chunk_start_ns: Option<u64>,
-    chunk_duration_ns: u64,
     stats: CopyStats,
 }
 
@@ -55,28 +56,19 @@ impl CopyWriter<BufWriter<File>> {
     }
 }
 
-impl<W: Write + Seek> CopyWriter<W> {
-    /// Starts a file on any seekable stream.
+impl<W: Write> CopyWriter<W> {
+    /// Starts a file on any stream, with the default [`WriterOptions`] (zstd level 3, chunks
+    /// closed every second of log time or past 4 MiB).
     pub fn new(w: W) -> Result<Self> {
-        let wo = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .compression_level(3)
-            .compression_threads(0)
-            .chunk_size(Some(4 * 1024 * 1024))
-            .library(crate::LIBRARY)
-            .emit_summary_records(true)
-            .emit_summary_offsets(true)
-            .emit_message_indexes(true)
-            .calculate_chunk_crcs(true)
-            .calculate_data_section_crc(true)
-            .calculate_summary_section_crc(true)
-            .calculate_attachment_crcs(true);
+        Self::with_options(w, &WriterOptions::default())
+    }
+
+    /// Starts a file with explicit options.
+    pub fn with_options(w: W, opts: &WriterOptions) -> Result<Self> {
         Ok(Self {
-            inner: wo.create(w)?,
+            inner: McapWriter::new(w, opts)?,
             channels: Vec::new(),
             schemas: Vec::new(),
-            chunk_start_ns: None,
-            chunk_duration_ns: 1_000_000_000,
             stats: CopyStats::default(),
         })
     }
@@ -97,26 +89,15 @@ impl<W: Write + Seek> CopyWriter<W> {
         {
             return Ok(*id);
         }
+        let (name, enc, data) = (&spec.schema_name, &spec.schema_encoding, &spec.schema_data);
         let id = match want.filter(|w| *w != 0) {
-            Some(w) => self.inner.add_schema_with_id(
-                w,
-                &spec.schema_name,
-                &spec.schema_encoding,
-                &spec.schema_data,
-            ),
-            None => {
-                self.inner
-                    .add_schema(&spec.schema_name, &spec.schema_encoding, &spec.schema_data)
-            }
-        };
-        // An id already taken by other content: let the writer choose.
-        let id = match id {
-            Ok(id) => id,
-            Err(_) => self.inner.add_schema(
-                &spec.schema_name,
-                &spec.schema_encoding,
-                &spec.schema_data,
-            )?,
+            // An id already taken by other content: let the writer choose.
+            Some(w) => match self.inner.add_schema_with_id(w, name, enc, data) {
+                Ok(id) => id,
+                Err(Error::ChannelConflict { .. }) => self.inner.add_schema(name, enc, data)?,
+                Err(e) => return Err(e),
+            },
+            None => self.inner.add_schema(name, enc, data)?,
         };
         self.schemas.push((key, want, id));
         Ok(id)
@@ -134,30 +115,16 @@ impl<W: Write + Seek> CopyWriter<W> {
             return Ok(*id);
         }
         let schema_id = self.schema_id(spec, want.map(|w| w.1))?;
+        let (topic, enc, md) = (&spec.topic, &spec.message_encoding, &spec.metadata);
         let id = match want_ch {
-            Some(w) => self
-                .inner
-                .add_channel_with_id(
-                    w,
-                    schema_id,
-                    &spec.topic,
-                    &spec.message_encoding,
-                    &spec.metadata,
-                )
-                .or_else(|_| {
-                    self.inner.add_channel(
-                        schema_id,
-                        &spec.topic,
-                        &spec.message_encoding,
-                        &spec.metadata,
-                    )
-                })?,
-            None => self.inner.add_channel(
-                schema_id,
-                &spec.topic,
-                &spec.message_encoding,
-                &spec.metadata,
-            )?,
+            Some(w) => match self.inner.add_channel_with_id(w, schema_id, topic, enc, md) {
+                Ok(id) => id,
+                Err(Error::ChannelConflict { .. }) => {
+                    self.inner.add_channel(schema_id, topic, enc, md)?
+                }
+                Err(e) => return Err(e),
+            },
+            None => self.inner.add_channel(schema_id, topic, enc, md)?,
         };
         self.channels.push((spec.clone(), want_ch, id));
         Ok(id)
@@ -174,36 +141,63 @@ impl<W: Write + Seek> CopyWriter<W> {
         data: &[u8],
     ) -> Result<()> {
         let channel_id = self.channel(spec, want)?;
-        if let Some(t0) = self.chunk_start_ns
-            && log_time_ns.abs_diff(t0) >= self.chunk_duration_ns
-        {
-            self.inner.flush()?;
-            self.chunk_start_ns = None;
-        }
-        if self.chunk_start_ns.is_none() {
-            self.chunk_start_ns = Some(log_time_ns);
-        }
-        self.inner.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id,
-                sequence,
-                log_time: log_time_ns,
-                publish_time: publish_time_ns,
-            },
-            data,
-        )?;
+        self.inner
+            .write_message(channel_id, sequence, log_time_ns, publish_time_ns, data)?;
         self.stats.messages += 1;
-        *self.stats.per_topic.entry(spec.topic.clone()).or_insert(0) += 1;
+        match self.stats.per_topic.get_mut(&spec.topic) {
+            Some(c) => *c += 1,
+            None => {
+                self.stats.per_topic.insert(spec.topic.clone(), 1);
+            }
+        }
+        Ok(())
+    }
+
+    /// Registers another file's channels under their original ids (the triples of
+    /// [`SessionReader::channel_ids`](crate::SessionReader::channel_ids)), as if each had
+    /// been passed to [`channel`](Self::channel) with `want` = its ids, except that a taken
+    /// id is an error ([`Error::ChannelConflict`]) instead of a renumbering: its chunks must
+    /// stay valid. Call it before anything else.
+    pub fn adopt_channels(&mut self, channels: &[(u16, u16, Arc<ChannelSpec>)]) -> Result<()> {
+        for (id, schema_id, spec) in channels {
+            let got = self.inner.add_spec_with_ids(*id, *schema_id, spec)?;
+            if !spec.is_schemaless() {
+                let key = (
+                    spec.schema_name.clone(),
+                    spec.schema_encoding.clone(),
+                    spec.schema_data.clone(),
+                );
+                if !self
+                    .schemas
+                    .iter()
+                    .any(|(k, w, _)| *k == key && *w == Some(*schema_id))
+                {
+                    self.schemas.push((key, Some(*schema_id), *schema_id));
+                }
+            }
+            if !self.channels.iter().any(|(_, w, _)| *w == Some(*id)) {
+                self.channels.push((spec.clone(), Some(*id), got));
+            }
+        }
+        Ok(())
+    }
+
+    /// Copies a chunk of another file verbatim (see
+    /// [`McapWriter::copy_chunk`](crate::McapWriter::copy_chunk)); its channels must have
+    /// been adopted. Messages written normally stay in the open chunk meanwhile.
+    pub fn copy_chunk(&mut self, chunk: &Chunk<'_>) -> Result<()> {
+        self.inner.copy_chunk(chunk)?;
+        for (id, entries) in chunk.message_index() {
+            let topic = chunk.channel_entry(*id)?.1.topic.clone();
+            self.stats.messages += entries.len() as u64;
+            *self.stats.per_topic.entry(topic).or_insert(0) += entries.len() as u64;
+        }
         Ok(())
     }
 
     /// Writes a Metadata record.
     pub fn write_metadata(&mut self, name: &str, fields: &BTreeMap<String, String>) -> Result<()> {
-        self.inner.write_metadata(&mcap::records::Metadata {
-            name: name.to_string(),
-            metadata: fields.clone(),
-        })?;
-        self.chunk_start_ns = None;
+        self.inner.write_metadata(name, fields)?;
         self.stats.metadata += 1;
         Ok(())
     }
@@ -217,24 +211,16 @@ impl<W: Write + Seek> CopyWriter<W> {
         create_time_ns: u64,
         data: &[u8],
     ) -> Result<()> {
-        self.inner.attach(&mcap::Attachment {
-            log_time: log_time_ns,
-            create_time: create_time_ns,
-            name: name.to_string(),
-            media_type: media_type.to_string(),
-            data: std::borrow::Cow::Borrowed(data),
-        })?;
-        self.chunk_start_ns = None;
+        self.inner
+            .write_attachment(name, media_type, log_time_ns, create_time_ns, data)?;
         self.stats.attachments += 1;
         Ok(())
     }
 
     /// Writes the summary and footer; returns the stream and what was written.
     pub fn finish(mut self) -> Result<(W, CopyStats)> {
-        let summary = self.inner.finish()?;
-        self.stats.chunks = summary.stats.map_or(0, |s| u64::from(s.chunk_count));
-        let mut w = self.inner.into_inner();
-        w.flush()?;
+        let (w, summary) = self.inner.finish()?;
+        self.stats.chunks = summary.chunks;
         Ok((w, self.stats))
     }
 }

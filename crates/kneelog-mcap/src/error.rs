@@ -145,10 +145,19 @@ pub enum Error {
         /// Schema of the rejected write.
         requested: String,
     },
+    /// A writer was asked to register, or copy a chunk using, a channel or schema id that
+    /// already stands for other content.
+    #[error("id conflict for {id}: {detail}")]
+    ChannelConflict {
+        /// The channel (or schema) id.
+        id: u16,
+        /// What conflicts.
+        detail: String,
+    },
     /// A writer option is out of range.
     #[error("invalid writer option: {0}")]
     InvalidOption(String),
-    /// The `mcap` crate reported an error (writing).
+    /// The `mcap` crate reported an error (no longer raised by kneelog's own writers).
     #[error("MCAP: {0}")]
     Mcap(#[from] mcap::McapError),
 }

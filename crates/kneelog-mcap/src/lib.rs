@@ -32,7 +32,9 @@ pub use reader::{
     AttachmentInfo, ChannelSpec, Filter, MessageIter, OpenOptions, RawMessage, ReadMode,
     SessionReader,
 };
-pub use sample::{Event, EventKind, Sample, SampleIter, Segment, decode_sample, events};
+pub use sample::{
+    Event, EventKind, Sample, SampleIter, Segment, decode_sample, decode_sample_view, events,
+};
 pub use writer::{Compression, SessionWriter, WriteStats, WriterOptions};
 
 /// The `library` string written into every file's MCAP header (no build or time details, so
@@ -63,22 +65,17 @@ pub mod topics {
     pub const EVENTS: &str = "/events";
     /// Fused angle, hybrid (Kalman) estimate (`kneelog.v1.KneeAngle`).
     pub const FUSION_THETA_HY: &str = "/fusion/theta_hy";
-    /// Goniometer-only angle (`kneelog.v1.KneeAngle`).
-    pub const FUSION_THETA_G: &str = "/fusion/theta_g";
-    /// Accelerometer-only angle (`kneelog.v1.KneeAngle`).
-    pub const FUSION_THETA_ACC: &str = "/fusion/theta_acc";
-    /// Reference angle computed from the reference IMUs (`kneelog.v1.KneeAngle`).
-    pub const REFERENCE_THETA_R: &str = "/reference/theta_r";
-    /// Goniometer calibration estimates (`kneelog.v1.Calibration`).
-    pub const FUSION_CALIBRATION: &str = "/fusion/calibration";
-    /// Filter innovations (`kneelog.v1.Innovation`).
-    pub const FUSION_INNOVATION: &str = "/fusion/innovation";
+    /// Every other per-frame output of `kneelog fuse`, columnar, about one message per
+    /// second (`kneelog.v1.FusedFrames`): theta_g, theta_acc, theta_r, theta_gyro, c1, c2,
+    /// P, innovations and gates, the thigh pose.
+    pub const FUSION_FRAMES: &str = "/fusion/frames";
+    /// What `kneelog fuse` decided on its own, e.g. an automatic re-alignment after a sensor
+    /// slipped (`kneelog.v1.SessionEvent`; kept apart from the recorder's `/events`).
+    pub const FUSION_EVENTS: &str = "/fusion/events";
     /// Accelerometer alignment result (`kneelog.v1.Alignment`).
     pub const FUSION_ALIGNMENT: &str = "/fusion/alignment";
     /// Alignment health over time (`kneelog.v1.Misalignment`).
     pub const FUSION_MISALIGNMENT: &str = "/fusion/misalignment";
-    /// Segment frames (`foxglove.FrameTransform`).
-    pub const FUSION_SEGMENTS: &str = "/fusion/segments";
 
     /// Parent frame id of the orientation channels.
     pub const WORLD_FRAME: &str = "world";
@@ -100,14 +97,10 @@ pub mod topics {
         (TRUTH_KNEE_ANGLE, "kneelog.v1.KneeAngle"),
         (EVENTS, "kneelog.v1.SessionEvent"),
         (FUSION_THETA_HY, "kneelog.v1.KneeAngle"),
-        (FUSION_THETA_G, "kneelog.v1.KneeAngle"),
-        (FUSION_THETA_ACC, "kneelog.v1.KneeAngle"),
-        (REFERENCE_THETA_R, "kneelog.v1.KneeAngle"),
-        (FUSION_CALIBRATION, "kneelog.v1.Calibration"),
-        (FUSION_INNOVATION, "kneelog.v1.Innovation"),
+        (FUSION_FRAMES, "kneelog.v1.FusedFrames"),
+        (FUSION_EVENTS, "kneelog.v1.SessionEvent"),
         (FUSION_ALIGNMENT, "kneelog.v1.Alignment"),
         (FUSION_MISALIGNMENT, "kneelog.v1.Misalignment"),
-        (FUSION_SEGMENTS, "foxglove.FrameTransform"),
     ];
 
     /// The schema name the contract assigns to `topic`, if it is one of kneelog's topics.
@@ -218,3 +211,8 @@ mod tests {
         }
     }
 }
+
+// The writer core and verbatim chunk copy (fast write path).
+mod wcore;
+pub use reader::{Chunk, ChunkInfo, ChunkIter, ChunkMessageIndex, MessageView};
+pub use wcore::{CoreSummary, McapWriter};

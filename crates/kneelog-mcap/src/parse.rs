@@ -263,6 +263,8 @@ pub struct ChunkIndex {
     pub chunk_start_offset: u64,
     pub chunk_length: u64,
     pub message_index_offsets: BTreeMap<u16, u64>,
+    /// 0 when the record stops before this field.
+    pub message_index_length: u64,
 }
 
 pub fn chunk_index(b: &[u8], off: u64) -> Result<ChunkIndex> {
@@ -272,12 +274,14 @@ pub fn chunk_index(b: &[u8], off: u64) -> Result<ChunkIndex> {
     let chunk_start_offset = c.u64()?;
     let chunk_length = c.u64()?;
     let message_index_offsets = c.u16_u64_map()?;
+    let message_index_length = c.u64().unwrap_or(0);
     Ok(ChunkIndex {
         message_start_time,
         message_end_time,
         chunk_start_offset,
         chunk_length,
         message_index_offsets,
+        message_index_length,
     })
 }
 

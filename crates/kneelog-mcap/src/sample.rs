@@ -9,7 +9,7 @@ use kneelog_schema::{
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::reader::{Filter, MessageIter, RawMessage, SessionReader};
+use crate::reader::{ChannelSpec, Filter, MessageIter, RawMessage, SessionReader};
 use crate::topics;
 
 /// Which leg segment a sensor is on.
@@ -294,7 +294,27 @@ impl Sample {
     }
 }
 
-fn decode<M: SchemaMessage>(m: &RawMessage) -> Result<M> {
+/// The parts of a message that decoding needs: owned ([`RawMessage`]) and borrowed
+/// ([`MessageView`](crate::MessageView)) messages both lend them.
+struct Parts<'a> {
+    channel: &'a ChannelSpec,
+    log_time_ns: u64,
+    offset: u64,
+    data: &'a [u8],
+}
+
+impl<'a> From<&'a RawMessage> for Parts<'a> {
+    fn from(m: &'a RawMessage) -> Self {
+        Parts {
+            channel: &m.channel,
+            log_time_ns: m.log_time_ns,
+            offset: m.offset,
+            data: &m.data,
+        }
+    }
+}
+
+fn decode<M: SchemaMessage>(m: &Parts<'_>) -> Result<M> {
     let ch = &m.channel;
     if ch.schema_name != M::FULL_NAME || ch.message_encoding != kneelog_schema::MESSAGE_ENCODING {
         return Err(Error::UnknownSchema {
@@ -304,7 +324,7 @@ fn decode<M: SchemaMessage>(m: &RawMessage) -> Result<M> {
             expected: M::FULL_NAME.to_string(),
         });
     }
-    M::decode(m.data.as_slice()).map_err(|source| Error::Decode {
+    M::decode(m.data).map_err(|source| Error::Decode {
         topic: ch.topic.clone(),
         log_time_ns: m.log_time_ns,
         offset: m.offset,
@@ -325,7 +345,7 @@ enum Decoded {
     Invalid,
 }
 
-fn decode_inner(m: &RawMessage) -> Result<Decoded> {
+fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
     let topic = m.channel.topic.as_str();
     let seg = |t: &str| {
         if t.starts_with("/thigh/") {
@@ -409,7 +429,22 @@ fn decode_inner(m: &RawMessage) -> Result<Decoded> {
 /// [`SessionReader::samples`]: `UnknownSchema` for a known topic with another schema,
 /// `Decode` for bytes that do not decode.
 pub fn decode_sample(m: &RawMessage) -> Result<Option<Sample>> {
-    Ok(match decode_inner(m)? {
+    Ok(match decode_inner(&m.into())? {
+        Decoded::Sample(s) => Some(s),
+        Decoded::UnknownTopic | Decoded::Invalid => None,
+    })
+}
+
+/// [`decode_sample`] for a message borrowed from a [`Chunk`](crate::Chunk); `chunk_offset`
+/// (the chunk's file offset) is what a decode error reports as the position.
+pub fn decode_sample_view(v: &crate::MessageView<'_>, chunk_offset: u64) -> Result<Option<Sample>> {
+    let parts = Parts {
+        channel: v.channel,
+        log_time_ns: v.log_time_ns,
+        offset: chunk_offset,
+        data: v.data,
+    };
+    Ok(match decode_inner(&parts)? {
         Decoded::Sample(s) => Some(s),
         Decoded::UnknownTopic | Decoded::Invalid => None,
     })
@@ -443,7 +478,7 @@ impl Iterator for SampleIter<'_> {
                 Ok(m) => m,
                 Err(e) => return Some(Err(e)),
             };
-            match decode_inner(&m) {
+            match decode_inner(&(&m).into()) {
                 Ok(Decoded::Sample(s)) => return Some(Ok(s)),
                 Ok(Decoded::UnknownTopic) => {
                     *self.skipped.entry(m.channel.topic.clone()).or_insert(0) += 1;

@@ -1,8 +1,9 @@
-//! Session writer: deterministic, zstd-chunked MCAP with every index and summary record.
+//! Session writer: deterministic, zstd-chunked MCAP with every index and summary record,
+//! on the [`McapWriter`] core.
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Seek, Write};
+use std::io::{BufWriter, Write};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -10,7 +11,8 @@ use kneelog_schema::SchemaMessage;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
-use crate::reader::ChannelSpec;
+use crate::reader::{ChannelSpec, Chunk};
+use crate::wcore::McapWriter;
 
 /// Chunk compression.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -31,8 +33,8 @@ pub struct WriterOptions {
     pub chunk_duration_ns: u64,
     /// A chunk is also closed once its uncompressed size passes this many bytes. Default 4 MiB.
     pub chunk_size: u64,
-    /// zstd level (1..=22; 0 means zstd's default, 3). Negative levels are not supported by
-    /// the mcap writer and are rejected.
+    /// zstd level (1..=22; 0 means zstd's default, 3); also the lz4 level. Negative levels
+    /// are rejected.
     pub zstd_level: i32,
     /// Chunk compression. Default zstd.
     pub compression: Compression,
@@ -76,12 +78,9 @@ struct ChannelState {
 }
 
 /// Writes a kneelog session (or any MCAP) with the layout described in docs/format.md.
-pub struct SessionWriter<W: Write + Seek> {
-    inner: mcap::Writer<W>,
-    opts: WriterOptions,
+pub struct SessionWriter<W: Write> {
+    inner: McapWriter<W>,
     channels: BTreeMap<String, Vec<ChannelState>>,
-    schemas: BTreeMap<(String, String, Arc<[u8]>), u16>,
-    chunk_start_ns: Option<u64>,
     stats: WriteStats,
     buf: Vec<u8>,
 }
@@ -97,48 +96,12 @@ impl SessionWriter<BufWriter<File>> {
     }
 }
 
-impl<W: Write + Seek> SessionWriter<W> {
-    /// Starts a session on any seekable stream (a file, a `Cursor<Vec<u8>>`).
+impl<W: Write> SessionWriter<W> {
+    /// Starts a session on any stream (a file, a `Cursor<Vec<u8>>`); nothing seeks.
     pub fn new(w: W, opts: WriterOptions) -> Result<Self> {
-        if opts.zstd_level < 0 || opts.zstd_level > 22 {
-            return Err(Error::InvalidOption(format!(
-                "zstd_level {} outside 0..=22",
-                opts.zstd_level
-            )));
-        }
-        if opts.chunk_duration_ns == 0 || opts.chunk_size == 0 {
-            return Err(Error::InvalidOption(
-                "chunk_duration_ns and chunk_size must be positive".into(),
-            ));
-        }
-        let compression = match opts.compression {
-            Compression::Zstd => Some(mcap::Compression::Zstd),
-            Compression::Lz4 => Some(mcap::Compression::Lz4),
-            Compression::None => None,
-        };
-        // In-line compression: multithreaded zstd is slower on 2 cores
-        // (shared/reference/performance-notes.md) and would add thread timing to the picture.
-        let wo = mcap::WriteOptions::new()
-            .compression(compression)
-            .compression_level(opts.zstd_level as u32)
-            .compression_threads(0)
-            .chunk_size(Some(opts.chunk_size))
-            .library(crate::LIBRARY)
-            .profile(opts.profile.clone())
-            .emit_summary_records(true)
-            .emit_summary_offsets(true)
-            .emit_message_indexes(true)
-            .calculate_chunk_crcs(true)
-            .calculate_data_section_crc(true)
-            .calculate_summary_section_crc(true)
-            .calculate_attachment_crcs(true);
-        let inner = wo.create(w)?;
         Ok(Self {
-            inner,
-            opts,
+            inner: McapWriter::new(w, &opts)?,
             channels: BTreeMap::new(),
-            schemas: BTreeMap::new(),
-            chunk_start_ns: None,
             stats: WriteStats::default(),
             buf: Vec::with_capacity(256),
         })
@@ -193,31 +156,15 @@ impl<W: Write + Seek> SessionWriter<W> {
             Some(i) => i,
             None => self.add_channel(channel.clone())?,
         };
-        let topic = channel.topic.clone();
-        self.write_indexed(&topic, idx, log_time_ns, publish_time_ns, data)
+        self.write_indexed(&channel.topic, idx, log_time_ns, publish_time_ns, data)
     }
 
     fn add_channel(&mut self, spec: ChannelSpec) -> Result<usize> {
         let schema_id = if spec.is_schemaless() {
             0
         } else {
-            let key = (
-                spec.schema_name.clone(),
-                spec.schema_encoding.clone(),
-                spec.schema_data.clone(),
-            );
-            match self.schemas.get(&key) {
-                Some(id) => *id,
-                None => {
-                    let id = self.inner.add_schema(
-                        &spec.schema_name,
-                        &spec.schema_encoding,
-                        &spec.schema_data,
-                    )?;
-                    self.schemas.insert(key, id);
-                    id
-                }
-            }
+            self.inner
+                .add_schema(&spec.schema_name, &spec.schema_encoding, &spec.schema_data)?
         };
         let id = self.inner.add_channel(
             schema_id,
@@ -234,6 +181,21 @@ impl<W: Write + Seek> SessionWriter<W> {
         Ok(list.len() - 1)
     }
 
+    fn count(&mut self, topic: &str, n: u64, range: (u64, u64)) {
+        // get_mut first: no String allocation per message.
+        match self.stats.per_topic.get_mut(topic) {
+            Some(c) => *c += n,
+            None => {
+                self.stats.per_topic.insert(topic.to_string(), n);
+            }
+        }
+        self.stats.messages += n;
+        self.stats.time_range_ns = Some(match self.stats.time_range_ns {
+            None => range,
+            Some((a, b)) => (a.min(range.0), b.max(range.1)),
+        });
+    }
+
     fn write_indexed(
         &mut self,
         topic: &str,
@@ -242,46 +204,57 @@ impl<W: Write + Seek> SessionWriter<W> {
         publish_time_ns: u64,
         data: &[u8],
     ) -> Result<()> {
-        // Close the chunk once it spans the configured duration (either direction, so a
-        // clock jump backwards cannot keep one chunk open forever).
-        if let Some(t0) = self.chunk_start_ns
-            && log_time_ns.abs_diff(t0) >= self.opts.chunk_duration_ns
-        {
-            self.inner.flush()?;
-            self.chunk_start_ns = None;
-        }
-        if self.chunk_start_ns.is_none() {
-            self.chunk_start_ns = Some(log_time_ns);
-        }
         let list = self
             .channels
             .get_mut(topic)
             .ok_or_else(|| Error::InvalidOption(format!("internal: no channel for {topic}")))?;
         let ch = &mut list[idx];
-        let header = mcap::records::MessageHeader {
-            channel_id: ch.id,
-            sequence: ch.sequence,
-            log_time: log_time_ns,
-            publish_time: publish_time_ns,
-        };
+        self.inner
+            .write_message(ch.id, ch.sequence, log_time_ns, publish_time_ns, data)?;
         ch.sequence = ch.sequence.wrapping_add(1);
-        self.inner.write_to_known_channel(&header, data)?;
-        *self.stats.per_topic.entry(topic.to_string()).or_insert(0) += 1;
-        self.stats.messages += 1;
-        self.stats.time_range_ns = Some(match self.stats.time_range_ns {
-            None => (log_time_ns, log_time_ns),
-            Some((a, b)) => (a.min(log_time_ns), b.max(log_time_ns)),
-        });
+        self.count(topic, 1, (log_time_ns, log_time_ns));
+        Ok(())
+    }
+
+    /// Registers another file's channels under their original ids (the triples of
+    /// [`SessionReader::channel_ids`](crate::SessionReader::channel_ids)) so its chunks can be
+    /// copied with [`copy_chunk`](Self::copy_chunk); later writes on the same topic and type
+    /// use them, new channels get fresh ids. Call it before writing anything.
+    pub fn adopt_channels(&mut self, channels: &[(u16, u16, Arc<ChannelSpec>)]) -> Result<()> {
+        for (id, schema_id, spec) in channels {
+            let id = self.inner.add_spec_with_ids(*id, *schema_id, spec)?;
+            let list = self.channels.entry(spec.topic.clone()).or_default();
+            if !list.iter().any(|c| c.id == id) {
+                list.push(ChannelState {
+                    spec: spec.clone(),
+                    id,
+                    sequence: 0,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Copies a chunk of another file verbatim (see
+    /// [`McapWriter::copy_chunk`](crate::McapWriter::copy_chunk)); its channels must have
+    /// been adopted. Messages written normally stay in the open chunk meanwhile.
+    pub fn copy_chunk(&mut self, chunk: &Chunk<'_>) -> Result<()> {
+        self.inner.copy_chunk(chunk)?;
+        for (id, entries) in chunk.message_index() {
+            let topic = chunk.channel_entry(*id)?.1.topic.clone();
+            let (mut a, mut b) = (u64::MAX, 0);
+            for (t, _) in entries {
+                a = a.min(*t);
+                b = b.max(*t);
+            }
+            self.count(&topic, entries.len() as u64, (a, b));
+        }
         Ok(())
     }
 
     /// Writes an MCAP Metadata record (closes the current chunk).
     pub fn write_metadata(&mut self, name: &str, fields: &BTreeMap<String, String>) -> Result<()> {
-        self.inner.write_metadata(&mcap::records::Metadata {
-            name: name.to_string(),
-            metadata: fields.clone(),
-        })?;
-        self.chunk_start_ns = None;
+        self.inner.write_metadata(name, fields)?;
         self.stats.metadata += 1;
         Ok(())
     }
@@ -295,14 +268,8 @@ impl<W: Write + Seek> SessionWriter<W> {
         log_time_ns: u64,
         data: &[u8],
     ) -> Result<()> {
-        self.inner.attach(&mcap::Attachment {
-            log_time: log_time_ns,
-            create_time: log_time_ns,
-            name: name.to_string(),
-            media_type: media_type.to_string(),
-            data: std::borrow::Cow::Borrowed(data),
-        })?;
-        self.chunk_start_ns = None;
+        self.inner
+            .write_attachment(name, media_type, log_time_ns, log_time_ns, data)?;
         self.stats.attachments += 1;
         Ok(())
     }
@@ -310,9 +277,7 @@ impl<W: Write + Seek> SessionWriter<W> {
     /// Closes the current chunk and flushes the stream, so everything written so far is
     /// readable even if the process dies.
     pub fn flush(&mut self) -> Result<()> {
-        self.inner.flush()?;
-        self.chunk_start_ns = None;
-        Ok(())
+        self.inner.flush()
     }
 
     /// Per-topic counts so far.
@@ -327,10 +292,8 @@ impl<W: Write + Seek> SessionWriter<W> {
 
     /// Like [`finish`](Self::finish), also handing back the stream (for in-memory files).
     pub fn finish_into_inner(mut self) -> Result<(W, WriteStats)> {
-        let summary = self.inner.finish()?;
-        self.stats.chunks = summary.stats.map_or(0, |s| u64::from(s.chunk_count));
-        let mut w = self.inner.into_inner();
-        w.flush()?;
+        let (w, summary) = self.inner.finish()?;
+        self.stats.chunks = summary.chunks;
         Ok((w, self.stats))
     }
 }

@@ -217,8 +217,8 @@ fn every_message_type_round_trips() {
         w.write(topics::THIGH_GYRO, 3, &gy).expect("w");
         w.write(topics::REFERENCE_KNEE_ANGLE, 4, &k).expect("w");
         w.write(topics::EVENTS, 5, &e).expect("w");
-        w.write(topics::FUSION_CALIBRATION, 6, &c).expect("w");
-        w.write(topics::FUSION_INNOVATION, 7, &inn).expect("w");
+        w.write("/test/calibration", 6, &c).expect("w");
+        w.write("/test/innovation", 7, &inn).expect("w");
         w.write(topics::FUSION_ALIGNMENT, 8, &al).expect("w");
         w.write(topics::FUSION_MISALIGNMENT, 9, &mis).expect("w");
         w.write(topics::THIGH_ORIENTATION, 10, &ft).expect("w");

@@ -10,6 +10,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))] // tests may unwrap
 
 pub mod blueprint;
+pub mod live;
 mod load;
 pub mod log;
 pub mod model;
@@ -19,6 +20,7 @@ pub mod synth;
 use std::path::{Path, PathBuf};
 
 pub use blueprint::Layout;
+pub use live::{LiveOptions, LiveSummary, LiveViewer};
 pub use load::{LoadOptions, load_session};
 pub use log::{LogOptions, LogSummary, log_session};
 pub use session::{Anthropometrics, Event, EventKind, Series, SessionData, Window};
@@ -51,6 +53,14 @@ pub enum ViewError {
         /// Protobuf error.
         #[source]
         source: prost::DecodeError,
+    },
+    /// A `/fusion/frames` block whose columns do not line up.
+    #[error("/fusion/frames: block at log time {log_time_ns} ns: {reason}")]
+    Frames {
+        /// Log time of the bad block.
+        log_time_ns: u64,
+        /// What is wrong with it.
+        reason: String,
     },
     /// `--trial NAME` names no trial of the session.
     #[error("no trial `{name}` in this session (trials: {})", if available.is_empty() { "none".to_owned() } else { available.join(", ") })]

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use kneelog_mcap::{Filter, RawMessage, SessionReader, meta, topics};
 use kneelog_schema::{
-    Acceleration, Alignment, Calibration, FrameTransform, GoniometerSample, Innovation, KneeAngle,
+    Acceleration, Alignment, FrameTransform, FusedFrames, GoniometerSample, KneeAngle,
     Misalignment, SessionEvent, Timestamp, prost::Message, session_event, timestamp_to_ns,
 };
 
@@ -30,14 +30,9 @@ const TOPICS: &[&str] = &[
     topics::REFERENCE_KNEE_ANGLE,
     topics::EVENTS,
     topics::FUSION_THETA_HY,
-    topics::FUSION_THETA_G,
-    topics::FUSION_THETA_ACC,
-    topics::REFERENCE_THETA_R,
-    topics::FUSION_CALIBRATION,
-    topics::FUSION_INNOVATION,
+    topics::FUSION_FRAMES,
     topics::FUSION_ALIGNMENT,
     topics::FUSION_MISALIGNMENT,
-    topics::FUSION_SEGMENTS,
 ];
 
 fn decode<M: Message + Default>(m: &RawMessage) -> Result<M, ViewError> {
@@ -104,7 +99,7 @@ pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<SessionData, View
             &mut raw_alignment,
         ) {
             Ok(()) => {}
-            Err(ViewError::Decode { .. }) if opts.skip_bad_messages => {}
+            Err(ViewError::Decode { .. } | ViewError::Frames { .. }) if opts.skip_bad_messages => {}
             Err(e) => return Err(e),
         }
     }
@@ -202,42 +197,49 @@ fn apply(
                 s.push(t, sensor_time(f.timestamp.as_ref(), m.log_time_ns), &q)?;
             }
         }
-        topics::FUSION_SEGMENTS => {
-            let f: FrameTransform = decode(m)?;
-            let s = match f.child_frame_id.as_str() {
-                c if c.contains("shank") => &mut d.shank_segment,
-                c if c.contains("thigh") => &mut d.thigh_segment,
-                _ => return Ok(()),
-            };
-            if let Some(q) = segment_quat(&f, None) {
-                s.push(t, sensor_time(f.timestamp.as_ref(), m.log_time_ns), &q)?;
-            }
-        }
         topics::REFERENCE_KNEE_ANGLE => angle(&mut d.reference_knee_angle)?,
         topics::FUSION_THETA_HY => angle(&mut d.theta_hy)?,
-        topics::FUSION_THETA_G => angle(&mut d.theta_g)?,
-        topics::FUSION_THETA_ACC => angle(&mut d.theta_acc)?,
-        topics::REFERENCE_THETA_R => angle(&mut d.theta_r)?,
-        topics::FUSION_CALIBRATION => {
-            let c: Calibration = decode(m)?;
-            d.calibration.push(
-                t,
-                sensor_time(c.timestamp.as_ref(), m.log_time_ns),
-                &[c.c1, c.c2],
-            )?;
-        }
-        topics::FUSION_INNOVATION => {
-            let i: Innovation = decode(m)?;
-            let mut row = [0.0; ic::WIDTH];
-            row[ic::ZETA_X] = i.zeta_x;
-            row[ic::ZETA_Y] = i.zeta_y;
-            row[ic::ZETA_Z] = i.zeta_z;
-            row[ic::NIS] = i.nis;
-            row[ic::GATED] = if i.gated { 1.0 } else { 0.0 };
-            row[ic::NORM_DIFFERENCE] = i.norm_difference;
-            row[ic::R_USED] = i.r_used;
-            d.innovation
-                .push(t, sensor_time(i.timestamp.as_ref(), m.log_time_ns), &row)?;
+        topics::FUSION_FRAMES => {
+            let block: FusedFrames = decode(m)?;
+            let rows = block.rows().map_err(|e| ViewError::Frames {
+                log_time_ns: m.log_time_ns,
+                reason: e.to_string(),
+            })?;
+            for r in rows {
+                // Frame times are on the session clock, like the block's log time.
+                let rt = t.saturating_add(ns_i64(r.t_ns) - ns_i64(m.log_time_ns));
+                let st = ns_i64(r.t_ns);
+                let put = |s: &mut Series, v: f64| -> Result<(), ViewError> {
+                    if v.is_finite() {
+                        s.push(rt, st, &[v])?;
+                    }
+                    Ok(())
+                };
+                put(&mut d.theta_g, r.theta_g_deg)?;
+                put(&mut d.theta_acc, r.theta_acc_deg)?;
+                put(&mut d.theta_r, r.theta_r_deg)?;
+                if r.c1.is_finite() && r.c2.is_finite() {
+                    d.calibration.push(rt, st, &[r.c1, r.c2])?;
+                }
+                if r.zeta[0].is_finite() {
+                    let mut row = [0.0; ic::WIDTH];
+                    row[ic::ZETA_X] = r.zeta[0];
+                    row[ic::ZETA_Y] = r.zeta[1];
+                    row[ic::ZETA_Z] = r.zeta[2];
+                    row[ic::NIS] = r.nis;
+                    row[ic::GATED] = if r.gated { 1.0 } else { 0.0 };
+                    row[ic::NORM_DIFFERENCE] = r.norm_difference;
+                    row[ic::R_USED] = r.r_used;
+                    d.innovation.push(rt, st, &row)?;
+                }
+                if r.theta_hy_deg.is_finite()
+                    && let Some(q) = crate::model::quat_from_wxyz(&r.thigh_q)
+                {
+                    d.thigh_segment.push(rt, st, &[q.w, q.x, q.y, q.z])?;
+                    let s = crate::model::shank_in_thigh(r.theta_hy_deg);
+                    d.shank_segment.push(rt, st, &[s.w, s.x, s.y, s.z])?;
+                }
+            }
         }
         topics::FUSION_MISALIGNMENT => {
             let x: Misalignment = decode(m)?;

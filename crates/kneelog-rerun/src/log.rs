@@ -313,7 +313,7 @@ pub fn log_session(
     Ok(sum)
 }
 
-fn log_static_scene(
+pub(crate) fn log_static_scene(
     rec: &RecordingStream,
     data: &SessionData,
     sum: &mut LogSummary,

@@ -334,21 +334,21 @@ pub struct SessionData {
     pub reference_knee_angle: Series,
     /// `/fusion/theta_hy`, degrees.
     pub theta_hy: Series,
-    /// `/fusion/theta_g`, degrees.
+    /// `/fusion/frames` theta_g_deg, degrees.
     pub theta_g: Series,
-    /// `/fusion/theta_acc`, degrees.
+    /// `/fusion/frames` theta_acc_deg, degrees.
     pub theta_acc: Series,
-    /// `/reference/theta_r`, degrees.
+    /// `/fusion/frames` theta_r_deg (reference IMUs), degrees.
     pub theta_r: Series,
-    /// `/fusion/calibration`: c1 (deg/ohm), c2 (deg).
+    /// `/fusion/frames` c1 (deg/ohm), c2 (deg).
     pub calibration: Series,
-    /// `/fusion/innovation`: zeta_x, zeta_y, zeta_z, nis, gated (0/1), norm_difference, r_used.
+    /// `/fusion/frames` innovation columns: zeta_x, zeta_y, zeta_z, nis, gated (0/1), norm_difference, r_used.
     pub innovation: Series,
     /// `/fusion/misalignment`: value, tilt_deg.
     pub misalignment: Series,
-    /// `/fusion/segments` thigh orientation (w, x, y, z), segment to world.
+    /// `/fusion/frames` thigh_q*: thigh orientation (w, x, y, z), segment to world.
     pub thigh_segment: Series,
-    /// `/fusion/segments` shank orientation (w, x, y, z), segment to world.
+    /// Shank orientation in the thigh (w, x, y, z): Rz(theta_hy) from `/fusion/frames`.
     pub shank_segment: Series,
     /// `/fusion/alignment`, when fused.
     pub alignment: Option<AlignmentInfo>,

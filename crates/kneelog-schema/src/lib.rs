@@ -19,15 +19,18 @@ pub mod foxglove {
     include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
 }
 
+pub mod frames;
+
 mod descriptors {
     include!(concat!(env!("OUT_DIR"), "/descriptors.rs"));
 }
 
 pub use descriptors::DESCRIPTORS;
 pub use foxglove::{FrameTransform, Quaternion, Vector3};
+pub use frames::{FusedRow, RaggedBlock};
 pub use kneelog::v1::{
-    Acceleration, Alignment, AngularVelocity, Calibration, GoniometerSample, Innovation, KneeAngle,
-    Misalignment, SegmentAlignment, SessionEvent, session_event,
+    Acceleration, Alignment, AngularVelocity, Calibration, FusedFrames, GoniometerSample,
+    Innovation, KneeAngle, Misalignment, SegmentAlignment, SessionEvent, session_event,
 };
 pub use prost;
 pub use prost_types::Timestamp;
@@ -74,6 +77,7 @@ schema_messages! {
     Alignment => "kneelog.v1.Alignment",
     Misalignment => "kneelog.v1.Misalignment",
     FrameTransform => "foxglove.FrameTransform",
+    FusedFrames => "kneelog.v1.FusedFrames",
 }
 
 /// Converts nanoseconds since the Unix epoch (or session start) to a protobuf Timestamp.

@@ -24,6 +24,8 @@ fn to_sensor_frame(f: &Frame) -> SensorFrame {
         acc_shank: f.shank_acc,
         q_thigh: f.thigh_q,
         q_shank: f.shank_q,
+        gyro_thigh: f.thigh_gyro,
+        gyro_shank: f.shank_gyro,
     }
 }
 

@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 mod exit;
+mod frames;
 mod progress;
 mod topics_derived;
 
@@ -51,6 +52,14 @@ enum Command {
     View(cmd::view::Args),
     /// Write a self-contained HTML report of a fused session for clinicians.
     Report(cmd::report::Args),
+    /// Measure record/fuse/read passes on simulated sessions (docs/performance.md).
+    Bench(cmd::bench::Args),
+    /// Internal (bench): run a command, report its wall time and peak RSS.
+    #[command(hide = true)]
+    BenchExec(cmd::bench::ExecArgs),
+    /// Internal (bench): zstd-decompress every chunk of a file, nothing else.
+    #[command(hide = true)]
+    BenchZstdFloor(cmd::bench::ZstdFloorArgs),
 }
 
 fn main() -> ExitCode {
@@ -70,6 +79,9 @@ fn main() -> ExitCode {
         Command::Replay(a) => cmd::replay::run(a),
         Command::View(a) => cmd::view::run(a),
         Command::Report(a) => cmd::report::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
+        Command::BenchExec(a) => cmd::bench::run_exec(a),
+        Command::BenchZstdFloor(a) => cmd::bench::run_zstd_floor(a),
     };
     match result {
         Ok(code) => code,

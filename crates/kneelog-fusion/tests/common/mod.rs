@@ -228,6 +228,8 @@ pub fn generate(
             acc_shank: Some([raw2.x, raw2.y, raw2.z]),
             q_thigh: Some(q(w1, &rig.s1)),
             q_shank: Some(q(w2, &rig.s2)),
+            gyro_thigh: None,
+            gyro_shank: None,
         });
         theta_true.push(th);
     }

@@ -1,7 +1,13 @@
 //! `kneelog cat`: messages decoded with the schemas embedded in the file (any protobuf or JSON
 //! MCAP, not only kneelog's), as text, NDJSON or CSV; `--format none` decodes everything and
 //! prints nothing (the read-only floor benchmarks use).
+//!
+//! `--format none` decodes channels whose schema is exactly one of kneelog's (the embedded
+//! FileDescriptorSet byte for byte) with the prost-generated types: that is what a real
+//! consumer pays, about ten times less than the dynamic decoding into JSON that printing
+//! needs. Any other schema is still decoded dynamically.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -10,6 +16,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use kneelog_mcap::dynamic::{Decoded, DynamicDecoder, flat_columns, flat_value, is_protobuf};
 use kneelog_mcap::{ChannelSpec, Filter, SessionReader};
+use kneelog_schema as schema;
 use serde_json::{Value, json};
 
 /// Output formats of `kneelog cat`.
@@ -147,6 +154,71 @@ fn opaque_json(encoding: &str, len: usize, head_hex: &str) -> Value {
     json!({"encoding": encoding, "bytes": len, "head_hex": head_hex})
 }
 
+/// A message type kneelog's schema crate generates, for the fast `--format none` path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Known {
+    Goniometer,
+    Acceleration,
+    AngularVelocity,
+    KneeAngle,
+    SessionEvent,
+    Calibration,
+    Innovation,
+    Alignment,
+    Misalignment,
+    FrameTransform,
+}
+
+/// The generated type of a channel, when its schema is byte for byte the one kneelog embeds
+/// (a same-named but different schema must go through its own descriptor).
+fn known_type(ch: &ChannelSpec) -> Option<Known> {
+    use kneelog_schema::SchemaMessage as _;
+    if ch.message_encoding != kneelog_schema::MESSAGE_ENCODING
+        || ch.schema_encoding != kneelog_schema::SCHEMA_ENCODING
+    {
+        return None;
+    }
+    let name = ch.schema_name.as_str();
+    let k = [
+        (schema::GoniometerSample::FULL_NAME, Known::Goniometer),
+        (schema::Acceleration::FULL_NAME, Known::Acceleration),
+        (schema::AngularVelocity::FULL_NAME, Known::AngularVelocity),
+        (schema::KneeAngle::FULL_NAME, Known::KneeAngle),
+        (schema::SessionEvent::FULL_NAME, Known::SessionEvent),
+        (schema::Calibration::FULL_NAME, Known::Calibration),
+        (schema::Innovation::FULL_NAME, Known::Innovation),
+        (schema::Alignment::FULL_NAME, Known::Alignment),
+        (schema::Misalignment::FULL_NAME, Known::Misalignment),
+        (schema::FrameTransform::FULL_NAME, Known::FrameTransform),
+    ]
+    .into_iter()
+    .find(|(n, _)| *n == name)?
+    .1;
+    let embedded = kneelog_schema::descriptor_set(name)?;
+    (ch.schema_data.as_ref() == embedded).then_some(k)
+}
+
+fn decode_as<M: prost::Message + Default>(data: &[u8]) -> Result<(), prost::DecodeError> {
+    std::hint::black_box(M::decode(data)?);
+    Ok(())
+}
+
+/// Decodes a payload with the generated type and drops it.
+fn decode_known(k: Known, data: &[u8]) -> Result<(), prost::DecodeError> {
+    match k {
+        Known::Goniometer => decode_as::<schema::GoniometerSample>(data),
+        Known::Acceleration => decode_as::<schema::Acceleration>(data),
+        Known::AngularVelocity => decode_as::<schema::AngularVelocity>(data),
+        Known::KneeAngle => decode_as::<schema::KneeAngle>(data),
+        Known::SessionEvent => decode_as::<schema::SessionEvent>(data),
+        Known::Calibration => decode_as::<schema::Calibration>(data),
+        Known::Innovation => decode_as::<schema::Innovation>(data),
+        Known::Alignment => decode_as::<schema::Alignment>(data),
+        Known::Misalignment => decode_as::<schema::Misalignment>(data),
+        Known::FrameTransform => decode_as::<schema::FrameTransform>(data),
+    }
+}
+
 /// Runs `kneelog cat`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     match cat(&args) {
@@ -199,9 +271,26 @@ fn cat(args: &Args) -> anyhow::Result<ExitCode> {
     let mut failures = 0u64;
     let mut first_failure = None;
     let mut count = 0u64;
+    // Per channel id: the generated type to decode with, or None for the dynamic path.
+    let mut fast: BTreeMap<u16, Option<Known>> = BTreeMap::new();
     for m in reader.messages(&filter)? {
         let m = m.with_context(|| format!("cannot read {}", args.file.display()))?;
         count += 1;
+        if args.format == Format::None {
+            let k = *fast
+                .entry(m.channel_id)
+                .or_insert_with(|| known_type(&m.channel));
+            if let Some(k) = k {
+                if let Err(e) = decode_known(k, &m.data) {
+                    failures += 1;
+                    if first_failure.is_none() {
+                        first_failure =
+                            Some(format!("{} at {} ns: {e}", m.channel.topic, m.log_time_ns));
+                    }
+                }
+                continue;
+            }
+        }
         let decoded = dec.decode(&m.channel, &m.data);
         let value = match &decoded {
             Ok(Decoded::Json(v)) => v.clone(),

@@ -63,6 +63,9 @@ pub struct Rmse {
     pub g: Option<f64>,
     /// Accelerometers alone, theta_acc.
     pub acc: Option<f64>,
+    /// Gyroscopes and accelerometers, no goniometer (Seel et al. 2014), theta_gyro; `None`
+    /// without gyros.
+    pub gyro: Option<f64>,
 }
 
 /// One trial of one session.
@@ -156,6 +159,9 @@ pub struct SessionEval {
     pub alignment_residual_rms: Option<f64>,
 }
 
+/// The trial name `kneelog eval` gives a session without `trial:` events (all of it).
+pub const WHOLE_SESSION: &str = "whole_session";
+
 /// Evaluates one fused session.
 pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
     let reader =
@@ -183,9 +189,17 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
             EventKind::Mark => {}
         }
     }
+    if windows.is_empty() {
+        // A recording without an operator's trial marks (an import, a day of daily life):
+        // the whole of it is the one trial, named so.
+        let info = reader.info()?;
+        if let (Some(s), Some(e)) = (info.start_ns, info.end_ns) {
+            windows.push((WHOLE_SESSION.to_string(), s, e.saturating_add(1)));
+        }
+    }
     anyhow::ensure!(
         !windows.is_empty(),
-        "{}: no trials marked in /events (begin/end `trial:<name>`)",
+        "{}: no trials marked in /events (begin/end `trial:<name>`) and no messages",
         path.display()
     );
 
@@ -199,8 +213,8 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
 
     #[derive(Default, Clone, Copy)]
     struct Acc {
-        sum: [f64; 3],
-        n: [u64; 3],
+        sum: [f64; 4],
+        n: [u64; 4],
     }
     impl Acc {
         fn add(&mut self, i: usize, e: f64) {
@@ -213,6 +227,7 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
                 hy: f(0),
                 g: f(1),
                 acc: f(2),
+                gyro: f(3),
             }
         }
     }
@@ -223,19 +238,10 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
     let mut floors = vec![LineFit::default(); windows.len()];
     let has_truth = has(kneelog_mcap::topics::TRUTH_KNEE_ANGLE);
 
-    // One row per frame time: [hy, g, acc, r, truth, dR]; the derived channels share the
-    // goniometer's timestamps (frames are made on its clock).
-    let topics = vec![
-        derived::THETA_HY.to_string(),
-        derived::THETA_G.to_string(),
-        derived::THETA_ACC.to_string(),
-        derived::THETA_R.to_string(),
-        kneelog_mcap::topics::TRUTH_KNEE_ANGLE.to_string(),
-        kneelog_mcap::topics::GONIOMETER.to_string(),
-    ];
-    let mut row_t: Option<u64> = None;
-    let mut row: [Option<f64>; 6] = [None; 6];
-    let mut flush = |t: u64, row: &[Option<f64>; 6]| {
+    // One row per frame time: [hy, g, acc, r, truth, dR]. The fused columns come from
+    // /fusion/frames, truth and dR from their own channels; all share the goniometer's
+    // timestamps (frames are made on its clock), so they join on time.
+    let mut flush = |t: u64, row: &[Option<f64>; 7]| {
         let Some(w) = windows.iter().position(|(_, s, e)| t >= *s && t < *e) else {
             return;
         };
@@ -248,7 +254,7 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
         }
         for (target, accs) in [(row[3], &mut vs_ref), (row[4], &mut vs_truth)] {
             if let Some(r) = target {
-                for (i, v) in row[..3].iter().enumerate() {
+                for (i, v) in [row[0], row[1], row[2], row[6]].iter().enumerate() {
                     if let Some(v) = v {
                         accs[w].add(i, v - r);
                     }
@@ -256,38 +262,85 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
             }
         }
     };
+    let mut fused = crate::frames::FrameRows::new(&reader, None, None)?;
+    let mut next_fused = fused.next().transpose()?;
+    let fused_cols = |r: &kneelog_schema::FusedRow| {
+        use crate::frames::finite;
+        [
+            finite(r.theta_hy_deg),
+            finite(r.theta_g_deg),
+            finite(r.theta_acc_deg),
+            finite(r.theta_r_deg),
+            finite(r.theta_gyro_deg),
+        ]
+    };
+    // Emits every fused frame before `t` alone, then returns the one at `t`, if any.
+    let mut fused_until = |t: u64,
+                           next_fused: &mut Option<kneelog_schema::FusedRow>,
+                           flush: &mut dyn FnMut(u64, &[Option<f64>; 7])|
+     -> anyhow::Result<Option<[Option<f64>; 5]>> {
+        while let Some(r) = next_fused.filter(|r| r.t_ns <= t) {
+            *next_fused = fused.next().transpose()?;
+            let cols = fused_cols(&r);
+            if r.t_ns == t {
+                return Ok(Some(cols));
+            }
+            flush(
+                r.t_ns,
+                &[cols[0], cols[1], cols[2], cols[3], None, None, cols[4]],
+            );
+        }
+        Ok(None)
+    };
+    let topics = vec![
+        kneelog_mcap::topics::TRUTH_KNEE_ANGLE.to_string(),
+        kneelog_mcap::topics::GONIOMETER.to_string(),
+    ];
+    let mut group_t: Option<u64> = None;
+    let mut group: [Option<f64>; 2] = [None; 2];
+    let mut close = |t: u64,
+                     group: &[Option<f64>; 2],
+                     next_fused: &mut Option<kneelog_schema::FusedRow>,
+                     flush: &mut dyn FnMut(u64, &[Option<f64>; 7])|
+     -> anyhow::Result<()> {
+        let cols = fused_until(t, next_fused, flush)?.unwrap_or([None; 5]);
+        flush(
+            t,
+            &[
+                cols[0], cols[1], cols[2], cols[3], group[0], group[1], cols[4],
+            ],
+        );
+        Ok(())
+    };
     for m in reader.messages(&Filter {
         topics: Some(topics.clone()),
         ..Filter::default()
     })? {
         let m = m?;
-        let idx = topics
-            .iter()
-            .position(|t| *t == m.channel.topic)
-            .unwrap_or(0);
-        let value = if idx == 5 {
+        let value = if m.channel.topic == kneelog_mcap::topics::GONIOMETER {
             let g = GoniometerSample::decode(m.data.as_slice())
                 .with_context(|| format!("decoding /goniometer at {} ns", m.log_time_ns))?;
-            Some(g.delta_r)
+            (1, Some(g.delta_r))
         } else {
             let a = KneeAngle::decode(m.data.as_slice())
                 .with_context(|| format!("decoding {} at {} ns", m.channel.topic, m.log_time_ns))?;
-            a.valid.then_some(a.degrees)
+            (0, a.valid.then_some(a.degrees))
         };
-        if row_t != Some(m.log_time_ns) {
-            if let Some(t) = row_t {
-                flush(t, &row);
+        if group_t != Some(m.log_time_ns) {
+            if let Some(t) = group_t {
+                close(t, &group, &mut next_fused, &mut flush)?;
             }
-            row = [None; 6];
-            row_t = Some(m.log_time_ns);
+            group = [None; 2];
+            group_t = Some(m.log_time_ns);
         }
-        if let Some(v) = value.filter(|v| v.is_finite()) {
-            row[idx] = Some(v);
+        if let Some(v) = value.1.filter(|v| v.is_finite()) {
+            group[value.0] = Some(v);
         }
     }
-    if let Some(t) = row_t {
-        flush(t, &row);
+    if let Some(t) = group_t {
+        close(t, &group, &mut next_fused, &mut flush)?;
     }
+    fused_until(u64::MAX, &mut next_fused, &mut flush)?;
 
     let trials = windows
         .iter()
@@ -425,6 +478,7 @@ fn combine(parts: &[Rmse], f: fn(&[f64]) -> Option<f64>) -> Rmse {
         hy: pick(|r| r.hy),
         g: pick(|r| r.g),
         acc: pick(|r| r.acc),
+        gyro: pick(|r| r.gyro),
     }
 }
 
@@ -469,6 +523,7 @@ pub fn summarise(sessions: Vec<SessionEval>, against: Against) -> Report {
             hy: Some(PAPER_TABLE1[0][i]),
             g: Some(PAPER_TABLE1[1][i]),
             acc: Some(PAPER_TABLE1[2][i]),
+            gyro: None,
         });
         let floor: Vec<f64> = rows
             .iter()
@@ -496,6 +551,7 @@ pub fn summarise(sessions: Vec<SessionEval>, against: Against) -> Report {
             hy: Some(PAPER_TABLE1[0][i]),
             g: Some(PAPER_TABLE1[1][i]),
             acc: Some(PAPER_TABLE1[2][i]),
+            gyro: None,
         })
         .collect();
     Report {
@@ -549,6 +605,7 @@ pub fn render_table(r: &Report) -> String {
         ("g   (goniometer)", |x| x.g),
         ("acc (accel.)", |x| x.acc),
     ];
+    let has_gyro = r.trials.iter().any(|t| t.rmse.gyro.is_some());
     for (label, f) in rows {
         let _ = write!(s, "{label:<18}");
         for t in &r.trials {
@@ -565,6 +622,14 @@ pub fn render_table(r: &Report) -> String {
             cell(f(&r.paper_mean)),
             cell(f(&r.paper_sd))
         );
+    }
+    if has_gyro {
+        // The IMU-only peer (no paper figures: the paper has no gyroscopes).
+        let _ = write!(s, "{:<18}", "gyro (Seel 2014)");
+        for t in &r.trials {
+            let _ = write!(s, " {:>12}", cell(t.rmse.gyro));
+        }
+        let _ = writeln!(s, " {:>8} {:>8}", cell(r.mean.gyro), cell(r.sd.gyro));
     }
     let _ = write!(s, "{:<18}", "floor (const c)");
     for t in &r.trials {
@@ -663,6 +728,7 @@ mod tests {
                 hy: Some(PAPER_TABLE1[0][i]),
                 g: Some(PAPER_TABLE1[1][i]),
                 acc: Some(PAPER_TABLE1[2][i]),
+                gyro: None,
             })
             .collect();
         let m = combine(&rows, mean_of);

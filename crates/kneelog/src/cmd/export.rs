@@ -13,7 +13,7 @@ use kneelog_mcap::{
     topics,
 };
 use kneelog_schema::prost::Message as _;
-use kneelog_schema::{KneeAngle, timestamp_to_ns};
+use kneelog_schema::{FusedFrames, KneeAngle, timestamp_to_ns};
 
 /// Arguments of `kneelog export`.
 #[derive(Debug, clap::Args)]
@@ -25,12 +25,8 @@ pub struct Args {
     pub output: PathBuf,
 }
 
-const FUSED: [&str; 4] = [
-    topics::FUSION_THETA_HY,
-    topics::FUSION_THETA_G,
-    topics::FUSION_THETA_ACC,
-    topics::REFERENCE_THETA_R,
-];
+/// The channels whose angles become the fused columns (hy, g, acc, r).
+const FUSED: [&str; 2] = [topics::FUSION_THETA_HY, topics::FUSION_FRAMES];
 
 struct Layout {
     gyro: bool,
@@ -228,7 +224,21 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     for m in reader.messages(&Filter::default())? {
         let m = m.with_context(|| format!("cannot read {}", args.file.display()))?;
         let lt = m.log_time_ns;
-        if let Some(i) = FUSED.iter().position(|t| *t == m.channel.topic) {
+        if m.channel.topic == topics::FUSION_FRAMES {
+            let b = FusedFrames::decode(&m.data[..]).with_context(|| {
+                format!("{}: message at {lt} ns does not decode", m.channel.topic)
+            })?;
+            let rows = b
+                .rows()
+                .map_err(|e| anyhow::anyhow!("{} at {lt} ns: {e}", m.channel.topic))?;
+            for r in rows {
+                let e = fused.entry(r.t_ns).or_insert([None; 4]);
+                let f = |v: f64| v.is_finite().then_some(v);
+                e[1] = f(r.theta_g_deg);
+                e[2] = f(r.theta_acc_deg);
+                e[3] = f(r.theta_r_deg);
+            }
+        } else if m.channel.topic == topics::FUSION_THETA_HY {
             let k = KneeAngle::decode(&m.data[..]).with_context(|| {
                 format!("{}: message at {lt} ns does not decode", m.channel.topic)
             })?;
@@ -237,7 +247,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 .as_ref()
                 .map_or(lt, |ts| timestamp_to_ns(ts).unwrap_or(lt));
             let e = fused.entry(t).or_insert([None; 4]);
-            e[i] = (k.valid && k.degrees.is_finite()).then_some(k.degrees);
+            e[0] = (k.valid && k.degrees.is_finite()).then_some(k.degrees);
         } else {
             match decode_sample(&m) {
                 Ok(Some(Sample::Event {

@@ -8,18 +8,20 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
+use kneelog_fusion::detect::{DetectedWindow, Detector, WindowKind, choice_frames, choose};
 use kneelog_fusion::goniometer::TwoPointCalibration;
 use kneelog_fusion::health::HealthReport;
 use kneelog_fusion::method::{Method, MethodFuser};
 use kneelog_fusion::params::Params;
 use kneelog_fusion::pipeline::{self, AlignmentResult, FusedFrame, SensorFrame};
+use kneelog_fusion::realign::{RealignReason, Realigner, RealignmentEvent};
 use kneelog_fusion::{hinge, metrics};
 use kneelog_mcap::{
     AlignOptions, Aligner, EventKind, Filter, Frame, SessionReader, SessionWriter, WriterOptions,
     meta,
 };
 use kneelog_schema as schema;
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use sha2::{Digest, Sha256};
 
 use crate::exit;
@@ -27,12 +29,25 @@ use crate::topics_derived as derived;
 
 /// Arguments of `kneelog fuse`.
 #[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("dest").required(true).args(["output", "out"])))]
 pub struct Args {
-    /// Input session (raw or already fused).
-    pub input: PathBuf,
-    /// Output session: every input channel and metadata record plus the derived channels.
+    /// Input sessions (raw or already fused), or directories of `*.mcap` sessions.
+    #[arg(required = true, value_name = "INPUTS")]
+    pub inputs: Vec<PathBuf>,
+    /// Output session of a single input: every input channel and metadata record plus the
+    /// derived channels.
     #[arg(short, long)]
-    pub output: PathBuf,
+    pub output: Option<PathBuf>,
+    /// Batch: output directory; each input becomes `DIR/<stem>.fused.mcap`, skipped when that
+    /// file already holds this input fused with the same method, parameters and windows.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Batch: files fused in parallel (one file per task).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
+    pub jobs: u16,
+    /// Batch: also take `*.mcap` files in subdirectories of the input directories.
+    #[arg(long)]
+    pub recursive: bool,
     /// Fusion parameters (TOML; see docs/fusion.md). Defaults are documented there.
     #[arg(long)]
     pub params: Option<PathBuf>,
@@ -79,6 +94,8 @@ pub struct FuseSummary {
     pub replaced: u64,
     /// Measurement updates skipped by the gate.
     pub gated: u64,
+    /// Automatic re-alignments after a sensor slipped.
+    pub realignments: u64,
 }
 
 /// Parses `FROM..TO` (seconds) into a window.
@@ -100,7 +117,7 @@ pub fn parse_window(s: &str) -> Result<(f64, f64), String> {
     Ok((a, b))
 }
 
-/// Runs `kneelog fuse`.
+/// Runs `kneelog fuse`: one input with `-o`, or a batch with `--out DIR`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let params = match &args.params {
         Some(p) => {
@@ -117,14 +134,44 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         force: args.force,
         method: args.method,
     };
-    let s = fuse_file(&args.input, &args.output, &opts)?;
+    if let Some(out_dir) = &args.out {
+        let batch = super::fuse_batch::BatchOptions {
+            jobs: usize::from(args.jobs),
+            recursive: args.recursive,
+            progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        };
+        return super::fuse_batch::run_batch(&args.inputs, out_dir, &opts, &batch);
+    }
+    let Some(output) = &args.output else {
+        return Err(exit::coded(exit::USAGE, "give -o OUTPUT or --out DIR"));
+    };
+    let [input] = args.inputs.as_slice() else {
+        return Err(exit::coded(
+            exit::USAGE,
+            format!(
+                "-o takes exactly one input ({} given); use --out DIR for several",
+                args.inputs.len()
+            ),
+        ));
+    };
+    if input.is_dir() {
+        return Err(exit::coded(
+            exit::USAGE,
+            format!(
+                "{} is a directory: use --out DIR to fuse every session in it",
+                input.display()
+            ),
+        ));
+    }
+    let s = fuse_file(input, output, &opts)?;
     eprintln!(
-        "wrote {}: {} frames fused, {} messages copied, {} derived messages replaced, {} updates gated",
-        args.output.display(),
+        "wrote {}: {} frames fused, {} messages copied, {} derived messages replaced, {} updates gated, {} re-alignments",
+        output.display(),
         s.frames,
         s.copied,
         s.replaced,
-        s.gated
+        s.gated,
+        s.realignments
     );
     Ok(ExitCode::SUCCESS)
 }
@@ -187,6 +234,8 @@ fn to_sensor_frame(f: &Frame) -> SensorFrame {
         acc_shank: f.shank_acc,
         q_thigh: f.thigh_q,
         q_shank: f.shank_q,
+        gyro_thigh: f.thigh_gyro,
+        gyro_shank: f.shank_gyro,
     }
 }
 
@@ -273,27 +322,66 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         .static_window
         .map(secs)
         .or_else(|| window_of("static_stand"));
+    // Recorded events win over detection; a fused input's own auto_windows mark is not one.
     let flex_w = opts
         .flexion_window
         .map(secs)
         .or_else(|| window_of("calibration_flexions"));
-    let Some(static_w) = static_w else {
-        return Err(exit::coded(
-            exit::ALIGNMENT,
-            "alignment failed: no static standing window (no `static_stand` begin/end in /events). \
-             Choose one by hand with --static-window FROM..TO (seconds from the session start), \
-             e.g. from `kneelog info`.",
-        ));
+    // Without an operator's windows, find them in the data (docs/fusion.md, "detect").
+    let mut auto_event: Option<schema::SessionEvent> = None;
+    let (static_w, flex_w, static_frames, flex_frames) = match (static_w, flex_w) {
+        (Some(sw), Some(fw)) => (
+            sw,
+            fw,
+            frames_in(&reader, sw.0, sw.1)?,
+            frames_in(&reader, fw.0, fw.1)?,
+        ),
+        (sw, fw) => {
+            let found = detect_windows(&reader, &calib, &opts.params)?;
+            let Some(found) = found else {
+                return Err(exit::coded(
+                    exit::ALIGNMENT,
+                    format!(
+                        "alignment failed: no {} given and none found in the data (a quiet stand with the knee straight followed within {} s by slow flexions, searched over the first {} s).\n  \
+                         Choose them by hand with --static-window FROM..TO and --flexion-window FROM..TO (seconds from the session start), e.g. from `kneelog info`.",
+                        if sw.is_none() {
+                            "static standing window (no `static_stand` begin/end in /events)"
+                        } else {
+                            "calibration flexion window (no `calibration_flexions` begin/end in /events)"
+                        },
+                        opts.params.detect.max_gap_s,
+                        AUTO_SEARCH_S
+                    ),
+                ));
+            };
+            auto_event = Some(schema::SessionEvent {
+                timestamp: Some(schema::timestamp_from_ns(found.static_w.0)),
+                kind: schema::session_event::Kind::Mark as i32,
+                label: "auto_windows".into(),
+                detail: format!(
+                    "static {:.2}..{:.2} s (score {:.2}), flexions {:.2}..{:.2} s ({} episodes, score {:.2}), from the data",
+                    (found.static_w.0 - t0) as f64 / 1e9,
+                    (found.static_w.1 - t0) as f64 / 1e9,
+                    found.static_score,
+                    (found.flex_w.0 - t0) as f64 / 1e9,
+                    (found.flex_w.1 - t0) as f64 / 1e9,
+                    found.episodes,
+                    found.flex_score
+                ),
+            });
+            // A window the operator gave wins over the detected one.
+            let (sw, st) = match sw {
+                Some(w) => (w, frames_in(&reader, w.0, w.1)?),
+                None => (found.static_w, found.static_frames),
+            };
+            let (fw, fl) = match fw {
+                Some(w) => (w, frames_in(&reader, w.0, w.1)?),
+                None => (found.flex_w, found.flex_frames),
+            };
+            (sw, fw, st, fl)
+        }
     };
-    let Some(flex_w) = flex_w else {
-        return Err(exit::coded(
-            exit::ALIGNMENT,
-            "alignment failed: no calibration flexion window (no `calibration_flexions` begin/end in /events). \
-             Choose one by hand with --flexion-window FROM..TO (seconds from the session start).",
-        ));
-    };
-    let static_frames = frames_in(&reader, static_w.0, static_w.1)?;
-    let flex_frames = frames_in(&reader, flex_w.0, flex_w.1)?;
+
     let mut forced = false;
     let alignment: AlignmentResult = match pipeline::align(
         &static_frames,
@@ -322,11 +410,55 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         }
     };
 
-    let mut fuser = MethodFuser::new(opts.method, &alignment, &calib, &opts.params, reference_s)
+    let fuser = MethodFuser::new(opts.method, &alignment, &calib, &opts.params, reference_s)
         .context("starting the filter")?;
+    // The paper's method stays the paper's: only `kneelog` watches for slips.
+    let watch = if opts.method == Method::Kneelog && opts.params.realign.enabled {
+        let nominal = calib
+            .coefficients()
+            .context("nominal goniometer calibration")?;
+        let mut det = Detector::new(
+            &opts.params.detect,
+            opts.params.gravity_mps2,
+            nominal,
+            Some((alignment.thigh.rotation, alignment.shank.rotation)),
+        )
+        .context("starting the window detector")?;
+        det.set_alignment(Some((alignment.thigh.rotation, alignment.shank.rotation)));
+        Some(SlipWatch {
+            det,
+            re: Realigner::new(&opts.params, &calib).context("starting the slip watch")?,
+            wins: Vec::new(),
+        })
+    } else {
+        None
+    };
+    let mut fuser = Step {
+        fuser,
+        watch,
+        events: Vec::new(),
+        realignments: 0,
+    };
 
     let mut w = SessionWriter::create(output, WriterOptions::default())
         .with_context(|| format!("creating {}", output.display()))?;
+    // Input channels keep their ids so whole chunks can be copied; derived channels of an
+    // earlier fuse are dropped (they are derived again).
+    let derived_ids: std::collections::BTreeSet<u16> = reader
+        .channel_ids()
+        .iter()
+        .filter(|(_, _, c)| derived::ALL.contains(&c.topic.as_str()))
+        .map(|(id, _, _)| *id)
+        .collect();
+    let verbatim = reader.chunks_in_time_order();
+    if verbatim {
+        let keep: Vec<_> = reader
+            .channel_ids()
+            .into_iter()
+            .filter(|(id, _, _)| !derived_ids.contains(id))
+            .collect();
+        w.adopt_channels(&keep)?;
+    }
     for (name, fields) in reader.metadata()? {
         if name != meta::FUSION {
             w.write_metadata(&name, &fields)?;
@@ -359,6 +491,17 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         format_matrix(&alignment.shank.rotation),
     );
     fusion_meta.insert("forced".into(), forced.to_string());
+    fusion_meta.insert(
+        "windows_source".into(),
+        if auto_event.is_some() {
+            "detected"
+        } else if opts.static_window.is_some() || opts.flexion_window.is_some() {
+            "flags"
+        } else {
+            "events"
+        }
+        .into(),
+    );
     w.write_metadata(meta::FUSION, &fusion_meta)?;
     // Attachments travel with the session (one at a time: they may be large).
     for a in reader.attachments() {
@@ -368,9 +511,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         w.write_attachment(&a.name, &a.media_type, a.log_time_ns, &data)?;
     }
 
-    let mut sink = DerivedWriter {
-        s_thigh: reference_s.map(|s| s.0),
-    };
+    let mut sink = DerivedWriter::new(reference_s.map(|s| s.0));
     sink.alignment(
         &mut w,
         &alignment,
@@ -378,6 +519,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         flex_w.1,
         (static_w, flex_w),
     )?;
+    if let Some(e) = &auto_event {
+        w.write(derived::EVENTS, flex_w.1, e)?;
+    }
 
     let mut summary = FuseSummary::default();
     let mut aligner = Aligner::new(AlignOptions::default());
@@ -401,40 +545,268 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         }
         Ok(())
     };
-    for m in reader.messages(&Filter::default())? {
-        let m = m?;
-        if derived::ALL.contains(&m.channel.topic.as_str()) {
-            summary.replaced += 1;
-            continue;
+    if verbatim {
+        // The fast path: input chunks go to the output as they are (no re-compression);
+        // only chunks holding derived channels of an earlier fuse are rewritten.
+        for c in reader.chunks() {
+            let c = c?;
+            let views = c.message_views()?;
+            let rewrite = views.iter().any(|v| derived_ids.contains(&v.channel_id));
+            for v in &views {
+                if derived_ids.contains(&v.channel_id) {
+                    summary.replaced += 1;
+                    continue;
+                }
+                if rewrite {
+                    w.write_raw(v.channel, v.log_time_ns, v.publish_time_ns, v.data)?;
+                }
+                summary.copied += 1;
+                if let Some(s) = kneelog_mcap::decode_sample_view(v, c.offset())? {
+                    aligner.push(s, &mut |f| pending.push(f));
+                }
+                for f in pending.drain(..) {
+                    let input = to_sensor_frame(&f);
+                    inputs.push_back(input);
+                    fuser.push(&input, &mut outputs)?;
+                    summary.frames += 1;
+                }
+            }
+            if !rewrite {
+                w.copy_chunk(&c)?;
+            }
+            emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
+            fuser.write_events(&mut w)?;
         }
-        w.write_raw(&m.channel, m.log_time_ns, m.publish_time_ns, &m.data)?;
-        summary.copied += 1;
-        if let Some(s) = kneelog_mcap::decode_sample(&m)? {
-            aligner.push(s, &mut |f| pending.push(f));
+    } else {
+        for m in reader.messages(&Filter::default())? {
+            let m = m?;
+            if derived::ALL.contains(&m.channel.topic.as_str()) {
+                summary.replaced += 1;
+                continue;
+            }
+            w.write_raw(&m.channel, m.log_time_ns, m.publish_time_ns, &m.data)?;
+            summary.copied += 1;
+            if let Some(s) = kneelog_mcap::decode_sample(&m)? {
+                aligner.push(s, &mut |f| pending.push(f));
+            }
+            for f in pending.drain(..) {
+                let input = to_sensor_frame(&f);
+                inputs.push_back(input);
+                fuser.push(&input, &mut outputs)?;
+                summary.frames += 1;
+            }
+            emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
+            fuser.write_events(&mut w)?;
         }
-        for f in pending.drain(..) {
-            let input = to_sensor_frame(&f);
-            inputs.push_back(input);
-            fuser.push(&input, &mut outputs);
-            summary.frames += 1;
-        }
-        emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
     }
     aligner.finish(&mut |f| pending.push(f));
     for f in pending.drain(..) {
         let input = to_sensor_frame(&f);
         inputs.push_back(input);
-        fuser.push(&input, &mut outputs);
+        fuser.push(&input, &mut outputs)?;
         summary.frames += 1;
     }
-    let last_health = fuser.finish(&mut outputs);
+    let last_health = fuser.fuser.finish(&mut outputs);
     emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
+    fuser.write_events(&mut w)?;
+    summary.realignments = fuser.realignments;
+    sink.flush(&mut w)?;
     if let Some(h) = last_health {
         sink.health(&mut w, &h)?;
     }
-    summary.gated = fuser.gated();
+    summary.gated = fuser.fuser.gated();
     w.finish().context("finishing the output")?;
     Ok(summary)
+}
+
+/// How far into a session the window detector looks for a stand and flexions, s.
+const AUTO_SEARCH_S: f64 = 1800.0;
+
+/// Windows found in the data by [`detect_windows`].
+struct FoundWindows {
+    static_w: (u64, u64),
+    flex_w: (u64, u64),
+    static_frames: Vec<SensorFrame>,
+    flex_frames: Vec<SensorFrame>,
+    static_score: f64,
+    flex_score: f64,
+    episodes: usize,
+}
+
+/// Finds a static stand followed by slow flexions in the first [`AUTO_SEARCH_S`] of the
+/// session (stopping as soon as a chain is complete), for sessions without an operator.
+fn detect_windows(
+    reader: &SessionReader,
+    calib: &TwoPointCalibration,
+    params: &Params,
+) -> anyhow::Result<Option<FoundWindows>> {
+    let nominal = calib
+        .coefficients()
+        .context("nominal goniometer calibration")?;
+    let mut det = Detector::new(&params.detect, params.gravity_mps2, nominal, None)
+        .context("starting the window detector")?;
+    let gap_ns = (params.detect.max_gap_s * 1e9).round() as u64;
+    let limit_ns = (AUTO_SEARCH_S * 1e9).round() as u64;
+    let mut wins: Vec<DetectedWindow> = Vec::new();
+    let mut first: Option<u64> = None;
+    // Shared between the per-frame closure and the read loop that stops on it.
+    let done = std::cell::Cell::new(false);
+    let mut frames = 0u64;
+    let mut step = |f: Frame, det: &mut Detector, wins: &mut Vec<DetectedWindow>| {
+        if done.get() {
+            return;
+        }
+        let sf = to_sensor_frame(&f);
+        let start = *first.get_or_insert(sf.t_ns);
+        let before = wins.len();
+        det.push(&sf, wins);
+        frames += 1;
+        if sf.t_ns.saturating_sub(start) > limit_ns {
+            done.set(true);
+        } else if wins.len() > before
+            || (frames.is_multiple_of(100) && wins.iter().any(|w| w.kind == WindowKind::Flexion))
+        {
+            // Complete once the gap after the chosen chain has passed with nothing new.
+            if let Some(c) = choose(wins, params.detect.max_gap_s)
+                && let Some(end) = c
+                    .flexion_indices
+                    .iter()
+                    .filter_map(|&k| wins.get(k))
+                    .map(|w| w.t_end_ns)
+                    .max()
+                && sf.t_ns > end.saturating_add(gap_ns)
+            {
+                done.set(true);
+            }
+        }
+    };
+    let mut aligner = Aligner::new(AlignOptions::default());
+    for s in reader.samples(&Filter::default())? {
+        aligner.push(s?, &mut |f| step(f, &mut det, &mut wins));
+        if done.get() {
+            break;
+        }
+    }
+    if !done.get() {
+        aligner.finish(&mut |f| step(f, &mut det, &mut wins));
+        det.finish(&mut wins);
+    }
+    let Some(c) = choose(&wins, params.detect.max_gap_s) else {
+        return Ok(None);
+    };
+    if c.flexion_indices.is_empty() {
+        return Ok(None);
+    }
+    let (static_frames, flex_frames) = choice_frames(&wins, &c);
+    let st = &wins[c.static_index];
+    let flex: Vec<&DetectedWindow> = c
+        .flexion_indices
+        .iter()
+        .filter_map(|&k| wins.get(k))
+        .collect();
+    let flex_w = (
+        flex.iter()
+            .map(|w| w.t_start_ns)
+            .min()
+            .unwrap_or(st.t_end_ns),
+        flex.iter().map(|w| w.t_end_ns).max().unwrap_or(st.t_end_ns),
+    );
+    Ok(Some(FoundWindows {
+        static_w: (st.t_start_ns, st.t_end_ns),
+        flex_w,
+        static_frames,
+        flex_frames,
+        static_score: st.score,
+        flex_score: flex.iter().map(|w| w.score).fold(0.0, f64::max),
+        episodes: flex.len(),
+    }))
+}
+
+/// The slip watch of the kneelog method: detector, realigner and the windows of one push.
+struct SlipWatch {
+    det: Detector,
+    re: Realigner,
+    wins: Vec<DetectedWindow>,
+}
+
+/// One frame through the fuser and, when enabled, the slip watch.
+struct Step {
+    fuser: MethodFuser,
+    watch: Option<SlipWatch>,
+    /// Re-alignment events not yet written.
+    events: Vec<(u64, schema::SessionEvent)>,
+    realignments: u64,
+}
+
+impl Step {
+    fn push(&mut self, input: &SensorFrame, outputs: &mut Vec<FusedFrame>) -> anyhow::Result<()> {
+        let before = outputs.len();
+        self.fuser.push(input, outputs);
+        let Some(wt) = self.watch.as_mut() else {
+            return Ok(());
+        };
+        wt.wins.clear();
+        wt.det.push(input, &mut wt.wins);
+        let health = outputs[before..].iter().rev().find_map(|o| o.health);
+        if let Some(ev) = wt.re.push(
+            input.t_ns,
+            health.as_ref(),
+            &wt.wins,
+            self.fuser.alignment(),
+        ) {
+            self.fuser
+                .set_alignment(ev.new.0, ev.new.1)
+                .context("applying a re-alignment")?;
+            wt.det.set_alignment(Some(ev.new));
+            self.realignments += 1;
+            self.events.push((ev.t_ns, realignment_event(&ev)));
+        }
+        Ok(())
+    }
+
+    fn write_events<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+    ) -> anyhow::Result<()> {
+        for (t, e) in self.events.drain(..) {
+            w.write(derived::EVENTS, t, &e)?;
+        }
+        Ok(())
+    }
+}
+
+/// A re-alignment as a `/fusion/events` mark.
+fn realignment_event(ev: &RealignmentEvent) -> schema::SessionEvent {
+    let segs: Vec<&str> = ev
+        .segments
+        .iter()
+        .map(|s| match s {
+            kneelog_fusion::Segment::Thigh => "thigh",
+            kneelog_fusion::Segment::Shank => "shank",
+        })
+        .collect();
+    let how = match &ev.reason {
+        RealignReason::FullAlignment { residual_rms_mps2 } => {
+            format!("full (Eq. 5-6, residual {residual_rms_mps2:.2} m/s^2)")
+        }
+        RealignReason::StaticOnly => "static only (Eq. 5; alpha kept)".to_string(),
+    };
+    let tilts: Vec<String> = ev.mis_tilt_deg.iter().map(|x| format!("{x:.1}")).collect();
+    schema::SessionEvent {
+        timestamp: Some(schema::timestamp_from_ns(ev.t_ns)),
+        kind: schema::session_event::Kind::Mark as i32,
+        label: "realignment".into(),
+        detail: format!(
+            "{} re-aligned, {how}; change thigh {:.1} deg, shank {:.1} deg; tilt {} deg since {} ns; static window {}..{} ns",
+            segs.join("+"),
+            ev.change_deg[0],
+            ev.change_deg[1],
+            tilts.join(","),
+            ev.flagged_since_ns,
+            ev.static_window_ns.0,
+            ev.static_window_ns.1
+        ),
+    }
 }
 
 /// Sensor-to-segment rotations from the static step alone (Eq. 5), alpha = 0: the
@@ -485,22 +857,34 @@ fn rz(a: f64) -> Matrix3<f64> {
     Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
 }
 
-fn quaternion(m: &Matrix3<f64>) -> schema::Quaternion {
-    let q = UnitQuaternion::from_matrix(m);
-    schema::Quaternion {
-        w: q.w,
-        x: q.i,
-        y: q.j,
-        z: q.k,
-    }
+/// Segment-to-world quaternion `[w, x, y, z]` of a rotation matrix (closed form: the
+/// iterative nearest-rotation search of `UnitQuaternion::from_matrix` cost a tenth of the
+/// whole fuse).
+fn quaternion(m: &Matrix3<f64>) -> [f64; 4] {
+    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*m));
+    [q.w, q.i, q.j, q.k]
 }
 
-/// Turns the fusion's outputs into derived channel messages.
+/// Frames per `/fusion/frames` block at most (a second at 100 Hz is 100).
+const BLOCK_MAX_FRAMES: usize = 256;
+/// Time span of one `/fusion/frames` block at most, ns.
+const BLOCK_SPAN_NS: u64 = 1_000_000_000;
+
+/// Turns the fusion's outputs into derived channel messages: `/fusion/theta_hy` per frame,
+/// everything else per frame gathered into columnar `/fusion/frames` blocks.
 struct DerivedWriter {
     s_thigh: Option<Matrix3<f64>>,
+    block: schema::FusedFrames,
 }
 
 impl DerivedWriter {
+    fn new(s_thigh: Option<Matrix3<f64>>) -> Self {
+        Self {
+            s_thigh,
+            block: schema::FusedFrames::default(),
+        }
+    }
+
     fn alignment<W: std::io::Write + std::io::Seek>(
         &mut self,
         w: &mut SessionWriter<W>,
@@ -547,70 +931,63 @@ impl DerivedWriter {
         out: &FusedFrame,
     ) -> anyhow::Result<()> {
         let t = out.t_ns;
-        let ts = Some(schema::timestamp_from_ns(t));
-        let angle = |v: Option<f64>| schema::KneeAngle {
-            timestamp: ts,
-            degrees: v.unwrap_or(f64::NAN),
-            valid: v.is_some(),
-        };
-        w.write(derived::THETA_HY, t, &angle(out.theta_hy_deg))?;
-        w.write(derived::THETA_G, t, &angle(out.theta_g_deg))?;
-        w.write(derived::THETA_ACC, t, &angle(out.theta_acc_deg))?;
-        if out.theta_r_deg.is_some() || input.q_thigh.is_some() {
-            w.write(derived::THETA_R, t, &angle(out.theta_r_deg))?;
-        }
-        let c = &out.calibration;
         w.write(
-            derived::CALIBRATION,
+            derived::THETA_HY,
             t,
-            &schema::Calibration {
-                timestamp: ts,
-                c1: c.c1,
-                c2: c.c2,
-                p11: c.p[0][0],
-                p12: c.p[0][1],
-                p22: c.p[1][1],
+            &schema::KneeAngle {
+                timestamp: Some(schema::timestamp_from_ns(t)),
+                degrees: out.theta_hy_deg.unwrap_or(f64::NAN),
+                valid: out.theta_hy_deg.is_some(),
             },
         )?;
-        if let Some(i) = &out.innovation {
-            w.write(
-                derived::INNOVATION,
-                t,
-                &schema::Innovation {
-                    timestamp: ts,
-                    zeta_x: i.zeta[0],
-                    zeta_y: i.zeta[1],
-                    zeta_z: i.zeta[2],
-                    s_xx: i.s[0][0],
-                    s_xy: i.s[0][1],
-                    s_yy: i.s[1][1],
-                    nis: i.nis,
-                    r_used: i.r_used,
-                    gated: i.gated,
-                    norm_difference: i.norm_difference,
-                },
-            )?;
+        if let Some(first) = self.block.t_ns.first()
+            && (t.saturating_sub(*first) >= BLOCK_SPAN_NS || self.block.len() >= BLOCK_MAX_FRAMES)
+        {
+            self.flush(w)?;
         }
+        let nan = f64::NAN;
+        let c = &out.calibration;
+        let mut row = schema::FusedRow {
+            t_ns: t,
+            theta_hy_deg: out.theta_hy_deg.unwrap_or(nan),
+            theta_g_deg: out.theta_g_deg.unwrap_or(nan),
+            theta_acc_deg: out.theta_acc_deg.unwrap_or(nan),
+            theta_r_deg: out.theta_r_deg.unwrap_or(nan),
+            theta_gyro_deg: out.theta_gyro_deg.unwrap_or(nan),
+            c1: c.c1,
+            c2: c.c2,
+            p: [c.p[0][0], c.p[0][1], c.p[1][1]],
+            ..schema::FusedRow::default()
+        };
+        if let Some(i) = &out.innovation {
+            row.zeta = i.zeta;
+            row.s = [i.s[0][0], i.s[0][1], i.s[1][1]];
+            row.nis = i.nis;
+            row.r_used = i.r_used;
+            row.gated = i.gated;
+            row.norm_difference = i.norm_difference;
+        }
+        if out.theta_hy_deg.is_some()
+            && let Some(thigh) =
+                thigh_pose(input.q_thigh, self.s_thigh.as_ref(), out.acc_thigh_segment)
+        {
+            row.thigh_q = quaternion(&thigh);
+        }
+        self.block.push(&row);
         if let Some(h) = &out.health {
             self.health(w, h)?;
         }
-        if let (Some(th), Some(thigh)) = (
-            out.theta_hy_deg,
-            thigh_pose(input.q_thigh, self.s_thigh.as_ref(), out.acc_thigh_segment),
-        ) {
-            let tf = |parent: &str, child: &str, r: &Matrix3<f64>| schema::FrameTransform {
-                timestamp: ts,
-                parent_frame_id: parent.into(),
-                child_frame_id: child.into(),
-                translation: Some(schema::Vector3::default()),
-                rotation: Some(quaternion(r)),
-            };
-            w.write(derived::SEGMENTS, t, &tf("world", "thigh", &thigh))?;
-            w.write(
-                derived::SEGMENTS,
-                t,
-                &tf("thigh", "shank", &rz(th.to_radians())),
-            )?;
+        Ok(())
+    }
+
+    /// Writes the pending `/fusion/frames` block, if any.
+    fn flush<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+    ) -> anyhow::Result<()> {
+        if let Some(first) = self.block.t_ns.first().copied() {
+            w.write(derived::FRAMES, first, &self.block)?;
+            self.block.clear();
         }
         Ok(())
     }

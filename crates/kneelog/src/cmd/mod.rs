@@ -1,11 +1,13 @@
 //! One module per subcommand.
 
+pub mod bench;
 pub mod cat;
 pub mod demo;
 pub mod doctor;
 pub mod eval;
 pub mod export;
 pub mod fuse;
+pub mod fuse_batch;
 pub mod import;
 pub mod info;
 pub mod merge;

@@ -1,20 +1,23 @@
 //! `kneelog record ...`: the ways a session comes into being.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Duration;
 
 use anyhow::Context;
-use kneelog_mcap::{SessionWriter, WriterOptions, topics};
+use kneelog_mcap::{EventKind, Sample, Segment, SessionWriter, WriterOptions, topics};
+use kneelog_rerun::{LiveOptions, LiveSummary, LiveViewer, Sink, ViewError};
 use kneelog_schema as schema;
 use kneelog_sim::{Protocol, Record, SimConfig, Simulator};
 
-use crate::progress;
+use crate::{exit, progress};
 
 /// Sources a session can be recorded from.
 #[derive(Debug, clap::Subcommand)]
 pub enum RecordCommand {
     /// Simulate a subject wearing the knee band (no hardware needed).
-    Sim(SimArgs),
+    Sim(SimCommand),
     /// Record live devices over UDP (docs/protocol.md).
     Udp(super::record_udp::Args),
     /// Import files that existing hardware produces.
@@ -43,14 +46,102 @@ pub struct SimArgs {
     pub output: PathBuf,
 }
 
+/// `kneelog record sim` as typed: the simulation, the live view and its pacing.
+#[derive(Debug, clap::Args)]
+pub struct SimCommand {
+    /// What to simulate and where to write it.
+    #[command(flatten)]
+    pub sim: SimArgs,
+    /// Where to show it while recording.
+    #[command(flatten)]
+    pub live: LiveViewArgs,
+    /// Pace the simulation at wall-clock speed (for watching it live; the file is the same).
+    #[arg(long)]
+    pub realtime: bool,
+}
+
+/// The live-view flags shared by `record sim` and `record udp` (docs/viewer.md, "Live").
+#[derive(Debug, Clone, Default, clap::Args)]
+#[command(group(clap::ArgGroup::new("live").args(["view", "view_save", "view_connect"])))]
+pub struct LiveViewArgs {
+    /// Stream to a Rerun viewer while recording (spawns `rerun` from PATH).
+    #[arg(long)]
+    pub view: bool,
+    /// Stream the live view into an .rrd file instead of a viewer.
+    #[arg(long, value_name = "OUT.rrd")]
+    pub view_save: Option<PathBuf>,
+    /// Stream the live view to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long, value_name = "URL")]
+    pub view_connect: Option<String>,
+}
+
+impl LiveViewArgs {
+    /// The sink asked for, if any; `--view` without `rerun` on PATH is an error (exit 4)
+    /// raised before anything is recorded.
+    pub fn sink(&self) -> anyhow::Result<Option<Sink>> {
+        if let Some(p) = &self.view_save {
+            return Ok(Some(Sink::Save(p.clone())));
+        }
+        if let Some(u) = &self.view_connect {
+            return Ok(Some(Sink::Connect(u.clone())));
+        }
+        if !self.view {
+            return Ok(None);
+        }
+        if kneelog_rerun::rerun_on_path().is_none() {
+            return Err(exit::coded(
+                exit::MISSING_INPUT,
+                format!(
+                    "--view: no `rerun` viewer on PATH: {}",
+                    kneelog_rerun::INSTALL_HINT
+                ),
+            ));
+        }
+        Ok(Some(Sink::Spawn))
+    }
+
+    /// Opens the live view (recording name `output`'s file name) when one was asked for.
+    pub fn open(
+        &self,
+        output: &Path,
+        metadata: &[(String, BTreeMap<String, String>)],
+    ) -> anyhow::Result<Option<LiveViewer>> {
+        let Some(sink) = self.sink()? else {
+            return Ok(None);
+        };
+        let name = output
+            .file_name()
+            .map_or_else(|| "live".to_owned(), |n| n.to_string_lossy().into_owned());
+        match LiveViewer::open(&sink, &name, metadata, LiveOptions::default()) {
+            Ok(v) => Ok(Some(v)),
+            Err(e @ ViewError::NoViewer) => Err(exit::coded(exit::MISSING_INPUT, e.to_string())),
+            Err(e) => Err(anyhow::Error::new(e).context("opening the live view")),
+        }
+    }
+}
+
+/// One line saying what the live view sent.
+pub fn live_report(sum: &LiveSummary) {
+    let status = match &sum.error {
+        Some(e) => format!(", stopped early: {e}"),
+        None => String::new(),
+    };
+    eprintln!(
+        "kneelog: live view: {} rows on {} entities in {} batches{status}",
+        sum.total_rows,
+        sum.rows.len(),
+        sum.flushes
+    );
+}
+
 /// Runs `kneelog record ...`.
 pub fn run(cmd: RecordCommand) -> anyhow::Result<ExitCode> {
     match cmd {
-        RecordCommand::Sim(a) => {
-            let stats = record_sim(&a, true)?;
+        RecordCommand::Sim(c) => {
+            let stats = record_sim_live(&c, true)?;
             eprintln!(
                 "wrote {} ({} messages, {:.1} s of data)",
-                a.output.display(),
+                c.sim.output.display(),
                 stats.0,
                 stats.1
             );
@@ -83,6 +174,26 @@ pub fn parse_duration_s(s: &str) -> Result<f64, String> {
 
 /// Simulates one session into `a.output`; returns (messages written, seconds simulated).
 pub fn record_sim(a: &SimArgs, show_progress: bool) -> anyhow::Result<(u64, f64)> {
+    simulate(a, show_progress, None, false)
+}
+
+/// `record sim` with its live view and pacing.
+fn record_sim_live(c: &SimCommand, show_progress: bool) -> anyhow::Result<(u64, f64)> {
+    // The progress bar would only fight the viewer's output when paced.
+    simulate(
+        &c.sim,
+        show_progress && !c.realtime,
+        Some(&c.live),
+        c.realtime,
+    )
+}
+
+fn simulate(
+    a: &SimArgs,
+    show_progress: bool,
+    live_args: Option<&LiveViewArgs>,
+    realtime: bool,
+) -> anyhow::Result<(u64, f64)> {
     let protocol: Protocol = a
         .protocol
         .parse()
@@ -96,6 +207,11 @@ pub fn record_sim(a: &SimArgs, show_progress: bool) -> anyhow::Result<(u64, f64)
     };
     let sim = Simulator::new(cfg).context("configuring the simulator")?;
     let total_s = sim.duration_s();
+    // The viewer is opened (a missing one reported) before the file is created.
+    let mut live = match live_args {
+        Some(l) => l.open(&a.output, &sim.metadata())?,
+        None => None,
+    };
     let mut w = SessionWriter::create(&a.output, WriterOptions::default())
         .with_context(|| format!("creating {}", a.output.display()))?;
     for (name, fields) in sim.metadata() {
@@ -109,8 +225,24 @@ pub fn record_sim(a: &SimArgs, show_progress: bool) -> anyhow::Result<(u64, f64)
     let mut count = 0u64;
     let mut last_ms = 0u64;
     let mut t0: Option<u64> = None;
+    let wall = std::time::Instant::now();
+    let mut first_ns: Option<u64> = None;
     for rec in sim {
+        if realtime {
+            let start = *first_ns.get_or_insert(record_time(&rec));
+            let due = Duration::from_nanos(record_time(&rec).saturating_sub(start));
+            // Sleep only when ahead by a few ms: one sleep per sample would cost more than
+            // the simulation itself.
+            if let Some(ahead) = due.checked_sub(wall.elapsed())
+                && ahead > Duration::from_millis(5)
+            {
+                std::thread::sleep(ahead);
+            }
+        }
         write_record(&mut w, &rec)?;
+        if let Some(v) = live.as_mut() {
+            v.push(&to_sample(&rec));
+        }
         count += 1;
         if count.is_multiple_of(4096) {
             let t = record_time(&rec);
@@ -124,7 +256,75 @@ pub fn record_sim(a: &SimArgs, show_progress: bool) -> anyhow::Result<(u64, f64)
     }
     bar.finish_and_clear();
     w.finish().context("finishing the MCAP file")?;
+    if let Some(v) = live {
+        live_report(&v.finish());
+    }
     Ok((count, total_s))
+}
+
+/// The simulator's record as the recorders' sample type (what the live view takes).
+fn to_sample(r: &Record) -> Sample {
+    let seg = |s: &kneelog_sim::Segment| match s {
+        kneelog_sim::Segment::Thigh => Segment::Thigh,
+        kneelog_sim::Segment::Shank => Segment::Shank,
+    };
+    match r {
+        Record::Goniometer {
+            t_ns,
+            delta_r,
+            sequence,
+        } => Sample::Goniometer {
+            t_ns: *t_ns,
+            delta_r: *delta_r,
+            sequence: *sequence,
+        },
+        Record::Accel {
+            segment,
+            t_ns,
+            v,
+            sequence,
+        } => Sample::Accel {
+            segment: seg(segment),
+            t_ns: *t_ns,
+            v: *v,
+            sequence: *sequence,
+        },
+        Record::Gyro {
+            segment,
+            t_ns,
+            v,
+            sequence,
+        } => Sample::Gyro {
+            segment: seg(segment),
+            t_ns: *t_ns,
+            v: *v,
+            sequence: *sequence,
+        },
+        Record::Orientation { segment, t_ns, q } => Sample::Orientation {
+            segment: seg(segment),
+            t_ns: *t_ns,
+            q: *q,
+        },
+        Record::Truth { t_ns, degrees } => Sample::TruthAngle {
+            t_ns: *t_ns,
+            degrees: *degrees,
+        },
+        Record::Event {
+            t_ns,
+            kind,
+            label,
+            detail,
+        } => Sample::Event {
+            t_ns: *t_ns,
+            kind: match kind {
+                kneelog_sim::EventKind::Begin => EventKind::Begin,
+                kneelog_sim::EventKind::End => EventKind::End,
+                kneelog_sim::EventKind::Mark => EventKind::Mark,
+            },
+            label: label.clone(),
+            detail: detail.clone(),
+        },
+    }
 }
 
 fn record_time(r: &Record) -> u64 {

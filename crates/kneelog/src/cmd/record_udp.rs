@@ -6,8 +6,8 @@ use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
@@ -24,9 +24,9 @@ pub struct Args {
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Stream to the live viewer while recording (needs kneelog-rerun's live sink).
-    #[arg(long)]
-    pub view: bool,
+    /// Live view while recording (`--view`, `--view-save`, `--view-connect`).
+    #[command(flatten)]
+    pub live: super::record::LiveViewArgs,
     /// Subject identifier written into `kneelog.session`.
     #[arg(long, default_value = "unknown")]
     pub subject: String,
@@ -61,14 +61,6 @@ pub struct Args {
 
 /// Runs `kneelog record udp`.
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
-    if a.view {
-        eprintln!(
-            "kneelog: --view: live view needs a streaming sink in crates/kneelog-rerun, which \
-             this build does not have yet; recording without it (show the file afterwards with \
-             `kneelog view {}`)",
-            a.output.display()
-        );
-    }
     if !(a.rate_hz.is_finite() && a.rate_hz > 0.0) {
         anyhow::bail!("--rate-hz must be a positive number");
     }
@@ -81,8 +73,6 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let (socket, granted) =
         udp::bind(a.bind, a.recv_buffer).with_context(|| format!("binding {}", a.bind))?;
     let local = socket.local_addr()?;
-    let writer = SessionWriter::create(&a.output, WriterOptions::default())
-        .with_context(|| format!("creating {}", a.output.display()))?;
     let mut session = BTreeMap::new();
     session.insert(meta::session::SUBJECT.to_string(), a.subject.clone());
     session.insert(meta::session::SIDE.to_string(), a.side.clone());
@@ -96,13 +86,37 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         meta::session::SYNTHETIC_GONIOMETER.to_string(),
         "false".to_string(),
     );
+    // The viewer is opened (a missing one reported) before the file is created; it gets
+    // the records the recorder writes first.
+    let mut live_meta = vec![(meta::SESSION.to_string(), session.clone())];
+    if let Some((t1, r1, t2, r2)) = a.gonio_cal {
+        live_meta.push((
+            meta::GONIOMETER_CALIBRATION.to_string(),
+            kneelog_ingest::calibration_fields(t1, r1, t2, r2),
+        ));
+    }
+    let live = a
+        .live
+        .open(&a.output, &live_meta)?
+        .map(|v| Arc::new(Mutex::new(v)));
+    let writer = SessionWriter::create(&a.output, WriterOptions::default())
+        .with_context(|| format!("creating {}", a.output.display()))?;
     let opts = RecorderOptions {
         reorder_window_ns: a.reorder_ms * 1_000_000,
         session,
         gonio_calibration: a.gonio_cal,
         ..RecorderOptions::default()
     };
-    let recorder = Recorder::new(writer, opts)?;
+    let mut recorder = Recorder::new(writer, opts)?;
+    if let Some(v) = &live {
+        let v = Arc::clone(v);
+        // Samples reach the view after the reorder buffer, in file order.
+        recorder.set_tap(Box::new(move |s: &kneelog_mcap::Sample| {
+            if let Ok(mut v) = v.lock() {
+                v.push(s);
+            }
+        }));
+    }
     // Tests and scripts read this line to learn the port when binding port 0.
     eprintln!(
         "kneelog: recording on {local} (receive buffer {granted} bytes) into {}",
@@ -116,7 +130,14 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let tty = std::io::stderr().is_terminal();
     let out_path = a.output.clone();
     let quiet = a.quiet;
+    let live_tick = live.clone();
     let report = udp::record(socket, recorder, &stop, &loop_opts, |s| {
+        // Also on wall-clock time, so a quiet spell does not hold the last rows back.
+        if let Some(v) = &live_tick
+            && let Ok(mut v) = v.lock()
+        {
+            v.flush();
+        }
         if quiet {
             return;
         }
@@ -142,6 +163,14 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     })?;
     if tty && !quiet {
         eprintln!();
+    }
+    // The recorder (and its tap) is gone once `record` returns: the view is ours again.
+    drop(live_tick);
+    if let Some(v) = live {
+        match Arc::try_unwrap(v).map(Mutex::into_inner) {
+            Ok(Ok(v)) => super::record::live_report(&v.finish()),
+            _ => eprintln!("kneelog: live view: could not be finished (still shared)"),
+        }
     }
     eprintln!(
         "kneelog: wrote {} ({} samples; {})",

@@ -15,7 +15,7 @@ use anyhow::Context;
 use kneelog_mcap::doctor::{DoctorOptions, Severity, doctor};
 use kneelog_mcap::{EventKind, Filter, SessionReader, meta, topics};
 use kneelog_schema::prost::Message;
-use kneelog_schema::{Alignment, Innovation, KneeAngle, Misalignment};
+use kneelog_schema::{Alignment, FusedFrames, KneeAngle, Misalignment};
 use plotters::prelude::*;
 
 use super::eval::{SessionEval, evaluate_session};
@@ -650,10 +650,7 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
     // One streamed pass over the angles, innovations and health windows.
     let want = [
         derived::THETA_HY,
-        derived::THETA_R,
-        derived::THETA_G,
-        derived::THETA_ACC,
-        derived::INNOVATION,
+        derived::FRAMES,
         derived::MISALIGNMENT,
         derived::ALIGNMENT,
     ];
@@ -682,11 +679,36 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
         last_ns = Some(last_ns.map_or(t, |l| l.max(t)));
         let w = find(&trials, t);
         match topic {
-            x if x == derived::INNOVATION => {
-                let inn = Innovation::decode(m.data.as_slice()).with_context(ctx)?;
-                if let Some(w) = w {
-                    trials[w].updates += 1;
-                    trials[w].gated += u64::from(inn.gated);
+            x if x == derived::FRAMES => {
+                let block = FusedFrames::decode(m.data.as_slice()).with_context(ctx)?;
+                let rows = block
+                    .rows()
+                    .map_err(|e| anyhow::anyhow!("{topic} at {t} ns: {e}"))?;
+                for r in rows {
+                    last_ns = Some(last_ns.map_or(r.t_ns, |l| l.max(r.t_ns)));
+                    let Some(w) = find(&trials, r.t_ns) else {
+                        continue;
+                    };
+                    let tr = &mut trials[w];
+                    if r.zeta[0].is_finite() {
+                        tr.updates += 1;
+                        tr.gated += u64::from(r.gated);
+                    }
+                    for (which, v) in [
+                        (R, r.theta_r_deg),
+                        (G, r.theta_g_deg),
+                        (ACC, r.theta_acc_deg),
+                    ] {
+                        let ok = v.is_finite();
+                        match which {
+                            R if ok => tr.r.add(v),
+                            ACC if !ok => tr.acc_missing += 1,
+                            _ => {}
+                        }
+                        if ok {
+                            tr.series[which].push(r.t_ns, v);
+                        }
+                    }
                 }
             }
             x if x == derived::MISALIGNMENT => {
@@ -713,12 +735,7 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
                 alignment = Some(Alignment::decode(m.data.as_slice()).with_context(ctx)?);
             }
             _ => {
-                let which = match topic {
-                    x if x == derived::THETA_HY => HY,
-                    x if x == derived::THETA_R => R,
-                    x if x == derived::THETA_G => G,
-                    _ => ACC,
-                };
+                let which = HY;
                 let a = KneeAngle::decode(m.data.as_slice()).with_context(ctx)?;
                 let ok = a.valid && a.degrees.is_finite();
                 if which == HY {

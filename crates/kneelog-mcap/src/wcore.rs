@@ -1,0 +1,915 @@
+//! The MCAP writer core every kneelog writer sits on (written from https://mcap.dev/spec).
+//!
+//! Messages are appended, uncompressed, to an in-memory chunk buffer together with their
+//! message-index entries; the chunk is compressed once when it closes (at least every
+//! `chunk_duration_ns` of log time, or past `chunk_size` bytes), with a reused zstd context.
+//! That is the whole point of this module: the `mcap` crate's writer streams every message
+//! through the compressor, which costs about a microsecond per small message.
+//!
+//! Layout, in file order: magic, Header, then Schema and Channel records (written straight
+//! into the data section when registered, outside chunks, so chunks hold messages only and
+//! can be copied verbatim between files), Chunk + Message Index records, Metadata,
+//! Attachments, Data End (data-section CRC); then the summary: repeated Schemas and
+//! Channels (by id), Statistics, Chunk Indexes, Attachment Indexes, Metadata Indexes,
+//! Summary Offsets, Footer (summary CRC), magic. No wall clock anywhere: same calls, same
+//! bytes.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::parse::{MAGIC, MESSAGE_HEADER_LEN, op};
+use crate::reader::{ChannelSpec, Chunk};
+use crate::scan::{MESSAGE_INDEX, SUMMARY_OFFSET};
+use crate::writer::{Compression, WriterOptions};
+
+/// A schema as registered: name, encoding, data.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct SchemaDef {
+    name: String,
+    encoding: String,
+    data: Arc<[u8]>,
+}
+
+/// A channel as registered (schema id 0 = schemaless).
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct ChannelDef {
+    schema_id: u16,
+    topic: String,
+    message_encoding: String,
+    metadata: BTreeMap<String, String>,
+}
+
+struct ChunkIndexRec {
+    start: u64,
+    end: u64,
+    offset: u64,
+    length: u64,
+    index_offsets: Vec<(u16, u64)>,
+    index_length: u64,
+    compression: &'static str,
+    compressed_size: u64,
+    uncompressed_size: u64,
+}
+
+struct AttachmentIndexRec {
+    offset: u64,
+    length: u64,
+    log_time: u64,
+    create_time: u64,
+    data_size: u64,
+    name: String,
+    media_type: String,
+}
+
+struct MetadataIndexRec {
+    offset: u64,
+    length: u64,
+    name: String,
+}
+
+/// The chunk being filled: uncompressed records plus per-channel index entries.
+#[derive(Default)]
+struct OpenChunk {
+    buf: Vec<u8>,
+    /// (channel id, entries (log time, offset in `buf`)), kept sorted by channel id.
+    index: Vec<(u16, Vec<(u64, u64)>)>,
+    /// Log time of the chunk's first message: the duration rule counts from it.
+    first_ns: Option<u64>,
+    bounds: Option<(u64, u64)>,
+}
+
+impl OpenChunk {
+    fn entries(&mut self, channel_id: u16) -> &mut Vec<(u64, u64)> {
+        let i = match self.index.binary_search_by_key(&channel_id, |(c, _)| *c) {
+            Ok(i) => i,
+            Err(i) => {
+                self.index.insert(i, (channel_id, Vec::new()));
+                i
+            }
+        };
+        &mut self.index[i].1
+    }
+}
+
+/// What a finished [`McapWriter`] wrote.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct CoreSummary {
+    /// Messages written (normally or in copied chunks).
+    pub messages: u64,
+    /// Messages per channel id.
+    pub channel_message_counts: BTreeMap<u16, u64>,
+    /// Chunks written.
+    pub chunks: u64,
+    /// Metadata records written.
+    pub metadata: u64,
+    /// Attachments written.
+    pub attachments: u64,
+    /// Smallest and largest message log time, ns.
+    pub time_range_ns: Option<(u64, u64)>,
+}
+
+/// Low-level MCAP writer: registers schemas and channels by id, buffers messages into
+/// chunks, copies whole chunks from other files, and writes the summary.
+pub struct McapWriter<W: Write> {
+    w: W,
+    pos: u64,
+    data_crc: crc32fast::Hasher,
+    opts: WriterOptions,
+    schemas: BTreeMap<u16, SchemaDef>,
+    channels: BTreeMap<u16, ChannelDef>,
+    next_schema_id: u16,
+    next_channel_id: u16,
+    chunk: OpenChunk,
+    zstd: Option<zstd::bulk::Compressor<'static>>,
+    comp: Vec<u8>,
+    rec: Vec<u8>,
+    chunk_indexes: Vec<ChunkIndexRec>,
+    attachment_indexes: Vec<AttachmentIndexRec>,
+    metadata_indexes: Vec<MetadataIndexRec>,
+    summary: CoreSummary,
+    failed: bool,
+}
+
+fn put_u16(b: &mut Vec<u8>, v: u16) {
+    b.extend_from_slice(&v.to_le_bytes());
+}
+fn put_u32(b: &mut Vec<u8>, v: u32) {
+    b.extend_from_slice(&v.to_le_bytes());
+}
+fn put_u64(b: &mut Vec<u8>, v: u64) {
+    b.extend_from_slice(&v.to_le_bytes());
+}
+fn len32(n: usize, what: &str) -> Result<u32> {
+    u32::try_from(n).map_err(|_| Error::InvalidOption(format!("{what} of {n} bytes exceeds 4 GiB")))
+}
+fn put_str(b: &mut Vec<u8>, s: &str) -> Result<()> {
+    put_u32(b, len32(s.len(), "string")?);
+    b.extend_from_slice(s.as_bytes());
+    Ok(())
+}
+fn put_str_map(b: &mut Vec<u8>, m: &BTreeMap<String, String>) -> Result<()> {
+    let n: usize = m.iter().map(|(k, v)| 8 + k.len() + v.len()).sum();
+    put_u32(b, len32(n, "string map")?);
+    for (k, v) in m {
+        put_str(b, k)?;
+        put_str(b, v)?;
+    }
+    Ok(())
+}
+fn put_u16_u64_map<'a>(b: &mut Vec<u8>, m: impl ExactSizeIterator<Item = (&'a u16, &'a u64)>) {
+    put_u32(b, (m.len() * 10) as u32);
+    for (k, v) in m {
+        put_u16(b, *k);
+        put_u64(b, *v);
+    }
+}
+/// Starts a record in `b`: opcode and a length placeholder; returns where the body starts.
+fn begin(b: &mut Vec<u8>, opcode: u8) -> usize {
+    b.push(opcode);
+    b.extend_from_slice(&[0; 8]);
+    b.len()
+}
+/// Patches the length of the record whose body starts at `body`.
+fn end(b: &mut [u8], body: usize) {
+    let n = (b.len() - body) as u64;
+    b[body - 8..body].copy_from_slice(&n.to_le_bytes());
+}
+
+fn schema_record(b: &mut Vec<u8>, id: u16, s: &SchemaDef) -> Result<()> {
+    let at = begin(b, op::SCHEMA);
+    put_u16(b, id);
+    put_str(b, &s.name)?;
+    put_str(b, &s.encoding)?;
+    put_u32(b, len32(s.data.len(), "schema data")?);
+    b.extend_from_slice(&s.data);
+    end(b, at);
+    Ok(())
+}
+
+fn channel_record(b: &mut Vec<u8>, id: u16, c: &ChannelDef) -> Result<()> {
+    let at = begin(b, op::CHANNEL);
+    put_u16(b, id);
+    put_u16(b, c.schema_id);
+    put_str(b, &c.topic)?;
+    put_str(b, &c.message_encoding)?;
+    put_str_map(b, &c.metadata)?;
+    end(b, at);
+    Ok(())
+}
+
+/// Appends one Message Index record per channel (channel-id order).
+fn message_index_records(
+    b: &mut Vec<u8>,
+    base: u64,
+    index: &[(u16, Vec<(u64, u64)>)],
+    offsets: &mut Vec<(u16, u64)>,
+) {
+    for (ch, entries) in index {
+        offsets.push((*ch, base + b.len() as u64));
+        let at = begin(b, MESSAGE_INDEX);
+        put_u16(b, *ch);
+        put_u32(b, (entries.len() * 16) as u32);
+        for (t, o) in entries {
+            put_u64(b, *t);
+            put_u64(b, *o);
+        }
+        end(b, at);
+    }
+}
+
+impl<W: Write> McapWriter<W> {
+    /// Starts a file on `w` (magic and Header written at once). Uses the compression, zstd
+    /// level, chunk limits and profile of `opts`; the header's library is [`crate::LIBRARY`].
+    pub fn new(w: W, opts: &WriterOptions) -> Result<Self> {
+        if opts.zstd_level < 0 || opts.zstd_level > 22 {
+            return Err(Error::InvalidOption(format!(
+                "zstd_level {} outside 0..=22",
+                opts.zstd_level
+            )));
+        }
+        if opts.chunk_duration_ns == 0 || opts.chunk_size == 0 {
+            return Err(Error::InvalidOption(
+                "chunk_duration_ns and chunk_size must be positive".into(),
+            ));
+        }
+        let mut me = Self {
+            w,
+            pos: 0,
+            data_crc: crc32fast::Hasher::new(),
+            opts: opts.clone(),
+            schemas: BTreeMap::new(),
+            channels: BTreeMap::new(),
+            next_schema_id: 1,
+            next_channel_id: 1,
+            chunk: OpenChunk::default(),
+            zstd: None,
+            comp: Vec::new(),
+            rec: Vec::with_capacity(4096),
+            chunk_indexes: Vec::new(),
+            attachment_indexes: Vec::new(),
+            metadata_indexes: Vec::new(),
+            summary: CoreSummary::default(),
+            failed: false,
+        };
+        let mut b = std::mem::take(&mut me.rec);
+        b.clear();
+        b.extend_from_slice(MAGIC);
+        let at = begin(&mut b, op::HEADER);
+        put_str(&mut b, &opts.profile)?;
+        put_str(&mut b, crate::LIBRARY)?;
+        end(&mut b, at);
+        me.emit(&b)?;
+        me.rec = b;
+        Ok(me)
+    }
+
+    /// Writes bytes of the data section (CRC and position tracked).
+    fn emit(&mut self, b: &[u8]) -> Result<()> {
+        if self.failed {
+            return Err(Error::InvalidOption(
+                "the writer failed earlier; the file is incomplete".into(),
+            ));
+        }
+        if let Err(e) = self.w.write_all(b) {
+            self.failed = true;
+            return Err(e.into());
+        }
+        self.data_crc.update(b);
+        self.pos += b.len() as u64;
+        Ok(())
+    }
+
+    /// Builds a record in the scratch buffer with `f` and writes it.
+    fn emit_with(&mut self, f: impl FnOnce(&mut Vec<u8>) -> Result<()>) -> Result<()> {
+        let mut b = std::mem::take(&mut self.rec);
+        b.clear();
+        let r = f(&mut b).and_then(|()| self.emit(&b));
+        self.rec = b;
+        r
+    }
+
+    fn lowest_free<V>(map: &BTreeMap<u16, V>, next: &mut u16, what: &str) -> Result<u16> {
+        while map.contains_key(next) {
+            if *next == u16::MAX {
+                return Err(Error::InvalidOption(format!("no free {what} id left")));
+            }
+            *next += 1;
+        }
+        let id = *next;
+        *next = next.saturating_add(1);
+        Ok(id)
+    }
+
+    /// Registers a schema and returns its id: the first id holding identical content, or a
+    /// new one (lowest free id from a running counter, as the `mcap` crate allocates).
+    pub fn add_schema(&mut self, name: &str, encoding: &str, data: &Arc<[u8]>) -> Result<u16> {
+        if let Some((id, _)) = self
+            .schemas
+            .iter()
+            .find(|(_, s)| s.name == name && s.encoding == encoding && *s.data == **data)
+        {
+            return Ok(*id);
+        }
+        let id = Self::lowest_free(&self.schemas, &mut self.next_schema_id, "schema")?;
+        self.insert_schema(id, name, encoding, data)?;
+        Ok(id)
+    }
+
+    /// Registers a schema under `id` (not 0). Registering the same content again under the
+    /// same id is a no-op; other content under a taken id is [`Error::ChannelConflict`].
+    pub fn add_schema_with_id(
+        &mut self,
+        id: u16,
+        name: &str,
+        encoding: &str,
+        data: &Arc<[u8]>,
+    ) -> Result<u16> {
+        if id == 0 {
+            return Err(Error::InvalidOption("schema id 0 is reserved".into()));
+        }
+        if let Some(s) = self.schemas.get(&id) {
+            if s.name == name && s.encoding == encoding && *s.data == **data {
+                return Ok(id);
+            }
+            return Err(Error::ChannelConflict {
+                id,
+                detail: format!("schema id {id} already holds {:?}, not {name:?}", s.name),
+            });
+        }
+        self.insert_schema(id, name, encoding, data)?;
+        Ok(id)
+    }
+
+    fn insert_schema(
+        &mut self,
+        id: u16,
+        name: &str,
+        encoding: &str,
+        data: &Arc<[u8]>,
+    ) -> Result<()> {
+        let def = SchemaDef {
+            name: name.to_string(),
+            encoding: encoding.to_string(),
+            data: data.clone(),
+        };
+        self.emit_with(|b| schema_record(b, id, &def))?;
+        self.schemas.insert(id, def);
+        Ok(())
+    }
+
+    /// Registers a channel and returns its id: the first id with identical content, or a
+    /// new one. `schema_id` must be 0 or a registered schema.
+    pub fn add_channel(
+        &mut self,
+        schema_id: u16,
+        topic: &str,
+        message_encoding: &str,
+        metadata: &BTreeMap<String, String>,
+    ) -> Result<u16> {
+        if let Some((id, _)) = self.channels.iter().find(|(_, c)| {
+            c.schema_id == schema_id
+                && c.topic == topic
+                && c.message_encoding == message_encoding
+                && c.metadata == *metadata
+        }) {
+            return Ok(*id);
+        }
+        self.check_schema(schema_id, topic)?;
+        let id = Self::lowest_free(&self.channels, &mut self.next_channel_id, "channel")?;
+        self.insert_channel(id, schema_id, topic, message_encoding, metadata)?;
+        Ok(id)
+    }
+
+    /// Registers a channel under `id` (0 allowed). The same content again is a no-op; other
+    /// content under a taken id is [`Error::ChannelConflict`].
+    pub fn add_channel_with_id(
+        &mut self,
+        id: u16,
+        schema_id: u16,
+        topic: &str,
+        message_encoding: &str,
+        metadata: &BTreeMap<String, String>,
+    ) -> Result<u16> {
+        self.check_schema(schema_id, topic)?;
+        if let Some(c) = self.channels.get(&id) {
+            if c.schema_id == schema_id
+                && c.topic == topic
+                && c.message_encoding == message_encoding
+                && c.metadata == *metadata
+            {
+                return Ok(id);
+            }
+            return Err(Error::ChannelConflict {
+                id,
+                detail: format!(
+                    "channel id {id} already carries {:?}, not {topic:?}",
+                    c.topic
+                ),
+            });
+        }
+        self.insert_channel(id, schema_id, topic, message_encoding, metadata)?;
+        Ok(id)
+    }
+
+    fn check_schema(&self, schema_id: u16, topic: &str) -> Result<()> {
+        if schema_id != 0 && !self.schemas.contains_key(&schema_id) {
+            return Err(Error::InvalidOption(format!(
+                "channel {topic}: schema id {schema_id} is not registered"
+            )));
+        }
+        Ok(())
+    }
+
+    fn insert_channel(
+        &mut self,
+        id: u16,
+        schema_id: u16,
+        topic: &str,
+        message_encoding: &str,
+        metadata: &BTreeMap<String, String>,
+    ) -> Result<()> {
+        let def = ChannelDef {
+            schema_id,
+            topic: topic.to_string(),
+            message_encoding: message_encoding.to_string(),
+            metadata: metadata.clone(),
+        };
+        // Written now, into the data section: it precedes the open chunk (still in memory)
+        // and so every message that references it.
+        self.emit_with(|b| channel_record(b, id, &def))?;
+        self.channels.insert(id, def);
+        Ok(())
+    }
+
+    /// Registers a channel (and its schema) described by `spec` under `id` / `schema_id`
+    /// (schema id ignored when `spec` is schemaless).
+    pub fn add_spec_with_ids(
+        &mut self,
+        id: u16,
+        schema_id: u16,
+        spec: &ChannelSpec,
+    ) -> Result<u16> {
+        let sid = if spec.is_schemaless() {
+            0
+        } else {
+            self.add_schema_with_id(
+                schema_id,
+                &spec.schema_name,
+                &spec.schema_encoding,
+                &spec.schema_data,
+            )?
+        };
+        self.add_channel_with_id(id, sid, &spec.topic, &spec.message_encoding, &spec.metadata)
+    }
+
+    /// Registers another file's channels and schemas under their ORIGINAL ids (the
+    /// `(channel id, schema id, spec)` triples of [`crate::SessionReader::channel_ids`]), so
+    /// that file's chunks can be copied verbatim with [`copy_chunk`](Self::copy_chunk).
+    /// Channels registered later get fresh ids. Call it before registering anything else:
+    /// an id already taken by other content is [`Error::ChannelConflict`].
+    pub fn adopt_channels(&mut self, channels: &[(u16, u16, Arc<ChannelSpec>)]) -> Result<()> {
+        for (id, schema_id, spec) in channels {
+            self.add_spec_with_ids(*id, *schema_id, spec)?;
+        }
+        Ok(())
+    }
+
+    /// True when channel `id` is registered.
+    pub fn has_channel(&self, id: u16) -> bool {
+        self.channels.contains_key(&id)
+    }
+
+    /// Appends a message to the open chunk (closing it first when it spans
+    /// `chunk_duration_ns`, either direction, and then also flushing the stream; or when it
+    /// holds more than `chunk_size` bytes).
+    pub fn write_message(
+        &mut self,
+        channel_id: u16,
+        sequence: u32,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        data: &[u8],
+    ) -> Result<()> {
+        if !self.channels.contains_key(&channel_id) {
+            return Err(Error::UnknownChannel {
+                offset: self.pos,
+                channel_id,
+            });
+        }
+        if let Some(t0) = self.chunk.first_ns {
+            // Either direction: a clock jump backwards cannot keep one chunk open forever.
+            if log_time_ns.abs_diff(t0) >= self.opts.chunk_duration_ns {
+                // Flushed too, so a crash loses at most about one chunk duration of data.
+                self.flush()?;
+            } else if self.chunk.buf.len() as u64 > self.opts.chunk_size {
+                self.close_chunk()?;
+            }
+        }
+        let c = &mut self.chunk;
+        if c.first_ns.is_none() {
+            c.first_ns = Some(log_time_ns);
+        }
+        c.bounds = Some(match c.bounds {
+            None => (log_time_ns, log_time_ns),
+            Some((a, b)) => (a.min(log_time_ns), b.max(log_time_ns)),
+        });
+        let offset = c.buf.len() as u64;
+        let b = &mut c.buf;
+        b.reserve(9 + MESSAGE_HEADER_LEN + data.len());
+        b.push(op::MESSAGE);
+        put_u64(b, (MESSAGE_HEADER_LEN + data.len()) as u64);
+        put_u16(b, channel_id);
+        put_u32(b, sequence);
+        put_u64(b, log_time_ns);
+        put_u64(b, publish_time_ns);
+        b.extend_from_slice(data);
+        c.entries(channel_id).push((log_time_ns, offset));
+        Ok(())
+    }
+
+    fn note_messages(&mut self, index: &[(u16, Vec<(u64, u64)>)], bounds: (u64, u64)) {
+        for (ch, e) in index {
+            *self.summary.channel_message_counts.entry(*ch).or_insert(0) += e.len() as u64;
+            self.summary.messages += e.len() as u64;
+        }
+        self.summary.time_range_ns = Some(match self.summary.time_range_ns {
+            None => bounds,
+            Some((a, b)) => (a.min(bounds.0), b.max(bounds.1)),
+        });
+    }
+
+    /// Compresses and writes the open chunk and its message indexes (nothing when empty).
+    pub fn close_chunk(&mut self) -> Result<()> {
+        let Some(bounds) = self.chunk.bounds else {
+            return Ok(());
+        };
+        let mut chunk = std::mem::take(&mut self.chunk);
+        let r = self.write_chunk(&chunk, bounds);
+        // Keep the allocations for the next chunk.
+        chunk.buf.clear();
+        chunk.index.clear();
+        chunk.first_ns = None;
+        chunk.bounds = None;
+        self.chunk = chunk;
+        r
+    }
+
+    fn write_chunk(&mut self, chunk: &OpenChunk, bounds: (u64, u64)) -> Result<()> {
+        let raw = &chunk.buf;
+        let crc = crc32fast::hash(raw);
+        let mut comp = std::mem::take(&mut self.comp);
+        comp.clear();
+        let name = match self.opts.compression {
+            Compression::Zstd => {
+                if self.zstd.is_none() {
+                    self.zstd = Some(zstd::bulk::Compressor::new(self.opts.zstd_level)?);
+                }
+                comp.reserve(zstd::zstd_safe::compress_bound(raw.len()));
+                if let Some(z) = self.zstd.as_mut() {
+                    z.compress_to_buffer(raw.as_slice(), &mut comp)?;
+                }
+                "zstd"
+            }
+            Compression::Lz4 => {
+                let mut enc = lz4::EncoderBuilder::new()
+                    .level(self.opts.zstd_level as u32)
+                    // MCAP has its own CRC; some tools mis-check lz4 block checksums.
+                    .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
+                    .build(comp)?;
+                enc.write_all(raw)?;
+                let (c, r) = enc.finish();
+                r?;
+                comp = c;
+                "lz4"
+            }
+            Compression::None => "",
+        };
+        let payload: &[u8] = if name.is_empty() { raw } else { &comp };
+        let chunk_offset = self.pos;
+        let mut head = Vec::with_capacity(64);
+        let at = begin(&mut head, op::CHUNK);
+        put_u64(&mut head, bounds.0);
+        put_u64(&mut head, bounds.1);
+        put_u64(&mut head, raw.len() as u64);
+        put_u32(&mut head, crc);
+        put_str(&mut head, name)?;
+        put_u64(&mut head, payload.len() as u64);
+        let body_len = (head.len() - at + payload.len()) as u64;
+        head[at - 8..at].copy_from_slice(&body_len.to_le_bytes());
+        let r = self.emit(&head).and_then(|()| self.emit(payload));
+        let compressed_size = payload.len() as u64;
+        self.comp = comp;
+        r?;
+        let chunk_length = self.pos - chunk_offset;
+        self.finish_chunk_entry(
+            chunk_offset,
+            chunk_length,
+            bounds,
+            &chunk.index,
+            name,
+            compressed_size,
+            raw.len() as u64,
+        )
+    }
+
+    /// Writes the message indexes of the chunk just written and records its index entry.
+    #[allow(clippy::too_many_arguments)]
+    fn finish_chunk_entry(
+        &mut self,
+        chunk_offset: u64,
+        chunk_length: u64,
+        bounds: (u64, u64),
+        index: &[(u16, Vec<(u64, u64)>)],
+        compression: &'static str,
+        compressed_size: u64,
+        uncompressed_size: u64,
+    ) -> Result<()> {
+        let mut offsets = Vec::with_capacity(index.len());
+        let base = self.pos;
+        let mut b = std::mem::take(&mut self.rec);
+        b.clear();
+        message_index_records(&mut b, base, index, &mut offsets);
+        let r = self.emit(&b);
+        let index_length = b.len() as u64;
+        self.rec = b;
+        r?;
+        self.chunk_indexes.push(ChunkIndexRec {
+            start: bounds.0,
+            end: bounds.1,
+            offset: chunk_offset,
+            length: chunk_length,
+            index_offsets: offsets,
+            index_length,
+            compression,
+            compressed_size,
+            uncompressed_size,
+        });
+        self.summary.chunks += 1;
+        self.note_messages(index, bounds);
+        Ok(())
+    }
+
+    /// Writes `chunk` (read from another file with [`crate::SessionReader::chunks`]) as is,
+    /// followed by message indexes computed from its decompressed messages; statistics are
+    /// updated from them. Every channel the chunk uses must be registered here under the
+    /// same id with the same content ([`adopt_channels`](Self::adopt_channels)), else
+    /// [`Error::ChannelConflict`]. The open chunk is left open: copies and normal writes may
+    /// interleave (chunks may then overlap in time, which MCAP allows). Schema and Channel
+    /// records inside the chunk are registered under their ids when new, and a conflicting
+    /// one is [`Error::ChannelConflict`]. A chunk without messages is skipped.
+    pub fn copy_chunk(&mut self, chunk: &Chunk<'_>) -> Result<()> {
+        // Definitions inside the chunk reach every reader of the output: register them
+        // (before the chunk, in the data section) or refuse a conflicting one.
+        for sc in &chunk.inner_schemas {
+            let data: Arc<[u8]> = Arc::from(sc.data.as_slice());
+            self.add_schema_with_id(sc.id, &sc.name, &sc.encoding, &data)?;
+        }
+        for c in &chunk.inner_channels {
+            self.add_channel_with_id(
+                c.id,
+                c.schema_id,
+                &c.topic,
+                &c.message_encoding,
+                &c.metadata,
+            )?;
+        }
+        let index = chunk.message_index();
+        let Some(bounds) = chunk.message_bounds() else {
+            return Ok(());
+        };
+        for (id, _) in index {
+            let theirs = chunk.channel_entry(*id)?;
+            let mine = self
+                .channels
+                .get(id)
+                .ok_or_else(|| Error::ChannelConflict {
+                    id: *id,
+                    detail: format!(
+                        "copied chunk uses channel id {id} ({}), not registered in the output",
+                        theirs.1.topic
+                    ),
+                })?;
+            let same_schema = if theirs.1.is_schemaless() {
+                mine.schema_id == 0
+            } else {
+                self.schemas.get(&mine.schema_id).is_some_and(|s| {
+                    s.name == theirs.1.schema_name
+                        && s.encoding == theirs.1.schema_encoding
+                        && s.data == theirs.1.schema_data
+                })
+            };
+            if !same_schema
+                || mine.topic != theirs.1.topic
+                || mine.message_encoding != theirs.1.message_encoding
+                || mine.metadata != theirs.1.metadata
+            {
+                return Err(Error::ChannelConflict {
+                    id: *id,
+                    detail: format!(
+                        "copied chunk's channel id {id} ({}) differs from the output's ({})",
+                        theirs.1.topic, mine.topic
+                    ),
+                });
+            }
+        }
+        let h = chunk.header();
+        let compression: &'static str = match h.compression.as_str() {
+            "" => "",
+            "zstd" => "zstd",
+            "lz4" => "lz4",
+            other => {
+                return Err(Error::UnsupportedCompression {
+                    offset: chunk.offset(),
+                    compression: other.to_string(),
+                });
+            }
+        };
+        let offset = self.pos;
+        self.emit(chunk.record())?;
+        self.finish_chunk_entry(
+            offset,
+            chunk.record().len() as u64,
+            bounds,
+            index,
+            compression,
+            h.compressed_size,
+            h.uncompressed_size,
+        )
+    }
+
+    /// Writes a Metadata record (closes the open chunk first).
+    pub fn write_metadata(&mut self, name: &str, fields: &BTreeMap<String, String>) -> Result<()> {
+        self.close_chunk()?;
+        let offset = self.pos;
+        self.emit_with(|b| {
+            let at = begin(b, op::METADATA);
+            put_str(b, name)?;
+            put_str_map(b, fields)?;
+            end(b, at);
+            Ok(())
+        })?;
+        self.metadata_indexes.push(MetadataIndexRec {
+            offset,
+            length: self.pos - offset,
+            name: name.to_string(),
+        });
+        self.summary.metadata += 1;
+        Ok(())
+    }
+
+    /// Writes an Attachment record with its CRC (closes the open chunk first).
+    pub fn write_attachment(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        log_time_ns: u64,
+        create_time_ns: u64,
+        data: &[u8],
+    ) -> Result<()> {
+        self.close_chunk()?;
+        let offset = self.pos;
+        let mut head = Vec::with_capacity(64 + name.len() + media_type.len());
+        let at = begin(&mut head, op::ATTACHMENT);
+        put_u64(&mut head, log_time_ns);
+        put_u64(&mut head, create_time_ns);
+        put_str(&mut head, name)?;
+        put_str(&mut head, media_type)?;
+        put_u64(&mut head, data.len() as u64);
+        let body_len = (head.len() - at + data.len() + 4) as u64;
+        head[at - 8..at].copy_from_slice(&body_len.to_le_bytes());
+        let mut h = crc32fast::Hasher::new();
+        h.update(&head[at..]);
+        h.update(data);
+        let crc = h.finalize().to_le_bytes();
+        self.emit(&head)?;
+        self.emit(data)?;
+        self.emit(&crc)?;
+        self.attachment_indexes.push(AttachmentIndexRec {
+            offset,
+            length: self.pos - offset,
+            log_time: log_time_ns,
+            create_time: create_time_ns,
+            data_size: data.len() as u64,
+            name: name.to_string(),
+            media_type: media_type.to_string(),
+        });
+        self.summary.attachments += 1;
+        Ok(())
+    }
+
+    /// Closes the open chunk and flushes the stream: everything so far is readable by a
+    /// scanning reader even if the process dies now.
+    pub fn flush(&mut self) -> Result<()> {
+        self.close_chunk()?;
+        self.w.flush()?;
+        Ok(())
+    }
+
+    /// What has been written so far (the open chunk's messages not yet counted).
+    pub fn summary(&self) -> &CoreSummary {
+        &self.summary
+    }
+
+    /// Closes the open chunk, writes Data End, the summary, the footer and the closing
+    /// magic, flushes, and returns the stream with what was written.
+    pub fn finish(mut self) -> Result<(W, CoreSummary)> {
+        self.close_chunk()?;
+        let data_crc = std::mem::take(&mut self.data_crc).finalize();
+        let mut b = Vec::new();
+        let at = begin(&mut b, op::DATA_END);
+        put_u32(&mut b, data_crc);
+        end(&mut b, at);
+        self.emit(&b)?;
+        let start = self.pos;
+        let mut s = Vec::with_capacity(4096 + 64 * self.chunk_indexes.len());
+        let mut groups: Vec<(u8, u64, u64)> = Vec::new();
+        let mut group = |s: &Vec<u8>, opcode: u8, from: usize| {
+            if s.len() > from {
+                groups.push((opcode, start + from as u64, (s.len() - from) as u64));
+            }
+        };
+        let g = s.len();
+        for (id, sc) in &self.schemas {
+            schema_record(&mut s, *id, sc)?;
+        }
+        group(&s, op::SCHEMA, g);
+        let g = s.len();
+        for (id, c) in &self.channels {
+            channel_record(&mut s, *id, c)?;
+        }
+        group(&s, op::CHANNEL, g);
+        let g = s.len();
+        let st = &self.summary;
+        let (t0, t1) = st.time_range_ns.unwrap_or((0, 0));
+        let at = begin(&mut s, op::STATISTICS);
+        put_u64(&mut s, st.messages);
+        put_u16(&mut s, self.schemas.len() as u16);
+        put_u32(&mut s, self.channels.len() as u32);
+        put_u32(&mut s, st.attachments as u32);
+        put_u32(&mut s, st.metadata as u32);
+        put_u32(&mut s, st.chunks as u32);
+        put_u64(&mut s, t0);
+        put_u64(&mut s, t1);
+        put_u16_u64_map(&mut s, st.channel_message_counts.iter());
+        end(&mut s, at);
+        group(&s, op::STATISTICS, g);
+        let g = s.len();
+        for ci in &self.chunk_indexes {
+            let at = begin(&mut s, op::CHUNK_INDEX);
+            put_u64(&mut s, ci.start);
+            put_u64(&mut s, ci.end);
+            put_u64(&mut s, ci.offset);
+            put_u64(&mut s, ci.length);
+            put_u16_u64_map(&mut s, ci.index_offsets.iter().map(|(k, v)| (k, v)));
+            put_u64(&mut s, ci.index_length);
+            put_str(&mut s, ci.compression)?;
+            put_u64(&mut s, ci.compressed_size);
+            put_u64(&mut s, ci.uncompressed_size);
+            end(&mut s, at);
+        }
+        group(&s, op::CHUNK_INDEX, g);
+        let g = s.len();
+        for ai in &self.attachment_indexes {
+            let at = begin(&mut s, op::ATTACHMENT_INDEX);
+            put_u64(&mut s, ai.offset);
+            put_u64(&mut s, ai.length);
+            put_u64(&mut s, ai.log_time);
+            put_u64(&mut s, ai.create_time);
+            put_u64(&mut s, ai.data_size);
+            put_str(&mut s, &ai.name)?;
+            put_str(&mut s, &ai.media_type)?;
+            end(&mut s, at);
+        }
+        group(&s, op::ATTACHMENT_INDEX, g);
+        let g = s.len();
+        for mi in &self.metadata_indexes {
+            let at = begin(&mut s, op::METADATA_INDEX);
+            put_u64(&mut s, mi.offset);
+            put_u64(&mut s, mi.length);
+            put_str(&mut s, &mi.name)?;
+            end(&mut s, at);
+        }
+        group(&s, op::METADATA_INDEX, g);
+        let summary_offset_start = start + s.len() as u64;
+        for (opcode, gs, gl) in groups {
+            let at = begin(&mut s, SUMMARY_OFFSET);
+            s.push(opcode);
+            put_u64(&mut s, gs);
+            put_u64(&mut s, gl);
+            end(&mut s, at);
+        }
+        // The summary CRC covers the footer's opcode, length and both offsets.
+        s.push(op::FOOTER);
+        put_u64(&mut s, 20);
+        put_u64(&mut s, start);
+        put_u64(&mut s, summary_offset_start);
+        let summary_crc = crc32fast::hash(&s);
+        put_u32(&mut s, summary_crc);
+        s.extend_from_slice(MAGIC);
+        self.emit(&s)?;
+        self.w.flush()?;
+        Ok((self.w, self.summary))
+    }
+}

@@ -1,0 +1,417 @@
+//! `kneelog fuse --out DIR INPUTS...`: re-fuses an archive, one file per task on a rayon pool.
+//!
+//! Each file is an independent, deterministic job: the output is byte-identical to
+//! `kneelog fuse IN -o OUT`, so a cluster can run the same command once per file. A file is
+//! skipped when its output already carries a `kneelog.fusion` record that this run would
+//! write again (same software version, method, parameters, windows and input SHA-256), which
+//! makes reruns over a grown archive cheap. Outputs are written to a temporary name in the
+//! output directory and renamed when complete, so a killed job never leaves a plausible
+//! half-written session. One failing file is reported and does not stop the others.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use kneelog_mcap::{EventKind, SessionReader, meta};
+use rayon::prelude::*;
+
+use super::fuse::{FuseOptions, FuseSummary, fuse_file, sha256_file};
+use crate::{exit, progress};
+
+/// How a batch runs (the batch-only flags of `kneelog fuse`).
+#[derive(Debug, Clone)]
+pub struct BatchOptions {
+    /// Files fused at the same time (rayon threads), at least 1.
+    pub jobs: usize,
+    /// Descend into subdirectories of the input directories.
+    pub recursive: bool,
+    /// Show a progress bar (stderr is a terminal).
+    pub progress: bool,
+}
+
+/// What happened to one file of a batch.
+#[derive(Debug, Clone)]
+pub enum Outcome {
+    /// Fused and written.
+    Fused(FuseSummary),
+    /// The output was already up to date.
+    Skipped,
+    /// The file failed; the message says why.
+    Failed(String),
+}
+
+/// One input of a batch and its result.
+#[derive(Debug, Clone)]
+pub struct FileResult {
+    /// The input session.
+    pub input: PathBuf,
+    /// Where its fused copy goes.
+    pub output: PathBuf,
+    /// What happened.
+    pub outcome: Outcome,
+}
+
+/// The output path of `input` in `out_dir`: `<stem>.fused.mcap`.
+pub fn output_path(out_dir: &Path, input: &Path) -> PathBuf {
+    let name = input
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let stem = name.strip_suffix(".mcap").unwrap_or(&name);
+    out_dir.join(format!("{stem}.fused.mcap"))
+}
+
+fn same_dir(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
+fn collect_dir(
+    dir: &Path,
+    out_dir: &Path,
+    recursive: bool,
+    files: &mut Vec<PathBuf>,
+) -> anyhow::Result<()> {
+    // Outputs of an earlier batch into the same directory are not inputs of this one.
+    let is_out = same_dir(dir, out_dir);
+    let entries = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?;
+    for e in entries {
+        let e = e.with_context(|| format!("listing {}", dir.display()))?;
+        let path = e.path();
+        let ft = e
+            .file_type()
+            .with_context(|| format!("reading {}", path.display()))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if ft.is_dir() {
+            if recursive && !same_dir(&path, out_dir) {
+                collect_dir(&path, out_dir, recursive, files)?;
+            }
+        } else if name.ends_with(".mcap")
+            && !name.starts_with('.')
+            && !(is_out && name.ends_with(".fused.mcap"))
+        {
+            files.push(path);
+        }
+    }
+    Ok(())
+}
+
+/// The files of a batch: files as given, directories expanded to their `*.mcap` files
+/// (subdirectories too with `recursive`), sorted and without duplicates. A path that does
+/// not exist stays in the list so that it fails on its own, visibly.
+pub fn expand_inputs(
+    inputs: &[PathBuf],
+    out_dir: &Path,
+    recursive: bool,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            collect_dir(p, out_dir, recursive, &mut files)?;
+        } else {
+            files.push(p.clone());
+        }
+    }
+    files.sort();
+    files.dedup();
+    Ok(files)
+}
+
+/// The `[start, end)` ns window of the first `label` begin/end pair, as fuse picks it.
+fn event_window(events: &[kneelog_mcap::Event], label: &str) -> Option<(u64, u64)> {
+    let b = events
+        .iter()
+        .find(|e| e.kind == EventKind::Begin && e.label == label)?;
+    let e = events
+        .iter()
+        .find(|e| e.kind == EventKind::End && e.label == label && e.t_ns > b.t_ns)?;
+    Some((b.t_ns, e.t_ns))
+}
+
+/// The windows `fuse_file` would use on `reader`, as written into `kneelog.fusion`
+/// (`static_window_ns`, `flexion_window_ns`); `None` when one cannot be found (fuse fails).
+fn expected_windows(
+    reader: &SessionReader,
+    opts: &FuseOptions,
+) -> anyhow::Result<Option<(String, String)>> {
+    let t0 = reader.info()?.start_ns.unwrap_or(0);
+    let events = kneelog_mcap::events(reader)?;
+    let secs = |w: (f64, f64)| {
+        (
+            t0 + (w.0 * 1e9).round() as u64,
+            t0 + (w.1 * 1e9).round() as u64,
+        )
+    };
+    let s = opts
+        .static_window
+        .map(secs)
+        .or_else(|| event_window(&events, "static_stand"));
+    let f = opts
+        .flexion_window
+        .map(secs)
+        .or_else(|| event_window(&events, "calibration_flexions"));
+    Ok(match (s, f) {
+        (Some(s), Some(f)) => Some((format!("{}..{}", s.0, s.1), format!("{}..{}", f.0, f.1))),
+        _ => None,
+    })
+}
+
+/// True when `output` already holds `input` fused exactly as this run would fuse it: its
+/// `kneelog.fusion` record has the same software version, method, parameters (TOML),
+/// windows and input SHA-256, and was not forced past a failed alignment unless this run
+/// forces too. An unreadable output is simply out of date.
+pub fn up_to_date(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Result<bool> {
+    if !output.is_file() {
+        return Ok(false);
+    }
+    let Ok(out) = SessionReader::open(output) else {
+        return Ok(false);
+    };
+    let Ok(Some(rec)) = out.metadata_record(meta::FUSION) else {
+        return Ok(false);
+    };
+    let field = |k: &str| rec.get(k).map(String::as_str);
+    let params = opts
+        .params
+        .to_toml_string()
+        .context("serialising parameters")?;
+    if field("software_version") != Some(env!("CARGO_PKG_VERSION"))
+        || field("method") != Some(opts.method.as_str())
+        || field("params") != Some(params.as_str())
+        || (field("forced") != Some("false") && !opts.force)
+    {
+        return Ok(false);
+    }
+    let reader =
+        SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
+    match expected_windows(&reader, opts)? {
+        Some((s, f)) => {
+            if field("static_window_ns") != Some(s.as_str())
+                || field("flexion_window_ns") != Some(f.as_str())
+            {
+                return Ok(false);
+            }
+        }
+        // No flags and no events: fuse detected its windows, a pure function of the input
+        // and the parameters, both compared here.
+        None => {
+            if field("windows_source") != Some("detected") {
+                return Ok(false);
+            }
+        }
+    }
+    Ok(field("input_sha256") == Some(sha256_file(input)?.as_str()))
+}
+
+/// The temporary name an output is written under before the rename.
+fn partial_path(output: &Path) -> PathBuf {
+    let name = output
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    output.with_file_name(format!(".{name}.{}.partial", std::process::id()))
+}
+
+/// Fuses one file of a batch (or skips it), never panicking out: any error or panic becomes
+/// [`Outcome::Failed`].
+pub fn fuse_one(input: &Path, output: &Path, opts: &FuseOptions) -> Outcome {
+    let job = || -> anyhow::Result<Outcome> {
+        if up_to_date(input, output, opts)? {
+            return Ok(Outcome::Skipped);
+        }
+        let tmp = partial_path(output);
+        let result = fuse_file(input, &tmp, opts).and_then(|s| {
+            std::fs::rename(&tmp, output)
+                .with_context(|| format!("renaming {} to {}", tmp.display(), output.display()))?;
+            Ok(s)
+        });
+        if result.is_err() {
+            // A failed job leaves nothing behind; the file may never have been created.
+            let _ = std::fs::remove_file(&tmp);
+        }
+        Ok(Outcome::Fused(result?))
+    };
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(job)) {
+        Ok(Ok(o)) => o,
+        Ok(Err(e)) => Outcome::Failed(format!("{e:#}")),
+        Err(p) => {
+            let what = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            let _ = std::fs::remove_file(partial_path(output));
+            Outcome::Failed(format!("internal error (panic): {what}"))
+        }
+    }
+}
+
+/// Fuses every file of `files` into `out_dir` on `batch.jobs` threads; results in the order
+/// of `files`.
+pub fn fuse_batch(
+    files: &[PathBuf],
+    out_dir: &Path,
+    opts: &FuseOptions,
+    batch: &BatchOptions,
+) -> anyhow::Result<Vec<FileResult>> {
+    std::fs::create_dir_all(out_dir)
+        .with_context(|| format!("creating the output directory {}", out_dir.display()))?;
+    let mut by_output: BTreeMap<PathBuf, usize> = BTreeMap::new();
+    for f in files {
+        *by_output.entry(output_path(out_dir, f)).or_default() += 1;
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(batch.jobs.max(1))
+        .build()
+        .context("starting the worker threads")?;
+    let bar = progress::bar(batch.progress, files.len() as u64, "fuse");
+    let results: Vec<FileResult> = pool.install(|| {
+        files
+            .par_iter()
+            .map(|input| {
+                let output = output_path(out_dir, input);
+                let outcome = if by_output.get(&output).copied().unwrap_or(0) > 1 {
+                    Outcome::Failed(format!(
+                        "several inputs have the same name and would all be written to {}; rename them or fuse them into different directories",
+                        output.display()
+                    ))
+                } else {
+                    fuse_one(input, &output, opts)
+                };
+                let r = FileResult {
+                    input: input.clone(),
+                    output,
+                    outcome,
+                };
+                bar.println(describe(&r));
+                bar.inc(1);
+                r
+            })
+            .collect()
+    });
+    bar.finish_and_clear();
+    Ok(results)
+}
+
+/// One line about a file's result.
+pub fn describe(r: &FileResult) -> String {
+    match &r.outcome {
+        Outcome::Fused(s) => format!(
+            "fused    {} -> {} ({} frames, {} messages copied)",
+            r.input.display(),
+            r.output.display(),
+            s.frames,
+            s.copied
+        ),
+        Outcome::Skipped => format!(
+            "skipped  {}: {} is up to date (same input SHA-256, method, parameters and windows)",
+            r.input.display(),
+            r.output.display()
+        ),
+        Outcome::Failed(m) => format!("FAILED   {}: {m}", r.input.display()),
+    }
+}
+
+/// Runs a batch from the command line: prints one line per file (sorted by input), a
+/// summary, the failures again at the end; exit 1 when any file failed.
+pub fn run_batch(
+    inputs: &[PathBuf],
+    out_dir: &Path,
+    opts: &FuseOptions,
+    batch: &BatchOptions,
+) -> anyhow::Result<ExitCode> {
+    if out_dir.exists() && !out_dir.is_dir() {
+        return Err(exit::coded(
+            exit::USAGE,
+            format!("--out {} is not a directory", out_dir.display()),
+        ));
+    }
+    let files = expand_inputs(inputs, out_dir, batch.recursive)?;
+    if files.is_empty() {
+        return Err(exit::coded(
+            exit::MISSING_INPUT,
+            "no input sessions: the directories given hold no *.mcap files",
+        ));
+    }
+    let results = fuse_batch(&files, out_dir, opts, batch)?;
+    if !batch.progress {
+        // Without a bar the lines were not shown: print them once, in input order.
+        for r in &results {
+            eprintln!("{}", describe(r));
+        }
+    }
+    let count = |f: fn(&Outcome) -> bool| results.iter().filter(|r| f(&r.outcome)).count();
+    let fused = count(|o| matches!(o, Outcome::Fused(_)));
+    let skipped = count(|o| matches!(o, Outcome::Skipped));
+    let failed = count(|o| matches!(o, Outcome::Failed(_)));
+    eprintln!(
+        "{} files: {fused} fused, {skipped} skipped (up to date), {failed} failed",
+        results.len()
+    );
+    if failed > 0 {
+        eprintln!("failed:");
+        for r in &results {
+            if let Outcome::Failed(m) = &r.outcome {
+                eprintln!("  {}: {m}", r.input.display());
+            }
+        }
+        return Ok(ExitCode::from(exit::FAILURE));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn output_names_drop_the_mcap_suffix() {
+        let d = Path::new("/out");
+        assert_eq!(
+            output_path(d, Path::new("/a/s1.mcap")),
+            Path::new("/out/s1.fused.mcap")
+        );
+        assert_eq!(
+            output_path(d, Path::new("/a/s1.fused.mcap")),
+            Path::new("/out/s1.fused.fused.mcap")
+        );
+        assert_eq!(
+            output_path(d, Path::new("rec")),
+            Path::new("/out/rec.fused.mcap")
+        );
+    }
+
+    #[test]
+    fn directories_expand_sorted_without_earlier_outputs() {
+        let dir = std::env::temp_dir().join(format!("kneelog-batch-unit-{}", std::process::id()));
+        let sub = dir.join("sub");
+        std::fs::create_dir_all(&sub).expect("mkdir");
+        for n in [
+            "b.mcap",
+            "a.mcap",
+            "a.fused.mcap",
+            "notes.txt",
+            ".hidden.mcap",
+        ] {
+            std::fs::write(dir.join(n), b"x").expect("write");
+        }
+        std::fs::write(sub.join("c.mcap"), b"x").expect("write");
+        let flat = expand_inputs(std::slice::from_ref(&dir), &dir, false).expect("expand");
+        assert_eq!(flat, vec![dir.join("a.mcap"), dir.join("b.mcap")]);
+        let elsewhere = dir.join("out");
+        let deep = expand_inputs(std::slice::from_ref(&dir), &elsewhere, true).expect("expand");
+        assert_eq!(
+            deep,
+            vec![
+                dir.join("a.fused.mcap"),
+                dir.join("a.mcap"),
+                dir.join("b.mcap"),
+                sub.join("c.mcap")
+            ]
+        );
+        std::fs::remove_dir_all(&dir).expect("cleanup");
+    }
+}
