@@ -289,3 +289,97 @@ fn real_xsens_walking_both_methods_against_the_reference() {
     );
     assert!(hy[0] < 2.5, "kneelog {:.2} deg on real walking", hy[0]);
 }
+
+/// `(t_ns, degrees)` of a KneeAngle channel, valid values only.
+fn angles(path: &Path, topic: &str) -> std::collections::BTreeMap<u64, f64> {
+    use kneelog_schema::prost::Message as _;
+    let r = kneelog_mcap::SessionReader::open(path).expect("open");
+    r.messages(&kneelog_mcap::Filter::topics([topic]))
+        .expect("iter")
+        .filter_map(|m| {
+            let m = m.expect("message");
+            let a = kneelog_schema::KneeAngle::decode(m.data.as_slice()).expect("decodes");
+            a.valid.then_some((m.log_time_ns, a.degrees))
+        })
+        .collect()
+}
+
+#[test]
+fn a_slipped_sensor_is_realigned_and_the_event_logged() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("slip.raw.mcap");
+    let fused = dir.path().join("slip.fused.mcap");
+    let frozen = dir.path().join("slip.frozen.mcap");
+    let no_realign = dir.path().join("no-realign.toml");
+    std::fs::write(&no_realign, "[realign]\nenabled = false\n").expect("params");
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "daily",
+        "--subject",
+        "1",
+        "--seed",
+        "7",
+        "--duration",
+        "1600s",
+        "--slip",
+        "thigh:0,12,9@600",
+        "-o",
+        p(&raw),
+    ]);
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&fused)]);
+    kneelog_ok(&[
+        "fuse",
+        p(&raw),
+        "-o",
+        p(&frozen),
+        "--params",
+        p(&no_realign),
+    ]);
+
+    let r = kneelog_mcap::SessionReader::open(&fused).expect("open");
+    let t0 = r.info().expect("info").start_ns.expect("start");
+    let marks: Vec<(u64, kneelog_schema::SessionEvent)> = r
+        .messages(&kneelog_mcap::Filter::topics([
+            kneelog_mcap::topics::FUSION_EVENTS,
+        ]))
+        .expect("iter")
+        .map(|m| {
+            use kneelog_schema::prost::Message as _;
+            let m = m.expect("message");
+            let e = kneelog_schema::SessionEvent::decode(m.data.as_slice()).expect("decodes");
+            (m.log_time_ns, e)
+        })
+        .filter(|(_, e)| e.label == "realignment")
+        .collect();
+    assert!(!marks.is_empty(), "no realignment event");
+    let (t_re, first) = &marks[0];
+    assert!(*t_re > t0 + 600_000_000_000, "re-aligned before the slip");
+    assert!(first.detail.starts_with("thigh"), "{}", first.detail);
+
+    // After the re-alignment (plus a minute to settle) the error returns to its pre-slip
+    // level; without it the slip stays in the angle.
+    let truth = angles(&raw, kneelog_mcap::topics::TRUTH_KNEE_ANGLE);
+    let rmse = |f: &Path, from: u64, to: u64| {
+        let hy = angles(f, kneelog_mcap::topics::FUSION_THETA_HY);
+        let e: Vec<f64> = hy
+            .range(from..to)
+            .filter_map(|(t, v)| truth.get(t).map(|x| (v - x).powi(2)))
+            .collect();
+        assert!(e.len() > 1000, "too few frames");
+        (e.iter().sum::<f64>() / e.len() as f64).sqrt()
+    };
+    let before = rmse(&fused, t0 + 60_000_000_000, t0 + 600_000_000_000);
+    let after = rmse(&fused, t_re + 60_000_000_000, u64::MAX);
+    let stuck = rmse(&frozen, t_re + 60_000_000_000, u64::MAX);
+    println!("slip: before {before:.2}, after re-alignment {after:.2}, without {stuck:.2} deg");
+    assert!(
+        after < before + 1.0,
+        "after {after:.2} vs before {before:.2}"
+    );
+    assert!(
+        stuck > after + 3.0,
+        "without re-alignment {stuck:.2} vs {after:.2}"
+    );
+}

@@ -773,27 +773,6 @@ impl KneelogFuser {
         }
         self.stats.smoother_passes += 1;
         let n = self.filtered.len();
-        let mut smoothed: Vec<(StateVector, StateMatrix)> = Vec::with_capacity(n);
-        let Some(last) = self.filtered.back() else {
-            return;
-        };
-        let mut xs = last.xf;
-        let mut ps = last.pf;
-        smoothed.push((xs, ps));
-        for i in (0..n - 1).rev() {
-            let (cur, next) = (&self.filtered[i], &self.filtered[i + 1]);
-            // A = I: G = Pf(k) Pp(k+1)^-1; a singular Pp (nothing moved) passes through.
-            if let Some(g) = cur.gain {
-                xs = cur.xf + g * (xs - next.xp);
-                let p = cur.pf + g * (ps - next.pp) * g.transpose();
-                ps = (p + p.transpose()) * 0.5;
-            } else {
-                xs = cur.xf;
-                ps = cur.pf;
-            }
-            smoothed.push((xs, ps));
-        }
-        smoothed.reverse();
         let horizon = self.t_max.saturating_sub(lag_ns);
         let mut count = if flush {
             n
@@ -805,6 +784,33 @@ impl KneelogFuser {
         };
         if count == 0 && n > cap {
             count = n / 2;
+        }
+        // Backward pass over every held frame; only the `count` frames emitted now keep
+        // their smoothed state (the others are smoothed again, with more future, next pass).
+        let mut smoothed: Vec<(StateVector, StateMatrix)> =
+            vec![(StateVector::zeros(), StateMatrix::zeros()); count];
+        let Some(last) = self.filtered.back() else {
+            return;
+        };
+        let mut xs = last.xf;
+        let mut ps = last.pf;
+        if n - 1 < count {
+            smoothed[n - 1] = (xs, ps);
+        }
+        for i in (0..n - 1).rev() {
+            let (cur, next) = (&self.filtered[i], &self.filtered[i + 1]);
+            // A = I: G = Pf(k) Pp(k+1)^-1; a singular Pp (nothing moved) passes through.
+            if let Some(g) = cur.gain {
+                xs = cur.xf + g * (xs - next.xp);
+                let p = cur.pf + g * (ps - next.pp) * g.transpose();
+                ps = (p + p.transpose()) * 0.5;
+            } else {
+                xs = cur.xf;
+                ps = cur.pf;
+            }
+            if i < count {
+                smoothed[i] = (xs, ps);
+            }
         }
         for (f, (x, p)) in self.filtered.iter().zip(&smoothed).take(count) {
             out.push(emit(f, x, p));

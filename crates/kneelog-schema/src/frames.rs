@@ -236,7 +236,11 @@ mod tests {
             t_ns: 1_000 + i * 10,
             theta_hy_deg: x,
             theta_g_deg: x + 0.5,
-            theta_acc_deg: if i.is_multiple_of(2) { f64::NAN } else { x - 1.0 },
+            theta_acc_deg: if i.is_multiple_of(2) {
+                f64::NAN
+            } else {
+                x - 1.0
+            },
             c1: 2.0,
             c2: -x,
             p: [1.0, 2.0, 3.0],

@@ -52,6 +52,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         subject: s,
                         seed: None,
                         duration: None,
+                        slip: None,
                         output: raw.clone(),
                     },
                     false,

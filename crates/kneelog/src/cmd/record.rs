@@ -41,9 +41,54 @@ pub struct SimArgs {
     /// one hour of `daily`).
     #[arg(long, value_parser = parse_duration_s)]
     pub duration: Option<f64>,
+    /// Make one accelerometer slip in its pocket: `SEGMENT:RX,RY,RZ@SECONDS`, e.g.
+    /// `thigh:0,12,9@600` (a rotation vector in degrees, segment frame, at SECONDS; for
+    /// testing the slip watch of `kneelog fuse`, docs/simulator.md).
+    #[arg(long, value_parser = parse_slip)]
+    pub slip: Option<Slip>,
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
+}
+
+/// A simulated sensor slip (`--slip`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Slip {
+    /// Which accelerometer slips.
+    pub segment: kneelog_sim::Segment,
+    /// Rotation vector in the segment frame, degrees.
+    pub rotation_deg: [f64; 3],
+    /// When, seconds from the start.
+    pub at_s: f64,
+}
+
+/// Parses `SEGMENT:RX,RY,RZ@SECONDS`.
+pub fn parse_slip(s: &str) -> Result<Slip, String> {
+    let bad = || format!("`{s}`: expected SEGMENT:RX,RY,RZ@SECONDS, e.g. thigh:0,12,9@600");
+    let (seg, rest) = s.split_once(':').ok_or_else(bad)?;
+    let (rot, at) = rest.split_once('@').ok_or_else(bad)?;
+    let segment = match seg.trim() {
+        "thigh" => kneelog_sim::Segment::Thigh,
+        "shank" => kneelog_sim::Segment::Shank,
+        other => return Err(format!("`{other}`: the segment is `thigh` or `shank`")),
+    };
+    let v: Vec<f64> = rot
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad())?;
+    let [rx, ry, rz] = v[..] else {
+        return Err(bad());
+    };
+    let at_s: f64 = at.trim().parse().map_err(|_| bad())?;
+    if ![rx, ry, rz, at_s].iter().all(|x| x.is_finite()) || at_s < 0.0 {
+        return Err(bad());
+    }
+    Ok(Slip {
+        segment,
+        rotation_deg: [rx, ry, rz],
+        at_s,
+    })
 }
 
 /// `kneelog record sim` as typed: the simulation, the live view and its pacing.
@@ -205,7 +250,12 @@ fn simulate(
         duration_s: a.duration,
         ..SimConfig::default()
     };
-    let sim = Simulator::new(cfg).context("configuring the simulator")?;
+    let mut sim = Simulator::new(cfg).context("configuring the simulator")?;
+    if let Some(sl) = a.slip {
+        sim = sim
+            .with_sensor_slip(sl.segment, sl.at_s, sl.rotation_deg)
+            .context("--slip")?;
+    }
     let total_s = sim.duration_s();
     // The viewer is opened (a missing one reported) before the file is created.
     let mut live = match live_args {
