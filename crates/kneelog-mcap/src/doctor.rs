@@ -189,10 +189,49 @@ struct ChunkSeen {
     uncompressed_size: u64,
 }
 
+/// What the checks need of one Chunk Index record, kept compact: a day-long session has
+/// ~170 k of them, and keeping the parsed records made doctor's memory grow past 170 MB.
+struct ChunkIndexSeen {
+    /// Offset of the Chunk Index record itself.
+    at: u64,
+    chunk_start_offset: u64,
+    chunk_length: Option<u64>,
+    start: Option<u64>,
+    end: Option<u64>,
+    compressed_size: Option<u64>,
+    uncompressed_size: Option<u64>,
+    compression: String,
+    /// Lowest and highest message-index offset (`None` without any).
+    message_index_range: Option<(u64, u64)>,
+}
+
+impl ChunkIndexSeen {
+    fn new(at: u64, r: &crate::records::Record) -> Self {
+        let mi = uint_map(r, "message_index_offsets");
+        let range = mi
+            .values()
+            .copied()
+            .fold(None, |acc: Option<(u64, u64)>, v| {
+                Some(acc.map_or((v, v), |(a, b)| (a.min(v), b.max(v))))
+            });
+        Self {
+            at,
+            chunk_start_offset: uint(r, "chunk_start_offset").unwrap_or(0),
+            chunk_length: uint(r, "chunk_length"),
+            start: uint(r, "message_start_time"),
+            end: uint(r, "message_end_time"),
+            compressed_size: uint(r, "compressed_size"),
+            uncompressed_size: uint(r, "uncompressed_size"),
+            compression: string(r, "compression"),
+            message_index_range: range,
+        }
+    }
+}
+
 #[derive(Default)]
 struct Summary {
     stats: Option<crate::records::Record>,
-    chunk_indexes: Vec<(u64, crate::records::Record)>,
+    chunk_indexes: Vec<ChunkIndexSeen>,
     metadata_indexes: Vec<(u64, u64, String)>,
     attachment_indexes: Vec<(u64, u64)>,
     groups: BTreeMap<u8, (u64, u64)>,
@@ -504,7 +543,9 @@ impl Doc {
             op::STATISTICS => self.summary.stats = rec,
             op::CHUNK_INDEX => {
                 if let Some(r) = rec {
-                    self.summary.chunk_indexes.push((off, r));
+                    self.summary
+                        .chunk_indexes
+                        .push(ChunkIndexSeen::new(off, &r));
                 }
             }
             op::METADATA_INDEX => {
@@ -913,8 +954,9 @@ fn finish_structure<S: ReadAt + ?Sized>(d: &mut Doc, src: &S, file_size: u64) ->
         .map(|(i, c)| (c.offset, i))
         .collect();
     let mut indexed = BTreeSet::new();
-    for (ioff, r) in std::mem::take(&mut d.summary.chunk_indexes) {
-        let off = uint(&r, "chunk_start_offset").unwrap_or(0);
+    for r in std::mem::take(&mut d.summary.chunk_indexes) {
+        let ioff = r.at;
+        let off = r.chunk_start_offset;
         indexed.insert(off);
         let Some(&i) = by_off.get(&off) else {
             d.err(
@@ -926,12 +968,12 @@ fn finish_structure<S: ReadAt + ?Sized>(d: &mut Doc, src: &S, file_size: u64) ->
         };
         let c = &d.chunks[i];
         let c_length = c.length;
-        let same = uint(&r, "chunk_length") == Some(c.length)
-            && uint(&r, "message_start_time") == Some(c.start)
-            && uint(&r, "message_end_time") == Some(c.end)
-            && uint(&r, "compressed_size") == Some(c.compressed_size)
-            && uint(&r, "uncompressed_size") == Some(c.uncompressed_size)
-            && string(&r, "compression") == c.compression;
+        let same = r.chunk_length == Some(c.length)
+            && r.start == Some(c.start)
+            && r.end == Some(c.end)
+            && r.compressed_size == Some(c.compressed_size)
+            && r.uncompressed_size == Some(c.uncompressed_size)
+            && r.compression == c.compression;
         if !same {
             d.err(
                 "index",
@@ -939,14 +981,22 @@ fn finish_structure<S: ReadAt + ?Sized>(d: &mut Doc, src: &S, file_size: u64) ->
                 format!("chunk index for the chunk at {off} disagrees with its header"),
             );
         }
-        for mi in uint_map(&r, "message_index_offsets").values() {
-            if *mi < off + c_length || *mi >= file_size {
+        if let Some((lo, hi)) = r.message_index_range {
+            // The lowest offset below the chunk's end, or the highest past the file, is the
+            // first one out of place.
+            let bad = if lo < off + c_length {
+                Some(lo)
+            } else if hi >= file_size {
+                Some(hi)
+            } else {
+                None
+            };
+            if let Some(mi) = bad {
                 d.err(
                     "index",
                     ioff,
                     format!("message index offset {mi} of the chunk at {off} is outside the file's message indexes"),
                 );
-                break;
             }
         }
     }
