@@ -140,22 +140,6 @@ fn alignment_failure_names_the_check_and_exits_3() {
     );
 }
 
-/// The fused angle of a session, `(t_ns, degrees)` of the valid frames.
-fn theta_hy(path: &Path) -> Vec<(u64, f64)> {
-    use kneelog_schema::prost::Message as _;
-    let r = kneelog_mcap::SessionReader::open(path).expect("open");
-    r.messages(&kneelog_mcap::Filter::topics([
-        kneelog_mcap::topics::FUSION_THETA_HY,
-    ]))
-    .expect("iter")
-    .filter_map(|m| {
-        let m = m.expect("message");
-        let a = kneelog_schema::KneeAngle::decode(m.data.as_slice()).expect("decodes");
-        a.valid.then_some((m.log_time_ns, a.degrees))
-    })
-    .collect()
-}
-
 #[test]
 fn without_events_fuse_finds_the_windows_itself() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -189,22 +173,14 @@ fn without_events_fuse_finds_the_windows_itself() {
         .expect("read")
         .expect("fusion record");
     assert_eq!(fusion["windows_source"], "detected");
-    let marks: Vec<kneelog_schema::SessionEvent> = r
-        .messages(&kneelog_mcap::Filter::topics([
-            kneelog_mcap::topics::FUSION_EVENTS,
-        ]))
-        .expect("iter")
-        .map(|m| {
-            use kneelog_schema::prost::Message as _;
-            let m = m.expect("message");
-            kneelog_schema::SessionEvent::decode(m.data.as_slice()).expect("decodes")
-        })
-        .collect();
+    let marks: Vec<kneelog_schema::SessionEvent> =
+        fusion_events(&auto).into_iter().map(|(_, e)| e).collect();
     assert_eq!(marks.len(), 1, "one auto_windows mark: {marks:?}");
     assert_eq!(marks[0].label, "auto_windows");
     assert!(marks[0].detail.contains("static"), "{}", marks[0].detail);
     // The detected windows are as good as the operator's: the angles agree closely.
-    let (a, b) = (theta_hy(&with), theta_hy(&auto));
+    let hy = kneelog_mcap::topics::FUSION_THETA_HY;
+    let (a, b) = (angles(&with, hy), angles(&auto, hy));
     assert_eq!(a.len(), b.len());
     let rms = (a
         .iter()
@@ -290,6 +266,22 @@ fn real_xsens_walking_both_methods_against_the_reference() {
     assert!(hy[0] < 2.5, "kneelog {:.2} deg on real walking", hy[0]);
 }
 
+/// The `/fusion/events` of a fused session with their log times.
+fn fusion_events(path: &Path) -> Vec<(u64, kneelog_schema::SessionEvent)> {
+    use kneelog_schema::prost::Message as _;
+    let r = kneelog_mcap::SessionReader::open(path).expect("open");
+    r.messages(&kneelog_mcap::Filter::topics([
+        kneelog_mcap::topics::FUSION_EVENTS,
+    ]))
+    .expect("iter")
+    .map(|m| {
+        let m = m.expect("message");
+        let e = kneelog_schema::SessionEvent::decode(m.data.as_slice()).expect("decodes");
+        (m.log_time_ns, e)
+    })
+    .collect()
+}
+
 /// `(t_ns, degrees)` of a KneeAngle channel, valid values only.
 fn angles(path: &Path, topic: &str) -> std::collections::BTreeMap<u64, f64> {
     use kneelog_schema::prost::Message as _;
@@ -340,17 +332,8 @@ fn a_slipped_sensor_is_realigned_and_the_event_logged() {
 
     let r = kneelog_mcap::SessionReader::open(&fused).expect("open");
     let t0 = r.info().expect("info").start_ns.expect("start");
-    let marks: Vec<(u64, kneelog_schema::SessionEvent)> = r
-        .messages(&kneelog_mcap::Filter::topics([
-            kneelog_mcap::topics::FUSION_EVENTS,
-        ]))
-        .expect("iter")
-        .map(|m| {
-            use kneelog_schema::prost::Message as _;
-            let m = m.expect("message");
-            let e = kneelog_schema::SessionEvent::decode(m.data.as_slice()).expect("decodes");
-            (m.log_time_ns, e)
-        })
+    let marks: Vec<(u64, kneelog_schema::SessionEvent)> = fusion_events(&fused)
+        .into_iter()
         .filter(|(_, e)| e.label == "realignment")
         .collect();
     assert!(!marks.is_empty(), "no realignment event");
