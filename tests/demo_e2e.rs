@@ -77,9 +77,11 @@ fn demo_fuses_five_subjects_and_the_fused_angle_beats_the_goniometer() {
         hy < 0.6 * g && hy < 0.5 * acc,
         "means hy {hy:.2} g {g:.2} acc {acc:.2}"
     );
+    // The default method (kneelog) against the paper's own result (1.96) and our last
+    // measurement (1.28; docs/fusion.md), with room for platform floating-point noise.
     assert!(
-        hy < 2.5,
-        "mean fused RMSE {hy:.2} deg regressed (measured 2.28)"
+        hy < 1.45,
+        "mean fused RMSE {hy:.2} deg regressed (measured 1.28, the paper 1.96)"
     );
     // Nominal calibration error of the textile goniometer, as in the paper (5.15).
     assert!((3.5..7.0).contains(&g), "goniometer mean {g:.2}");

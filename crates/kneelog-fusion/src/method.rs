@@ -5,17 +5,20 @@
 //!
 //! 1. A richer goniometer model, linear in its coefficients:
 //!    `theta = c1 dR + c2 + h s + k hp + a nl`, with `s` the direction of motion of the
-//!    goniometer (play hysteresis), `hp = theta_g - LP_tau(theta_g)` (creep) and
+//!    goniometer (play hysteresis; reshaped across each dead zone once the reversal that ends
+//!    it is confirmed), `hp = theta_g - LP_tau(theta_g)` (creep) and
 //!    `nl = theta_g (theta_g - 90) / 90` (curvature). The observation matrix keeps the paper's
-//!    form, `C = (pi/180) [b_y, -b_x]^T phi^T` with the regressor `phi`.
+//!    form, `C = (pi/180) [b_y, -b_x]^T phi^T` with the regressor `phi`. `dR` is the reading
+//!    from a local quadratic fit over its neighbours (its white noise would otherwise pass
+//!    straight into the angle).
 //! 2. Robust updates: measurement noise grown by the relative rotational acceleration
 //!    predicted from the goniometer's own rate and acceleration, the norm-difference and
 //!    gravity gates, and a Huber weight on the normalised innovation.
 //! 3. A Rauch-Tung-Striebel smoother over the forward filter, run in overlapping windows so
 //!    memory stays bounded (at most `lag_s + block_s` of frames are held).
 //!
-//! Frames come out with a delay (about `lag_s + block_s`), in input order, each carrying its
-//! own `t_ns`; [`KneelogFuser::finish`] flushes the rest.
+//! Frames come out with a delay (about `lag_s + block_s`, plus `play_lookahead_frames`), in
+//! input order, each carrying its own `t_ns`; [`KneelogFuser::finish`] flushes the rest.
 
 use std::collections::VecDeque;
 
@@ -100,6 +103,26 @@ pub struct KneelogParams {
     pub q_h_deg2_per_s: f64,
     /// Reversal threshold of the direction tracker, degrees of theta_g.
     pub reversal_deg: f64,
+    /// Shape the play term across each dead zone: once a reversal is confirmed, the frames
+    /// where the reading sat at its extremum (within `play_band_deg`) get a direction that goes
+    /// from the old sign to the new one, `s = s_old (1 - 2 u^play_shape_exp)`, instead of
+    /// keeping the old sign until the reversal threshold is crossed. Why: in the dead zone the
+    /// reading is frozen while the angle turns through the whole play width, so a sign that
+    /// flips late is wrong there and pulls the estimated half width towards zero.
+    pub play_transition: bool,
+    /// Band around the extremum that counts as "sat at the extremum", degrees of theta_g.
+    pub play_band_deg: f64,
+    /// Exponent of the transition shape (1: linear, 2: a parabolic turn).
+    pub play_shape_exp: f64,
+    /// Longest transition, frames (a longer dead zone, e.g. standing, turns in its last part).
+    pub play_max_transition_frames: usize,
+    /// Frames the forward filter waits before using a frame's direction (the longest dead
+    /// zone that can still be reshaped); only with `play_transition`.
+    pub play_lookahead_frames: usize,
+    /// Half width of a local quadratic fit that smooths the resistance reading before the
+    /// model uses it, frames (0: raw reading). Why: the reading's white noise otherwise goes
+    /// straight into theta_hy through `c1 dR`.
+    pub smooth_reading_half_frames: usize,
     /// Model creep with `k (theta_g - LP(theta_g))`.
     pub creep: bool,
     /// Time constant of the creep low-pass, s.
@@ -155,7 +178,13 @@ impl Default for KneelogParams {
             hysteresis: true,
             p0_h_deg: 3.0,
             q_h_deg2_per_s: 1.0e-3,
-            reversal_deg: 1.0,
+            reversal_deg: 2.0,
+            play_transition: true,
+            play_band_deg: 0.8,
+            play_shape_exp: 1.0,
+            play_max_transition_frames: 40,
+            play_lookahead_frames: 60,
+            smooth_reading_half_frames: 10,
             creep: true,
             creep_tau_s: 4.0,
             p0_k: 0.1,
@@ -177,7 +206,7 @@ impl Default for KneelogParams {
             q_lever_m2_per_s: 1.0e-8,
             smoother: true,
             lag_s: 60.0,
-            block_s: 30.0,
+            block_s: 90.0,
         }
     }
 }
@@ -185,7 +214,14 @@ impl Default for KneelogParams {
 impl KneelogParams {
     /// Checks ranges (called by [`Params::validate`]).
     pub fn validate(&self) -> Result<(), ParamsError> {
-        let checks: [(&'static str, f64, bool); 23] = [
+        let checks: [(&'static str, f64, bool); 26] = [
+            ("kneelog.play_band_deg", self.play_band_deg, false),
+            ("kneelog.play_shape_exp", self.play_shape_exp, true),
+            (
+                "kneelog.play_max_transition_frames",
+                self.play_max_transition_frames as f64,
+                true,
+            ),
             ("kneelog.p0_lever_m", self.p0_lever_m, true),
             ("kneelog.q_lever_m2_per_s", self.q_lever_m2_per_s, false),
             ("kneelog.q_c1_rel2_per_s", self.q_c1_rel2_per_s, false),
@@ -230,6 +266,14 @@ impl KneelogParams {
                 true,
             ),
         ];
+        // The local fits hold at most 64 points (no allocation per frame).
+        if self.smooth_reading_half_frames > 31 {
+            return Err(ParamsError::Invalid {
+                field: "kneelog.smooth_reading_half_frames",
+                value: self.smooth_reading_half_frames as f64,
+                reason: "must be at most 31",
+            });
+        }
         for (field, value, strictly_positive) in checks {
             let ok = value.is_finite()
                 && if strictly_positive {
@@ -266,6 +310,17 @@ pub fn regressor(delta_r: f64, direction: f64, creep_hp_deg: f64, theta_g_deg: f
     ])
 }
 
+/// Direction values across a dead zone of `n` frames that ends a motion in direction `old`:
+/// `old (1 - 2 u^exp)` with `u = (i + 1/2) / n`, from about `old` to about `-old`.
+pub fn play_transition_shape(n: usize, old: f64, exp: f64) -> Vec<f64> {
+    (0..n)
+        .map(|i| {
+            let u = (i as f64 + 0.5) / n as f64;
+            old * (1.0 - 2.0 * u.powf(exp))
+        })
+        .collect()
+}
+
 /// Observation matrix `d zeta_xy / d x` (2 x N) at the prior angle for regressor `phi`.
 pub fn observation_matrix(
     theta_prior_deg: f64,
@@ -292,6 +347,12 @@ pub fn lever_matrix(rate_rad_s: f64, accel_rad_s2: f64) -> nalgebra::Matrix2<f64
 /// Local quadratic least-squares fit `y = a + b t + c t^2` around t = 0: returns (b, 2c),
 /// the first and second derivative at t = 0; `None` with fewer than 3 distinct times.
 pub fn local_derivatives(points: &[(f64, f64)]) -> Option<(f64, f64)> {
+    local_fit(points).map(|(_, b, c2)| (b, c2))
+}
+
+/// Local quadratic least-squares fit `y = a + b t + c t^2` around t = 0: returns (a, b, 2c),
+/// the value and the first and second derivative at t = 0; `None` with fewer than 3 points.
+pub fn local_fit(points: &[(f64, f64)]) -> Option<(f64, f64, f64)> {
     if points.len() < 3 {
         return None;
     }
@@ -310,7 +371,7 @@ pub fn local_derivatives(points: &[(f64, f64)]) -> Option<(f64, f64)> {
     }
     let sol = a.try_inverse()? * rhs;
     let (b, c) = (sol[1] / scale, sol[2] / (scale * scale));
-    (b.is_finite() && c.is_finite()).then_some((b, 2.0 * c))
+    (sol[0].is_finite() && b.is_finite() && c.is_finite()).then_some((sol[0], b, 2.0 * c))
 }
 
 /// A frame waiting for its look-ahead (derivatives need future goniometer samples).
@@ -319,6 +380,10 @@ struct Pending {
     base: FusedFrame,
     delta_r: f64,
     out_of_order: bool,
+    /// Direction of motion used in the play term (reshaped across a dead zone later).
+    direction: f64,
+    /// Frame counter, to stop a dead-zone scan at the previous reversal.
+    seq: u64,
 }
 
 /// A forward-filtered frame waiting for the smoother.
@@ -326,8 +391,12 @@ struct Pending {
 struct Filtered {
     base: FusedFrame,
     phi: Option<StateVector>,
-    xp: StateVector,
-    pp: StateMatrix,
+    /// `phi . x-`, the angle before this frame's update (the prior itself is not kept:
+    /// with A = I it is the previous frame's filtered state plus `q_rate dt_q`, which is
+    /// how the smoother rebuilds it; a third less memory per held frame).
+    theta_prior: Option<f64>,
+    /// Time step of the prediction into this frame, s (0: none, e.g. out of order).
+    dt_q: f64,
     xf: StateVector,
     pf: StateMatrix,
     innovation: Option<InnovationRecord>,
@@ -368,6 +437,8 @@ pub struct KneelogFuser {
     last_t: Option<u64>,
     direction: f64,
     extremum: f64,
+    seq: u64,
+    last_reversal_seq: u64,
     creep_lp: Option<f64>,
     pending: VecDeque<Pending>,
     next: usize,
@@ -432,6 +503,8 @@ impl KneelogFuser {
             last_t: None,
             direction: 0.0,
             extremum: f64::NAN,
+            seq: 0,
+            last_reversal_seq: 0,
             creep_lp: None,
             pending: VecDeque::new(),
             next: 0,
@@ -489,12 +562,38 @@ impl KneelogFuser {
     pub fn push(&mut self, f: &SensorFrame, out: &mut Vec<FusedFrame>) {
         // The front end sees frames immediately, so its out-of-order flag is the reference.
         let base = self.inner.push(f);
+        // The direction is tracked as frames arrive (not when they are filtered) so that a
+        // confirmed reversal can still reshape the frames of its dead zone before use.
+        let mut flip = None;
+        if let (Some(y), true, false) = (
+            base.theta_g_deg,
+            f.delta_r.is_finite(),
+            base.flags.out_of_order,
+        ) {
+            flip = self.track_direction(y);
+        }
+        self.seq += 1;
         self.pending.push_back(Pending {
             base,
             delta_r: f.delta_r,
             out_of_order: base.flags.out_of_order,
+            direction: self.direction,
+            seq: self.seq,
         });
-        while self.pending.len() > self.next + self.cfg.deriv_half_frames {
+        if let Some((old, extremum)) = flip {
+            if self.cfg.play_transition {
+                self.shape_dead_zone(old, extremum);
+            }
+            self.last_reversal_seq = self.seq;
+        }
+        let mut look = self
+            .cfg
+            .deriv_half_frames
+            .max(self.cfg.smooth_reading_half_frames);
+        if self.cfg.play_transition {
+            look = look.max(self.cfg.play_lookahead_frames);
+        }
+        while self.pending.len() > self.next + look {
             self.process_next(out);
         }
         self.track_buffer();
@@ -515,6 +614,31 @@ impl KneelogFuser {
     fn track_buffer(&mut self) {
         let n = self.pending.len() + self.filtered.len();
         self.stats.max_buffered = self.stats.max_buffered.max(n);
+    }
+
+    /// The resistance reading at pending[idx] from a local quadratic fit over its in-order,
+    /// finite neighbours (`None`: the frame's own reading is not usable or too few points).
+    fn smoothed_reading(&self, idx: usize) -> Option<f64> {
+        let c = self.pending.get(idx)?;
+        if c.out_of_order || !c.delta_r.is_finite() {
+            return None;
+        }
+        let h = self.cfg.smooth_reading_half_frames;
+        let lo = idx.saturating_sub(h);
+        let hi = (idx + h).min(self.pending.len().saturating_sub(1));
+        let mut pts = [(0.0, 0.0); 64];
+        let mut n = 0;
+        for j in lo..=hi {
+            let Some(p) = self.pending.get(j) else {
+                continue;
+            };
+            if p.out_of_order || !p.delta_r.is_finite() || n >= pts.len() {
+                continue;
+            }
+            pts[n] = ((p.base.t_ns as f64 - c.base.t_ns as f64) * 1e-9, p.delta_r);
+            n += 1;
+        }
+        local_fit(&pts[..n]).map(|(a, _, _)| a)
     }
 
     /// Derivatives of theta_g at pending[idx] from its neighbours (finite readings only).
@@ -549,12 +673,15 @@ impl KneelogFuser {
     fn process_next(&mut self, out: &mut Vec<FusedFrame>) {
         let idx = self.next;
         let (rate, accel) = self.derivatives(idx);
-        let Some(c) = self.pending.get(idx).cloned() else {
+        let Some(mut c) = self.pending.get(idx).cloned() else {
             return;
         };
-        let rec = self.forward_step(&c, rate, accel);
+        if self.cfg.smooth_reading_half_frames > 0 {
+            c.delta_r = self.smoothed_reading(idx).unwrap_or(c.delta_r);
+        }
+        let (rec, pp) = self.forward_step(&c, rate, accel);
         if let Some(prev) = self.filtered.back_mut() {
-            prev.gain = rec.pp.try_inverse().map(|ppi| prev.pf * ppi);
+            prev.gain = rts_gain(&prev.pf, &pp);
         }
         self.filtered.push_back(rec);
         self.next += 1;
@@ -565,14 +692,18 @@ impl KneelogFuser {
         self.smooth_and_emit(false, out);
     }
 
-    fn forward_step(&mut self, c: &Pending, rate: f64, accel: f64) -> Filtered {
+    /// One forward step; returns the filtered frame and its prior covariance.
+    fn forward_step(&mut self, c: &Pending, rate: f64, accel: f64) -> (Filtered, StateMatrix) {
         let base = c.base;
+        let mut dt_q = 0.0;
         if !c.out_of_order {
             let dt = self
                 .last_t
                 .map_or(0.0, |l| base.t_ns.saturating_sub(l) as f64 * 1e-9)
                 .clamp(0.0, self.max_dt_s);
+            // The smoother rebuilds this prior from dt_q: keep the two expressions equal.
             self.p += self.q_rate * dt;
+            dt_q = dt;
             if let (Some(lp), Some(l)) = (self.creep_lp, self.last_t) {
                 let y = base.theta_g_deg.unwrap_or(lp);
                 let dt = base.t_ns.saturating_sub(l) as f64 * 1e-9;
@@ -586,14 +717,11 @@ impl KneelogFuser {
         let pp = self.p;
         let mut innovation = None;
         let phi = base.theta_g_deg.filter(|_| c.delta_r.is_finite()).map(|y| {
-            if !c.out_of_order {
-                self.track_direction(y);
-                if self.creep_lp.is_none() {
-                    self.creep_lp = Some(y);
-                }
+            if !c.out_of_order && self.creep_lp.is_none() {
+                self.creep_lp = Some(y);
             }
             let hp = self.creep_lp.map_or(0.0, |lp| y - lp);
-            let mut phi = regressor(c.delta_r, self.direction, hp, y);
+            let mut phi = regressor(c.delta_r, c.direction, hp, y);
             if !self.cfg.hysteresis {
                 phi[2] = 0.0;
             }
@@ -620,31 +748,79 @@ impl KneelogFuser {
             ));
         }
         self.last_phi = phi.map(|p| (base.t_ns, p));
-        Filtered {
+        let rec = Filtered {
             base,
             phi,
-            xp,
-            pp,
+            theta_prior: phi.map(|phi| phi.dot(&xp)),
+            dt_q,
             xf: self.x,
             pf: self.p,
             innovation,
             gain: None,
+        };
+        (rec, pp)
+    }
+
+    /// Reshapes the direction of the frames in the dead zone that just ended: the frames since
+    /// the previous reversal where the reading sat within `play_band_deg` of `extremum` turn
+    /// from `old` to `-old` (the last `play_max_transition_frames` of them), later ones get
+    /// `-old`. Frames already filtered are left as they are.
+    fn shape_dead_zone(&mut self, old: f64, extremum: f64) {
+        let band = self.cfg.play_band_deg;
+        let newest = self.pending.len().saturating_sub(1);
+        let mut first = None;
+        let mut last = None;
+        for j in (self.next..newest).rev() {
+            let Some(p) = self.pending.get(j) else {
+                break;
+            };
+            if p.seq <= self.last_reversal_seq {
+                break;
+            }
+            if let (Some(y), false) = (p.base.theta_g_deg, p.out_of_order)
+                && old * (y - extremum) >= -band
+            {
+                first = Some(j);
+                if last.is_none() {
+                    last = Some(j);
+                }
+            }
+        }
+        let (Some(first), Some(last)) = (first, last) else {
+            return;
+        };
+        let n = (last + 1 - first).min(self.cfg.play_max_transition_frames.max(1));
+        for (j, s) in play_transition_shape(n, old, self.cfg.play_shape_exp)
+            .into_iter()
+            .enumerate()
+        {
+            if let Some(p) = self.pending.get_mut(last + 1 - n + j) {
+                p.direction = s;
+            }
+        }
+        for j in last + 1..newest {
+            if let Some(p) = self.pending.get_mut(j) {
+                p.direction = -old;
+            }
         }
     }
 
     /// Play-operator direction: flips only after the reading reverses by `reversal_deg`.
-    fn track_direction(&mut self, y: f64) {
+    /// Returns the old direction and extremum when a known direction flipped.
+    fn track_direction(&mut self, y: f64) -> Option<(f64, f64)> {
         if !self.extremum.is_finite() {
             self.extremum = y;
-            return;
+            return None;
         }
         let eps = self.cfg.reversal_deg;
+        let before = (self.direction, self.extremum);
         if self.direction > 0.0 {
             if y > self.extremum {
                 self.extremum = y;
             } else if y < self.extremum - eps {
                 self.direction = -1.0;
                 self.extremum = y;
+                return Some(before);
             }
         } else if self.direction < 0.0 {
             if y < self.extremum {
@@ -652,6 +828,7 @@ impl KneelogFuser {
             } else if y > self.extremum + eps {
                 self.direction = 1.0;
                 self.extremum = y;
+                return Some(before);
             }
         } else if y > self.extremum + eps {
             self.direction = 1.0;
@@ -660,6 +837,7 @@ impl KneelogFuser {
             self.direction = -1.0;
             self.extremum = y;
         }
+        None
     }
 
     fn measurement_update(
@@ -786,44 +964,82 @@ impl KneelogFuser {
             count = n / 2;
         }
         // Backward pass over every held frame; only the `count` frames emitted now keep
-        // their smoothed state (the others are smoothed again, with more future, next pass).
-        let mut smoothed: Vec<(StateVector, StateMatrix)> =
-            vec![(StateVector::zeros(), StateMatrix::zeros()); count];
+        // their smoothed state, written over their filtered one (the recursion reads only
+        // the prior of the frame after); the others are smoothed again, with more future,
+        // next pass.
         let Some(last) = self.filtered.back() else {
             return;
         };
         let mut xs = last.xf;
         let mut ps = last.pf;
-        if n - 1 < count {
-            smoothed[n - 1] = (xs, ps);
-        }
+        let q_rate = self.q_rate;
         for i in (0..n - 1).rev() {
-            let (cur, next) = (&self.filtered[i], &self.filtered[i + 1]);
+            let dt_next = self.filtered[i + 1].dt_q;
+            let cur = &mut self.filtered[i];
             // A = I: G = Pf(k) Pp(k+1)^-1; a singular Pp (nothing moved) passes through.
-            if let Some(g) = cur.gain {
-                xs = cur.xf + g * (xs - next.xp);
-                let p = cur.pf + g * (ps - next.pp) * g.transpose();
-                ps = (p + p.transpose()) * 0.5;
+            if let Some(g) = &cur.gain {
+                // The prior of k+1 is x-(k+1) = xf(k), P-(k+1) = Pf(k) + q_rate dt (forward_step).
+                let dp = ps - (cur.pf + q_rate * dt_next);
+                xs = cur.xf + g * (xs - cur.xf);
+                ps = add_sandwich(&cur.pf, g, &dp);
             } else {
                 xs = cur.xf;
                 ps = cur.pf;
             }
             if i < count {
-                smoothed[i] = (xs, ps);
+                cur.xf = xs;
+                cur.pf = ps;
             }
         }
-        for (f, (x, p)) in self.filtered.iter().zip(&smoothed).take(count) {
-            out.push(emit(f, x, p));
+        for f in self.filtered.drain(..count) {
+            out.push(emit(&f, &f.xf, &f.pf));
         }
-        let emitted = count;
-        self.filtered.drain(..emitted);
     }
+}
+
+/// RTS gain `G = Pf(k) Pp(k+1)^-1` (A = I), from a Cholesky solve `Pp G^T = Pf` (both
+/// symmetric); `None` when `Pp` is not positive definite, and the smoother then passes the
+/// filtered state through.
+pub fn rts_gain(pf: &StateMatrix, pp_next: &StateMatrix) -> Option<StateMatrix> {
+    let gt = pp_next.cholesky()?.solve(pf);
+    gt.iter().all(|v| v.is_finite()).then(|| gt.transpose())
+}
+
+/// `base + g d g^T` for symmetric `base` and `d`, exactly symmetric: the RTS covariance step
+/// `Ps(k) = Pf(k) + G (Ps(k+1) - Pp(k+1)) G^T`, the smoother's inner loop, computed over the
+/// upper triangle only (539 multiplications instead of 686, no symmetrisation pass).
+pub fn add_sandwich(base: &StateMatrix, g: &StateMatrix, d: &StateMatrix) -> StateMatrix {
+    const N: usize = N_STATES;
+    // Column-major storage: element (i, j) is at i + N j.
+    let (gs, ds) = (g.as_slice(), d.as_slice());
+    let mut t = [0.0f64; N * N];
+    for j in 0..N {
+        for k in 0..N {
+            let dkj = ds[k + N * j];
+            for i in 0..N {
+                t[i + N * j] += gs[i + N * k] * dkj;
+            }
+        }
+    }
+    let mut out = *base;
+    for j in 0..N {
+        for i in 0..=j {
+            let mut acc = 0.0;
+            for k in 0..N {
+                acc += t[i + N * k] * gs[j + N * k];
+            }
+            let v = base[(i, j)] + acc;
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
 }
 
 fn emit(f: &Filtered, x: &StateVector, p: &StateMatrix) -> FusedFrame {
     let mut o = f.base;
     o.theta_hy_deg = f.phi.map(|phi| phi.dot(x));
-    o.theta_prior_deg = f.phi.map(|phi| phi.dot(&f.xp));
+    o.theta_prior_deg = f.theta_prior;
     o.calibration = CalibrationState {
         c1: x[0],
         c2: x[1],

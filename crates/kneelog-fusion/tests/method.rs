@@ -4,8 +4,9 @@ mod common;
 
 use common::*;
 use kneelog_fusion::method::{
-    KneelogFuser, Method, MethodFuser, lever_matrix, local_derivatives, observation_matrix,
-    predicted_rotational_accel, regressor,
+    KneelogFuser, Method, MethodFuser, StateMatrix, StateVector, add_sandwich, lever_matrix,
+    local_derivatives, local_fit, observation_matrix, play_transition_shape,
+    predicted_rotational_accel, regressor, rts_gain,
 };
 use kneelog_fusion::{AlignmentResult, FusedFrame, Params, SensorFrame};
 use nalgebra::Vector3;
@@ -93,6 +94,8 @@ fn local_derivatives_of_a_parabola_are_exact() {
     let (d1, d2) = local_derivatives(&pts).expect("fit");
     assert!((d1 - 3.0).abs() < 1e-9, "{d1}");
     assert!((d2 + 14.0).abs() < 1e-7, "{d2}");
+    let (v, _, _) = local_fit(&pts).expect("fit");
+    assert!((v - 2.0).abs() < 1e-12, "{v}");
     assert!(local_derivatives(&pts[..2]).is_none());
     assert!(local_derivatives(&[(0.0, 1.0), (0.0, 2.0), (0.0, 3.0)]).is_none());
     // 0.1 m lever arm, 10 rad/s^2 and 2 rad/s: 0.1 * sqrt(100 + 16).
@@ -157,10 +160,12 @@ fn frames_come_out_once_in_order_with_bounded_memory() {
     for (o, f) in out.iter().zip(&data.frames) {
         assert_eq!(o.t_ns, f.t_ns);
     }
-    // First output after lag + block of data; at most lag + block (+ derivative window) held.
+    // First output after lag + block of data (+ the play look-ahead); at most lag + block
+    // (+ derivative window and look-ahead) held.
     let first = first_emit.expect("emitted before finish");
+    let look = p.kneelog.play_lookahead_frames;
     assert!(
-        (1490..=1520).contains(&first),
+        (1490 + look..=1520 + look).contains(&first),
         "first emission at frame {first}"
     );
     let held = fuser.stats().max_buffered;
@@ -169,7 +174,7 @@ fn frames_come_out_once_in_order_with_bounded_memory() {
         std::mem::size_of::<FusedFrame>()
     );
     assert!(
-        held <= 1500 + 2 * p.kneelog.deriv_half_frames + 2,
+        held <= 1500 + 2 * p.kneelog.deriv_half_frames + look + 2,
         "held {held}"
     );
     assert!(fuser.stats().smoother_passes >= 50);
@@ -281,6 +286,140 @@ fn hysteresis_model_beats_the_paper_on_a_play_goniometer() {
 }
 
 #[test]
+fn play_transition_shape_turns_from_old_to_new_sign() {
+    for exp in [0.5, 1.0, 2.0] {
+        for old in [1.0, -1.0] {
+            let s = play_transition_shape(10, old, exp);
+            assert_eq!(s.len(), 10);
+            // Monotone from about `old` to about `-old`, never past either.
+            assert!(s.windows(2).all(|w| old * (w[1] - w[0]) < 0.0), "{s:?}");
+            assert!(s.iter().all(|v| v.abs() <= 1.0));
+            assert!(old * s[0] > 0.5 && old * s[9] < -0.5, "{s:?}");
+        }
+    }
+    // Linear: symmetric about the middle of the dead zone.
+    let s = play_transition_shape(8, 1.0, 1.0);
+    for i in 0..4 {
+        assert!((s[i] + s[7 - i]).abs() < 1e-12);
+    }
+    assert!(play_transition_shape(0, 1.0, 1.0).is_empty());
+}
+
+#[test]
+fn play_transition_fixes_the_dead_zone_of_fast_flexions() {
+    // Fast flexions (1 s period) on a 4 deg play: the reading freezes for a good part of
+    // each turn, which a sign that flips only after the reversal threshold gets wrong.
+    let mut rng = Rng::new(11);
+    let mut rig = Rig::new(&mut rng, 15.0);
+    rig.acc_noise = 0.03;
+    let gonio = Gonio::constant(2.0, 15.0);
+    let data0 = generate(
+        &rig,
+        &flexions(80.0, 1.0, 0.25),
+        &gonio,
+        0.0,
+        120.0,
+        100.0,
+        &mut rng,
+    );
+    let mut data = data0;
+    with_play(&mut data, &gonio, 4.0);
+    let (c1, c2) = gonio.coeffs(0.0);
+    let c0 = (c1 * 1.05, c2 + 3.0);
+    // A noise-free reading: a narrow band finds the dead zone (measured: band 0.05 deg 0.52,
+    // 0.2 deg 0.67, 0.8 deg (the default, sized for 0.3 deg of reading noise) 0.89 deg).
+    let mut q = Params::default();
+    q.kneelog.play_band_deg = 0.05;
+    let shaped = rmse(
+        &hy(&run_method(Method::Kneelog, &rig, &data.frames, c0, &q)),
+        &data.theta_true,
+    );
+    let mut p = Params::default();
+    p.kneelog.play_transition = false;
+    p.kneelog.reversal_deg = 1.0;
+    let late = rmse(
+        &hy(&run_method(Method::Kneelog, &rig, &data.frames, c0, &p)),
+        &data.theta_true,
+    );
+    println!("fast flexions, play 4 deg: shaped {shaped:.3}, late sign {late:.3} deg");
+    assert!(shaped < 0.7 * late, "shaped {shaped} vs late sign {late}");
+}
+
+#[test]
+fn play_transition_on_a_still_reading_changes_nothing() {
+    // No motion, no reversal: the transition never fires and the output equals the
+    // output without it, frame for frame (and in the same order).
+    let mut rng = Rng::new(12);
+    let rig = Rig::new(&mut rng, 10.0);
+    let gonio = Gonio::constant(1.5, 10.0);
+    let data = generate(
+        &rig,
+        &flexions(0.0, 5.0, 0.0),
+        &gonio,
+        0.0,
+        20.0,
+        100.0,
+        &mut rng,
+    );
+    let c0 = gonio.coeffs(0.0);
+    let mut on = Params::default();
+    on.kneelog.reversal_deg = 1e6;
+    let mut off = on.clone();
+    off.kneelog.play_transition = false;
+    let a = run_method(Method::Kneelog, &rig, &data.frames, c0, &on);
+    let b = run_method(Method::Kneelog, &rig, &data.frames, c0, &off);
+    assert_eq!(a.len(), data.frames.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.t_ns, y.t_ns);
+        assert_eq!(x.theta_hy_deg, y.theta_hy_deg);
+    }
+}
+
+#[test]
+fn smoothed_reading_removes_goniometer_noise() {
+    // 0.5 deg of white noise on the reading goes straight into c1 dR; the local fit over
+    // +-10 frames (0.2 s) removes most of it without lagging a 5 s flexion.
+    let mut rng = Rng::new(13);
+    let mut rig = Rig::new(&mut rng, 15.0);
+    rig.acc_noise = 0.03;
+    let gonio = Gonio::constant(2.0, 15.0);
+    let mut data = generate(
+        &rig,
+        &flexions(80.0, 5.0, 0.25),
+        &gonio,
+        0.0,
+        60.0,
+        100.0,
+        &mut rng,
+    );
+    for f in data.frames.iter_mut() {
+        f.delta_r += 2.0 * 0.5 * rng.normal();
+    }
+    let c0 = gonio.coeffs(0.0);
+    let smooth = rmse(
+        &hy(&run_method(
+            Method::Kneelog,
+            &rig,
+            &data.frames,
+            c0,
+            &Params::default(),
+        )),
+        &data.theta_true,
+    );
+    let mut p = Params::default();
+    p.kneelog.smooth_reading_half_frames = 0;
+    let raw = rmse(
+        &hy(&run_method(Method::Kneelog, &rig, &data.frames, c0, &p)),
+        &data.theta_true,
+    );
+    println!("0.5 deg reading noise: smoothed {smooth:.3}, raw {raw:.3} deg");
+    assert!(smooth < 0.6 * raw, "smoothed {smooth} vs raw {raw}");
+    let mut bad = Params::default();
+    bad.kneelog.smooth_reading_half_frames = 32;
+    assert!(bad.validate().is_err());
+}
+
+#[test]
 fn smoother_uses_the_future() {
     // A wrong nominal: the forward filter needs time to converge, the smoother does not.
     let mut rng = Rng::new(8);
@@ -331,4 +470,52 @@ fn lever_matrix_is_the_rigid_body_acceleration() {
     let fd = (pos(h) - 2.0 * pos(0.0) + pos(-h)) / (h * h);
     let m = lever_matrix(w, alpha) * r;
     assert!((fd - m).norm() < 1e-5, "fd {fd} vs M r {m}");
+}
+
+/// A random symmetric positive definite 7x7 matrix from a seed-free proptest vector.
+fn spd(v: &[f64]) -> StateMatrix {
+    let a = StateMatrix::from_iterator(v.iter().copied());
+    a * a.transpose() + StateMatrix::identity() * 0.1
+}
+
+proptest::proptest! {
+    #[test]
+    fn smoother_sandwich_equals_the_plain_product(
+        b in proptest::collection::vec(-3.0f64..3.0, 49),
+        g in proptest::collection::vec(-2.0f64..2.0, 49),
+        d in proptest::collection::vec(-3.0f64..3.0, 49),
+    ) {
+        let base = spd(&b);
+        let g = StateMatrix::from_iterator(g);
+        let d = StateMatrix::from_iterator(d);
+        let d = d + d.transpose();
+        let want = base + g * d * g.transpose();
+        let got = add_sandwich(&base, &g, &d);
+        proptest::prop_assert_eq!(got, got.transpose());
+        let err = (got - want).abs().max();
+        proptest::prop_assert!(err <= 1e-12 * (1.0 + want.abs().max()), "error {}", err);
+    }
+
+    #[test]
+    fn rts_gain_is_pf_times_the_inverse_of_pp(
+        a in proptest::collection::vec(-3.0f64..3.0, 49),
+        q in proptest::collection::vec(0.0f64..0.5, 7),
+    ) {
+        let pf = spd(&a);
+        let pp = pf + StateMatrix::from_diagonal(&StateVector::from_iterator(q));
+        let want = pf * pp.try_inverse().expect("invertible");
+        let got = rts_gain(&pf, &pp).expect("positive definite");
+        let err = (got - want).abs().max();
+        proptest::prop_assert!(err <= 1e-9 * (1.0 + want.abs().max()), "error {}", err);
+    }
+}
+
+#[test]
+fn rts_gain_refuses_a_matrix_that_is_not_positive_definite() {
+    let pf = StateMatrix::identity();
+    let mut pp = StateMatrix::identity();
+    pp[(3, 3)] = 0.0;
+    assert!(rts_gain(&pf, &pp).is_none());
+    pp[(3, 3)] = f64::NAN;
+    assert!(rts_gain(&pf, &pp).is_none());
 }

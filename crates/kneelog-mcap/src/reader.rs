@@ -889,6 +889,16 @@ impl SessionReader {
         Ok(Some(parse::metadata(&rec[9..], m.offset)?.metadata))
     }
 
+    /// Log time of the session's earliest message (what [`SessionReader::info`] calls
+    /// `start_ns`), reading only as far as the first message in time order: a fuse needs the
+    /// session start without a pass over the whole file.
+    pub fn start_ns(&self) -> Result<Option<u64>> {
+        match self.messages(&Filter::default())?.next() {
+            Some(m) => Ok(Some(m?.log_time_ns)),
+            None => Ok(None),
+        }
+    }
+
     /// Messages matching `filter`, in log-time order (ties in file order within a block),
     /// holding about one decompressed chunk at a time (more only where chunks overlap in
     /// time).

@@ -93,6 +93,66 @@ impl OpenChunk {
     }
 }
 
+/// A compressed chunk back from the compressing thread: the raw buffer (for reuse), the
+/// compressed bytes, the CRC of the raw bytes, and whether zstd succeeded.
+type Compressed = (Vec<u8>, Vec<u8>, u32, std::io::Result<()>);
+
+/// A chunk the compressing thread holds: what its Chunk record and indexes need besides
+/// the compressed bytes.
+struct InFlight {
+    bounds: (u64, u64),
+    index: Vec<(u16, Vec<(u64, u64)>)>,
+}
+
+/// The chunk-compressing thread (`WriterOptions::background_compression`): one job at a
+/// time, so memory stays at two chunks and the write order is the call order.
+struct Background {
+    jobs: Option<std::sync::mpsc::SyncSender<(Vec<u8>, Vec<u8>)>>,
+    done: std::sync::mpsc::Receiver<Compressed>,
+    handle: Option<std::thread::JoinHandle<()>>,
+    in_flight: Option<InFlight>,
+    spare_raw: Vec<u8>,
+}
+
+impl Background {
+    fn start(level: i32) -> Result<Self> {
+        let mut z = zstd::bulk::Compressor::new(level)?;
+        let (jobs, rx) = std::sync::mpsc::sync_channel::<(Vec<u8>, Vec<u8>)>(1);
+        let (tx, done) = std::sync::mpsc::sync_channel::<Compressed>(1);
+        let handle = std::thread::Builder::new()
+            .name("kneelog-zstd".into())
+            .spawn(move || {
+                for (raw, mut comp) in rx {
+                    comp.clear();
+                    comp.reserve(zstd::zstd_safe::compress_bound(raw.len()));
+                    let r = z.compress_to_buffer(raw.as_slice(), &mut comp).map(|_| ());
+                    let crc = crc32fast::hash(&raw);
+                    if tx.send((raw, comp, crc, r)).is_err() {
+                        break;
+                    }
+                }
+            })?;
+        Ok(Self {
+            jobs: Some(jobs),
+            done,
+            handle: Some(handle),
+            in_flight: None,
+            spare_raw: Vec::new(),
+        })
+    }
+}
+
+impl Drop for Background {
+    fn drop(&mut self) {
+        // Closing the job queue ends the thread's loop.
+        self.jobs = None;
+        while self.done.try_recv().is_ok() {}
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
 /// What a finished [`McapWriter`] wrote.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct CoreSummary {
@@ -124,6 +184,8 @@ pub struct McapWriter<W: Write> {
     chunk: OpenChunk,
     zstd: Option<zstd::bulk::Compressor<'static>>,
     comp: Vec<u8>,
+    /// The compressing thread and the chunk it holds, with background compression.
+    bg: Option<Background>,
     rec: Vec<u8>,
     chunk_indexes: Vec<ChunkIndexRec>,
     attachment_indexes: Vec<AttachmentIndexRec>,
@@ -246,6 +308,7 @@ impl<W: Write> McapWriter<W> {
             chunk: OpenChunk::default(),
             zstd: None,
             comp: Vec::new(),
+            bg: None,
             rec: Vec::with_capacity(4096),
             chunk_indexes: Vec::new(),
             attachment_indexes: Vec::new(),
@@ -267,6 +330,8 @@ impl<W: Write> McapWriter<W> {
 
     /// Writes bytes of the data section (CRC and position tracked).
     fn emit(&mut self, b: &[u8]) -> Result<()> {
+        // A chunk still being compressed comes first: the file order is the call order.
+        self.settle()?;
         if self.failed {
             return Err(Error::InvalidOption(
                 "the writer failed earlier; the file is incomplete".into(),
@@ -542,9 +607,13 @@ impl<W: Write> McapWriter<W> {
 
     /// Compresses and writes the open chunk and its message indexes (nothing when empty).
     pub fn close_chunk(&mut self) -> Result<()> {
+        self.settle()?;
         let Some(bounds) = self.chunk.bounds else {
             return Ok(());
         };
+        if self.opts.background_compression && self.opts.compression == Compression::Zstd {
+            return self.hand_off(bounds);
+        }
         let mut chunk = std::mem::take(&mut self.chunk);
         let r = self.write_chunk(&chunk, bounds);
         // Keep the allocations for the next chunk.
@@ -587,31 +656,101 @@ impl<W: Write> McapWriter<W> {
             Compression::None => "",
         };
         let payload: &[u8] = if name.is_empty() { raw } else { &comp };
+        let r = self.emit_chunk(bounds, raw.len() as u64, crc, name, payload, &chunk.index);
+        self.comp = comp;
+        r
+    }
+
+    /// Writes a Chunk record around an already compressed payload, then its message
+    /// indexes and index entry.
+    fn emit_chunk(
+        &mut self,
+        bounds: (u64, u64),
+        raw_len: u64,
+        crc: u32,
+        name: &'static str,
+        payload: &[u8],
+        index: &[(u16, Vec<(u64, u64)>)],
+    ) -> Result<()> {
         let chunk_offset = self.pos;
         let mut head = Vec::with_capacity(64);
         let at = begin(&mut head, op::CHUNK);
         put_u64(&mut head, bounds.0);
         put_u64(&mut head, bounds.1);
-        put_u64(&mut head, raw.len() as u64);
+        put_u64(&mut head, raw_len);
         put_u32(&mut head, crc);
         put_str(&mut head, name)?;
         put_u64(&mut head, payload.len() as u64);
         let body_len = (head.len() - at + payload.len()) as u64;
         head[at - 8..at].copy_from_slice(&body_len.to_le_bytes());
-        let r = self.emit(&head).and_then(|()| self.emit(payload));
-        let compressed_size = payload.len() as u64;
-        self.comp = comp;
-        r?;
+        self.emit(&head)?;
+        self.emit(payload)?;
         let chunk_length = self.pos - chunk_offset;
         self.finish_chunk_entry(
             chunk_offset,
             chunk_length,
             bounds,
-            &chunk.index,
+            index,
             name,
-            compressed_size,
-            raw.len() as u64,
+            payload.len() as u64,
+            raw_len,
         )
+    }
+
+    /// Sends the open chunk to the compressing thread (started on first use) and starts an
+    /// empty one; [`settle`](Self::settle) writes it.
+    fn hand_off(&mut self, bounds: (u64, u64)) -> Result<()> {
+        if self.bg.is_none() {
+            self.bg = Some(Background::start(self.opts.zstd_level)?);
+        }
+        let Some(bg) = self.bg.as_mut() else {
+            return Ok(());
+        };
+        let raw = std::mem::replace(&mut self.chunk.buf, std::mem::take(&mut bg.spare_raw));
+        let comp = std::mem::take(&mut self.comp);
+        let index = std::mem::take(&mut self.chunk.index);
+        self.chunk.first_ns = None;
+        self.chunk.bounds = None;
+        let sent = bg
+            .jobs
+            .as_ref()
+            .is_some_and(|j| j.send((raw, comp)).is_ok());
+        if !sent {
+            self.failed = true;
+            return Err(Error::Io(std::io::Error::other(
+                "the chunk-compressing thread stopped",
+            )));
+        }
+        bg.in_flight = Some(InFlight { bounds, index });
+        Ok(())
+    }
+
+    /// Writes the chunk the compressing thread holds, if any (waits for it).
+    fn settle(&mut self) -> Result<()> {
+        let Some(bg) = self.bg.as_mut() else {
+            return Ok(());
+        };
+        let Some(f) = bg.in_flight.take() else {
+            return Ok(());
+        };
+        let Ok(done) = bg.done.recv() else {
+            self.failed = true;
+            return Err(Error::Io(std::io::Error::other(
+                "the chunk-compressing thread stopped",
+            )));
+        };
+        let (raw, comp, crc, r) = done;
+        if let Err(e) = r {
+            self.failed = true;
+            return Err(Error::Io(e));
+        }
+        let raw_len = raw.len() as u64;
+        let mut raw = raw;
+        raw.clear();
+        bg.spare_raw = raw;
+        let out = self.emit_chunk(f.bounds, raw_len, crc, "zstd", &comp, &f.index);
+        self.comp = comp;
+        out
     }
 
     /// Writes the message indexes of the chunk just written and records its index entry.
@@ -660,6 +799,7 @@ impl<W: Write> McapWriter<W> {
     /// records inside the chunk are registered under their ids when new, and a conflicting
     /// one is [`Error::ChannelConflict`]. A chunk without messages is skipped.
     pub fn copy_chunk(&mut self, chunk: &Chunk<'_>) -> Result<()> {
+        self.settle()?;
         // Definitions inside the chunk reach every reader of the output: register them
         // (before the chunk, in the data section) or refuse a conflicting one.
         for sc in &chunk.inner_schemas {
@@ -742,6 +882,7 @@ impl<W: Write> McapWriter<W> {
     /// Writes a Metadata record (closes the open chunk first).
     pub fn write_metadata(&mut self, name: &str, fields: &BTreeMap<String, String>) -> Result<()> {
         self.close_chunk()?;
+        self.settle()?;
         let offset = self.pos;
         self.emit_with(|b| {
             let at = begin(b, op::METADATA);
@@ -769,6 +910,7 @@ impl<W: Write> McapWriter<W> {
         data: &[u8],
     ) -> Result<()> {
         self.close_chunk()?;
+        self.settle()?;
         let offset = self.pos;
         let mut head = Vec::with_capacity(64 + name.len() + media_type.len());
         let at = begin(&mut head, op::ATTACHMENT);
@@ -803,6 +945,7 @@ impl<W: Write> McapWriter<W> {
     /// scanning reader even if the process dies now.
     pub fn flush(&mut self) -> Result<()> {
         self.close_chunk()?;
+        self.settle()?;
         self.w.flush()?;
         Ok(())
     }
@@ -816,6 +959,8 @@ impl<W: Write> McapWriter<W> {
     /// magic, flushes, and returns the stream with what was written.
     pub fn finish(mut self) -> Result<(W, CoreSummary)> {
         self.close_chunk()?;
+        // Before the data-section CRC is taken.
+        self.settle()?;
         let data_crc = std::mem::take(&mut self.data_crc).finalize();
         let mut b = Vec::new();
         let at = begin(&mut b, op::DATA_END);

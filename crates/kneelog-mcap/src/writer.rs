@@ -40,6 +40,10 @@ pub struct WriterOptions {
     pub compression: Compression,
     /// MCAP header profile. Default empty (no well-known profile applies).
     pub profile: String,
+    /// Compress closed zstd chunks on a second thread while the next chunk fills (the
+    /// file's bytes are the same either way: the chunk is still written at its place in
+    /// the write order). Default off: one thread.
+    pub background_compression: bool,
 }
 
 impl Default for WriterOptions {
@@ -50,6 +54,7 @@ impl Default for WriterOptions {
             zstd_level: 3,
             compression: Compression::Zstd,
             profile: String::new(),
+            background_compression: false,
         }
     }
 }

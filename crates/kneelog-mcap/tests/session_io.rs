@@ -430,6 +430,40 @@ fn out_of_order_writes_come_back_in_log_time_order() {
 }
 
 #[test]
+fn start_ns_is_the_earliest_message_even_in_the_last_chunk() {
+    let d = tmp();
+    let p = d.path().join("rev.mcap");
+    let opts = WriterOptions {
+        chunk_size: 200,
+        ..WriterOptions::default()
+    };
+    // Written newest first, so the earliest message sits in the file's last chunk.
+    write_file(&p, opts, |w| {
+        for i in 0..300u64 {
+            let t = (300 - i) * MS + 17;
+            let k = KneeAngle {
+                timestamp: Some(timestamp_from_ns(t)),
+                degrees: i as f64,
+                valid: true,
+            };
+            w.write(topics::TRUTH_KNEE_ANGLE, t, &k).expect("w");
+        }
+    });
+    let r = SessionReader::open(&p).expect("open");
+    assert!(r.chunk_count() > 10);
+    assert_eq!(r.start_ns().expect("start"), Some(MS + 17));
+    assert_eq!(
+        r.start_ns().expect("start"),
+        r.info().expect("info").start_ns
+    );
+
+    let empty = d.path().join("empty.mcap");
+    write_file(&empty, WriterOptions::default(), |_| {});
+    let r = SessionReader::open(&empty).expect("open");
+    assert_eq!(r.start_ns().expect("start"), None);
+}
+
+#[test]
 fn crashed_recording_reads_up_to_the_cut() {
     let d = tmp();
     let full = d.path().join("full.mcap");

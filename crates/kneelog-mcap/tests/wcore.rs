@@ -432,10 +432,21 @@ fn verbatim_copy_equals_the_input_message_for_message() {
     let d = tempfile::tempdir().expect("tmp");
     let inputs = [
         ("ours", write_session(WriterOptions::default(), 6)),
+        (
+            "ours-background",
+            write_session(
+                WriterOptions {
+                    background_compression: true,
+                    ..WriterOptions::default()
+                },
+                6,
+            ),
+        ),
         ("mcap-crate", mcap_crate_file(3000, false)),
         ("mcap-crate-overlapping", mcap_crate_file(3000, true)),
     ];
-    for (name, bytes) in inputs {
+    for (name, bytes) in &inputs {
+        let (name, bytes) = (*name, bytes.clone());
         let p = save(d.path(), "in.mcap", &bytes);
         let r = SessionReader::open(&p).expect("open");
         assert_eq!(
@@ -443,6 +454,12 @@ fn verbatim_copy_equals_the_input_message_for_message() {
             name != "mcap-crate-overlapping",
             "{name}"
         );
+        if name == "ours-background" {
+            assert!(
+                bytes == inputs[0].1,
+                "background compression wrote different bytes"
+            );
+        }
         let out = verbatim_copy(&r);
         check_structure(&out);
         let po = save(d.path(), "out.mcap", &out);
@@ -473,33 +490,46 @@ fn copies_interleave_with_new_messages() {
     let bytes = write_session(WriterOptions::default(), 5);
     let r = SessionReader::open(&save(d.path(), "in.mcap", &bytes)).expect("open");
     let new_spec = ChannelSpec::for_message::<KneeAngle>("/fusion/theta_hy");
-    let mut w = SessionWriter::new(Cursor::new(Vec::new()), WriterOptions::default()).expect("w");
-    w.adopt_channels(&r.channel_ids()).expect("adopt");
-    let mut added = Vec::new();
-    for (k, c) in r.chunks().enumerate() {
-        let c = c.expect("chunk");
-        // New messages derived from the chunk's, some written before the copy and some
-        // after, so chunks overlap in time.
-        let msgs = c.messages().expect("messages");
-        if k % 2 == 0 {
-            w.copy_chunk(&c).expect("copy");
+    let interleave = |opts: WriterOptions| {
+        let mut w = SessionWriter::new(Cursor::new(Vec::new()), opts).expect("w");
+        w.adopt_channels(&r.channel_ids()).expect("adopt");
+        let mut added = Vec::new();
+        for (k, c) in r.chunks().enumerate() {
+            let c = c.expect("chunk");
+            // New messages derived from the chunk's, some written before the copy and some
+            // after, so chunks overlap in time.
+            let msgs = c.messages().expect("messages");
+            if k % 2 == 0 {
+                w.copy_chunk(&c).expect("copy");
+            }
+            for m in msgs.iter().filter(|m| m.channel.topic == "/goniometer") {
+                let k = KneeAngle {
+                    timestamp: None,
+                    degrees: m.log_time_ns as f64,
+                    valid: true,
+                };
+                w.write("/fusion/theta_hy", m.log_time_ns, &k).expect("w");
+                added.push(m.log_time_ns);
+            }
+            if k % 2 == 1 {
+                w.copy_chunk(&c).expect("copy");
+            }
         }
-        for m in msgs.iter().filter(|m| m.channel.topic == "/goniometer") {
-            let k = KneeAngle {
-                timestamp: None,
-                degrees: m.log_time_ns as f64,
-                valid: true,
-            };
-            w.write("/fusion/theta_hy", m.log_time_ns, &k).expect("w");
-            added.push(m.log_time_ns);
-        }
-        if k % 2 == 1 {
-            w.copy_chunk(&c).expect("copy");
-        }
-    }
-    let stats = w.stats().clone();
-    let (out, fin) = w.finish_into_inner().expect("finish");
-    let out = out.into_inner();
+        let stats = w.stats().clone();
+        let (out, fin) = w.finish_into_inner().expect("finish");
+        (out.into_inner(), fin, stats, added)
+    };
+    let (out, fin, stats, added) = interleave(WriterOptions {
+        chunk_size: 2000,
+        ..WriterOptions::default()
+    });
+    // Compressing on a second thread changes nothing in the file.
+    let (bg, ..) = interleave(WriterOptions {
+        chunk_size: 2000,
+        background_compression: true,
+        ..WriterOptions::default()
+    });
+    assert!(bg == out, "background compression wrote different bytes");
     check_structure(&out);
     let input = ours(&r);
     assert_eq!(fin.messages, (input.len() + added.len()) as u64);
@@ -633,6 +663,12 @@ proptest! {
         };
         let bytes = mk();
         prop_assert!(bytes == mk());
+        let bg_opts = WriterOptions { background_compression: true, ..opts.clone() };
+        let mut w = SessionWriter::new(Cursor::new(Vec::new()), bg_opts).expect("w");
+        for (c, t, d) in &msgs {
+            w.write_raw(&specs[*c], t * scale, t * scale + 1, d).expect("w");
+        }
+        prop_assert!(bytes == w.finish_into_inner().expect("f").0.into_inner(), "background compression");
         check_structure(&bytes);
         // The stock reader sees exactly what was written, in write order.
         let st = theirs(&bytes);

@@ -29,14 +29,22 @@ fn to_sensor_frame(f: &Frame) -> SensorFrame {
     }
 }
 
-fn all_frames(reader: &SessionReader) -> anyhow::Result<Vec<SensorFrame>> {
+/// Frames and, per frame, the simulator's truth angle (diagnostics only, never an input).
+fn all_frames(reader: &SessionReader) -> anyhow::Result<(Vec<SensorFrame>, Vec<Option<f64>>)> {
     let mut aligner = Aligner::new(AlignOptions::default());
     let mut out = Vec::new();
+    let mut truth = Vec::new();
     for s in reader.samples(&Filter::default())? {
-        aligner.push(s?, &mut |f: Frame| out.push(to_sensor_frame(&f)));
+        aligner.push(s?, &mut |f: Frame| {
+            out.push(to_sensor_frame(&f));
+            truth.push(f.truth_deg);
+        });
     }
-    aligner.finish(&mut |f: Frame| out.push(to_sensor_frame(&f)));
-    Ok(out)
+    aligner.finish(&mut |f: Frame| {
+        out.push(to_sensor_frame(&f));
+        truth.push(f.truth_deg);
+    });
+    Ok((out, truth))
 }
 
 fn parse_matrix(s: &str) -> Option<Matrix3<f64>> {
@@ -97,7 +105,7 @@ fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
         .filter_map(|e| window_of(&e.label).map(|w| (e.label.clone(), w.0, w.1)))
         .collect();
     trials.sort_by_key(|t| t.1);
-    let frames = all_frames(&reader)?;
+    let (frames, truth) = all_frames(&reader)?;
     let sw = window_of("static_stand").context("static window")?;
     let fw = window_of("calibration_flexions").context("flexion window")?;
     let in_w = |w: (u64, u64)| -> Vec<SensorFrame> {
@@ -109,7 +117,15 @@ fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
     };
     let alignment = pipeline::align(&in_w(sw), &in_w(fw), &calib, params)?;
     if std::env::var("ORACLE").is_ok() {
-        oracle(&frames, &calib, &alignment, reference_s, params, &trials)?;
+        oracle(
+            &frames,
+            &truth,
+            &calib,
+            &alignment,
+            reference_s,
+            params,
+            &trials,
+        )?;
     }
     let mut rmse = vec![[0.0; 3]; trials.len()];
     for (mi, method) in [Method::Tognetti2015, Method::Kneelog]
@@ -118,8 +134,23 @@ fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
     {
         let mut fuser = MethodFuser::new(method, &alignment, &calib, params, reference_s)?;
         let mut out: Vec<FusedFrame> = Vec::with_capacity(frames.len());
+        let mut ti_next = 0;
+        let trace = std::env::var("TRACE").is_ok();
         for f in &frames {
             fuser.push(f, &mut out);
+            if let (MethodFuser::Kneelog(k), true) = (&fuser, trace)
+                && ti_next < trials.len()
+                && f.t_ns >= trials[ti_next].2
+            {
+                let x = k.forward_state();
+                eprintln!(
+                    "TRACE {} {:>14} x = {:.3?}",
+                    path.display(),
+                    trials[ti_next].0,
+                    x.as_slice()
+                );
+                ti_next += 1;
+            }
         }
         fuser.finish(&mut out);
         if let (MethodFuser::Kneelog(k), true) = (&fuser, std::env::var("STATE").is_ok()) {
@@ -146,6 +177,9 @@ fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
         );
         for (a, b) in out.iter().zip(&frames) {
             anyhow::ensure!(a.t_ns == b.t_ns, "{method}: frame order changed");
+        }
+        if std::env::var("DECOMP").is_ok() {
+            decompose(&path.display().to_string(), method, &out, &truth, &trials);
         }
         let mut acc = vec![(0.0f64, 0usize, 0.0f64); trials.len()];
         for o in &out {
@@ -247,6 +281,7 @@ fn main() -> anyhow::Result<()> {
 /// Least-squares floor of regressor sets per trial (diagnostic).
 fn oracle(
     frames: &[SensorFrame],
+    truth: &[Option<f64>],
     calib: &TwoPointCalibration,
     alignment: &pipeline::AlignmentResult,
     reference_s: Option<(Matrix3<f64>, Matrix3<f64>)>,
@@ -258,10 +293,21 @@ fn oracle(
     let mut fuser = kneelog_fusion::KneelogFuser::new(alignment, calib, &p, reference_s)?;
     let mut rows: Vec<(u64, [f64; kneelog_fusion::method::N_STATES], f64)> = Vec::new();
     let mut out = Vec::new();
+    let by_t: std::collections::HashMap<u64, f64> = frames
+        .iter()
+        .zip(truth)
+        .filter_map(|(f, t)| t.map(|t| (f.t_ns, t)))
+        .collect();
+    let vs_truth = std::env::var("ORACLE").is_ok_and(|v| v == "truth");
     for f in frames {
         fuser.push(f, &mut out);
         for o in out.drain(..) {
-            if let (Some(phi), Some(r)) = (fuser.last_regressor(o.t_ns), o.theta_r_deg) {
+            let target = if vs_truth {
+                by_t.get(&o.t_ns).copied()
+            } else {
+                o.theta_r_deg
+            };
+            if let (Some(phi), Some(r)) = (fuser.last_regressor(o.t_ns), target) {
                 rows.push((o.t_ns, phi, r));
             }
         }
@@ -297,4 +343,190 @@ fn oracle(
         println!();
     }
     Ok(())
+}
+
+/// Least-squares fit of `y` on the columns of `a`; returns (coefficients, fitted values).
+fn lsq(a: &nalgebra::DMatrix<f64>, y: &nalgebra::DVector<f64>) -> nalgebra::DVector<f64> {
+    let x = a
+        .clone()
+        .svd(true, true)
+        .solve(y, 1e-12)
+        .unwrap_or_else(|_| nalgebra::DVector::zeros(a.ncols()));
+    a * x
+}
+
+fn rms(v: &[f64]) -> f64 {
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
+/// Centred moving average over +-`h` samples.
+fn moving_average(v: &[f64], h: usize) -> Vec<f64> {
+    (0..v.len())
+        .map(|i| {
+            let lo = i.saturating_sub(h);
+            let hi = (i + h).min(v.len() - 1);
+            v[lo..=hi].iter().sum::<f64>() / (hi - lo + 1) as f64
+        })
+        .collect()
+}
+
+/// Error decomposition per trial (diagnostic): sequential least-squares parts of
+/// e = theta_hy - theta_r (offset, scale, direction-dependent, slow, fast) and theta_r vs truth.
+fn decompose(
+    name: &str,
+    method: Method,
+    out: &[FusedFrame],
+    truth: &[Option<f64>],
+    trials: &[(String, u64, u64)],
+) {
+    // The band's own zero: accelerometer angle minus truth over the static stand (1-9 s).
+    let t0 = out.first().map_or(0, |o| o.t_ns);
+    let (mut zsum, mut zn) = (0.0, 0usize);
+    for (o, tt) in out.iter().zip(truth) {
+        let ts = (o.t_ns - t0) as f64 * 1e-9;
+        if let (Some(a), Some(x), true) = (o.theta_acc_deg, *tt, (1.0..9.0).contains(&ts)) {
+            zsum += a - x;
+            zn += 1;
+        }
+    }
+    let zero = zsum / zn.max(1) as f64;
+    for t in trials {
+        let mut hy = Vec::new();
+        let mut r = Vec::new();
+        let mut tr = Vec::new();
+        let mut acc_r = (0.0f64, 0usize);
+        for (o, tt) in out.iter().zip(truth) {
+            if let (Some(a), Some(rr), true) = (
+                o.theta_acc_deg,
+                o.theta_r_deg,
+                o.t_ns >= t.1 && o.t_ns < t.2,
+            ) {
+                acc_r.0 += a - rr;
+                acc_r.1 += 1;
+            }
+            if o.t_ns < t.1 || o.t_ns >= t.2 {
+                continue;
+            }
+            if let (Some(h), Some(rr), Some(x)) = (o.theta_hy_deg, o.theta_r_deg, *tt) {
+                hy.push(h);
+                r.push(rr);
+                tr.push(x);
+            }
+        }
+        let n = hy.len();
+        if n < 200 {
+            continue;
+        }
+        // Direction of motion from the truth (hysteresis shape), with a 1 deg reversal.
+        let mut dir = vec![0.0; n];
+        let (mut d, mut ext) = (1.0f64, tr[0]);
+        for i in 0..n {
+            let y = tr[i];
+            if d > 0.0 && y > ext || d < 0.0 && y < ext {
+                ext = y;
+            }
+            if d > 0.0 && y < ext - 1.0 {
+                d = -1.0;
+                ext = y;
+            } else if d < 0.0 && y > ext + 1.0 {
+                d = 1.0;
+                ext = y;
+            }
+            dir[i] = d;
+        }
+        // Error vs truth (offset removed) binned by the truth's speed.
+        let et0: Vec<f64> = hy.iter().zip(&tr).map(|(a, b)| a - b).collect();
+        let m0 = et0.iter().sum::<f64>() / n as f64;
+        let mut bins = [(0.0f64, 0usize); 4];
+        for i in 1..n - 1 {
+            let v = (tr[i + 1] - tr[i - 1]).abs() / 0.02;
+            let b = if v < 20.0 {
+                0
+            } else if v < 100.0 {
+                1
+            } else if v < 200.0 {
+                2
+            } else {
+                3
+            };
+            bins[b].0 += (et0[i] - m0).powi(2);
+            bins[b].1 += 1;
+        }
+        let bin_txt: Vec<String> = bins
+            .iter()
+            .map(|b| {
+                format!(
+                    "{:.2}@{:.0}%",
+                    (b.0 / b.1.max(1) as f64).sqrt(),
+                    100.0 * b.1 as f64 / n as f64
+                )
+            })
+            .collect();
+        let e: Vec<f64> = hy.iter().zip(&r).map(|(a, b)| a - b).collect();
+        let total = rms(&e);
+        // Coefficients of e on [dir, truth rate, 1]: effective missing half width and lag.
+        let vel: Vec<f64> = (0..n)
+            .map(|i| (tr[(i + 1).min(n - 1)] - tr[i.saturating_sub(1)]) / 0.02)
+            .collect();
+        let a3 = nalgebra::DMatrix::from_fn(n, 3, |i, j| match j {
+            0 => dir[i],
+            1 => vel[i],
+            _ => 1.0,
+        });
+        let coef = a3
+            .clone()
+            .svd(true, true)
+            .solve(&nalgebra::DVector::from_vec(e.clone()), 1e-12)
+            .unwrap_or_else(|_| nalgebra::DVector::zeros(3));
+        let fit3 = rms((&a3 * &coef - nalgebra::DVector::from_element(n, coef[2])).as_slice());
+        let mean = e.iter().sum::<f64>() / n as f64;
+        let y = nalgebra::DVector::from_vec(e.iter().map(|x| x - mean).collect());
+        let rbar = r.iter().sum::<f64>() / n as f64;
+        let a = nalgebra::DMatrix::from_fn(n, 1, |i, _| r[i] - rbar);
+        let f_scale = lsq(&a, &y);
+        let y1 = &y - &f_scale;
+        let a = nalgebra::DMatrix::from_fn(n, 2, |i, j| if j == 0 { dir[i] } else { 1.0 });
+        let f_h = lsq(&a, &y1);
+        let y2: Vec<f64> = (&y1 - &f_h).iter().copied().collect();
+        let slow = moving_average(&y2, 100);
+        let fast: Vec<f64> = y2.iter().zip(&slow).map(|(a, b)| a - b).collect();
+        let er: Vec<f64> = r.iter().zip(&tr).map(|(a, b)| a - b).collect();
+        let er_mean = er.iter().sum::<f64>() / n as f64;
+        let er_sd = rms(&er.iter().map(|x| x - er_mean).collect::<Vec<_>>());
+        // Best affine map of the truth onto theta_r: the error any truth-perfect method keeps.
+        let a = nalgebra::DMatrix::from_fn(n, 2, |i, j| if j == 0 { tr[i] } else { 1.0 });
+        let rv = nalgebra::DVector::from_vec(r.clone());
+        let aff = (&rv - lsq(&a, &rv)).norm() / (n as f64).sqrt();
+        let floor_zero = rms(&tr
+            .iter()
+            .zip(&r)
+            .map(|(x, rr)| x + zero - rr)
+            .collect::<Vec<_>>());
+        let own = rms(&hy
+            .iter()
+            .zip(&tr)
+            .map(|(h, x)| h - x - zero)
+            .collect::<Vec<_>>());
+        println!(
+            "FLOOR {name} {method} {:>14} band zero {zero:+.2} truth+zero vs r {floor_zero:.2} hy vs truth+zero {own:.2}",
+            t.0.trim_start_matches("trial:")
+        );
+        let et: Vec<f64> = hy.iter().zip(&tr).map(|(a, b)| a - b).collect();
+        let et_mean = et.iter().sum::<f64>() / n as f64;
+        let et_sd = rms(&et.iter().map(|x| x - et_mean).collect::<Vec<_>>());
+        println!(
+            "DECOMP {name} {method} {:>14} rmse {total:.2} | offset {:.2} scale {:.2} hyst {:.2} slow {:.2} fast {:.2} | r-truth mean {er_mean:+.2} sd {er_sd:.2} affine {aff:.2} | hy-truth mean {et_mean:+.2} sd {et_sd:.2} | by speed <20,<100,<200,>200: {} | acc-r mean {:+.2} | e~dir {:+.2} deg + rate {:+.1} ms (rms {:.2})",
+            t.0.trim_start_matches("trial:"),
+            mean.abs(),
+            rms(f_scale.as_slice()),
+            rms(f_h.as_slice()),
+            rms(&slow),
+            rms(&fast),
+            bin_txt.join(" "),
+            acc_r.0 / acc_r.1.max(1) as f64,
+            coef[0],
+            coef[1] * 1e3,
+            fit3,
+        );
+    }
 }

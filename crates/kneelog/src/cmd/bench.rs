@@ -107,11 +107,18 @@ pub fn run_exec(args: ExecArgs) -> anyhow::Result<ExitCode> {
     let report = json!({
         "wall_s": wall_s,
         "max_rss_kib": usage.max_rss(),
+        // User + system CPU of the child: above `wall_s` when it runs threads of its own.
+        "cpu_s": tv_s(usage.user_time()) + tv_s(usage.system_time()),
         "exit_code": status.code(),
     });
     std::fs::write(&args.report, report.to_string())
         .with_context(|| format!("writing {}", args.report.display()))?;
     Ok(ExitCode::SUCCESS)
+}
+
+/// A `timeval` in seconds.
+fn tv_s(t: nix::sys::time::TimeVal) -> f64 {
+    t.tv_sec() as f64 + t.tv_usec() as f64 * 1e-6
 }
 
 /// Totals of a plain decompression of a file's chunks.
@@ -265,6 +272,8 @@ pub struct Figure {
     pub wall_s: Stat,
     /// Peak resident set of the process, MiB.
     pub max_rss_mib: Stat,
+    /// User + system CPU time, s (above the wall time for a pass that runs threads).
+    pub cpu_s: Stat,
     /// Median wall time per hour of session, s.
     pub s_per_hour: f64,
     /// What was run (arguments after `kneelog`, or the peer's command).
@@ -276,6 +285,7 @@ pub struct Figure {
 
 struct Run {
     wall_s: f64,
+    cpu_s: f64,
     max_rss_kib: f64,
     stdout: String,
     stderr: String,
@@ -325,6 +335,7 @@ impl Runner {
         }
         Ok(Run {
             wall_s: v.get("wall_s").and_then(Value::as_f64).unwrap_or(f64::NAN),
+            cpu_s: v.get("cpu_s").and_then(Value::as_f64).unwrap_or(f64::NAN),
             max_rss_kib: v
                 .get("max_rss_kib")
                 .and_then(Value::as_f64)
@@ -345,12 +356,14 @@ impl Runner {
     ) -> anyhow::Result<(Figure, Run)> {
         let mut walls = Vec::new();
         let mut rss = Vec::new();
+        let mut cpus = Vec::new();
         let mut last = None;
         for i in 0..runs {
             eprintln!("  {label}: run {}/{runs}", i + 1);
             let r = self.once(prog, args)?;
             walls.push(r.wall_s);
             rss.push(r.max_rss_kib / 1024.0);
+            cpus.push(r.cpu_s);
             last = Some(r);
         }
         let last = last.ok_or_else(|| anyhow::anyhow!("no runs"))?;
@@ -366,6 +379,7 @@ impl Runner {
                 s_per_hour: wall_s.median / hours,
                 wall_s,
                 max_rss_mib: Stat::of(&rss),
+                cpu_s: Stat::of(&cpus),
                 command,
                 extra: BTreeMap::new(),
             },
@@ -830,7 +844,7 @@ pub fn markdown(results: &Value) -> String {
             l["fused"]["messages"],
         ));
     }
-    s.push_str("\n| session | pass | wall s | s per hour | peak RSS MiB | notes |\n|---|---|---|---|---|---|\n");
+    s.push_str("\n| session | pass | wall s | s per hour | CPU s | peak RSS MiB | notes |\n|---|---|---|---|---|---|---|\n");
     for l in lengths {
         for (key, title) in ORDER {
             let f = &l["figures"][*key];
@@ -871,13 +885,14 @@ pub fn markdown(results: &Value) -> String {
                 note
             };
             s.push_str(&format!(
-                "| {} h | {} | {} [{}-{}] | {} | {} | {} |\n",
+                "| {} h | {} | {} [{}-{}] | {} | {} | {} | {} |\n",
                 l["hours"],
                 title,
                 fmt_num(&w["median"], 2),
                 fmt_num(&w["min"], 2),
                 fmt_num(&w["max"], 2),
                 fmt_num(&f["s_per_hour"], 2),
+                fmt_num(&f["cpu_s"]["median"], 2),
                 fmt_num(&f["max_rss_mib"]["median"], 1),
                 note
             ));
@@ -1084,7 +1099,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             "runs": args.runs,
             "python": python,
             "python_long_runs": args.python_long_runs,
-            "threads": 1,
+            "threads": "one per pass, except fuse: read-ahead, fusing, chunk-compressing and hashing threads (CPU s column)",
             "scratch_dir": scratch,
             "regenerate": format!(
                 "kneelog bench --hours {} --runs {} --out {} --markdown FILE",

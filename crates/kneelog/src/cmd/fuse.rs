@@ -268,7 +268,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     );
     let reader =
         SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
-    let input_sha = sha256_file(input)?;
+    // Hashing reads the whole input: it runs beside the fusion and is written at the end.
+    let sha_input = input.to_path_buf();
+    let input_sha = std::thread::spawn(move || sha256_file(&sha_input));
 
     // Nominal goniometer calibration (Eq. 4): without it there is no theta_g to fuse.
     let cal = reader
@@ -300,8 +302,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         });
 
     // The windows: from the flags, else from the events.
-    let info = reader.info()?;
-    let t0 = info.start_ns.unwrap_or(0);
+    let t0 = reader.start_ns()?.unwrap_or(0);
     let events = kneelog_mcap::events(&reader)?;
     let window_of = |label: &str| -> Option<(u64, u64)> {
         let b = events
@@ -440,8 +441,18 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         realignments: 0,
     };
 
-    let mut w = SessionWriter::create(output, WriterOptions::default())
-        .with_context(|| format!("creating {}", output.display()))?;
+    let mut w = SessionWriter::create(
+        output,
+        WriterOptions {
+            background_compression: true,
+            // Only the derived channels go through this writer's chunks (input chunks are
+            // copied as they are): longer chunks mean fewer hand-overs to the compressing
+            // thread and a smaller chunk index; crash safety does not apply to a fuse.
+            chunk_duration_ns: DERIVED_CHUNK_NS,
+            ..WriterOptions::default()
+        },
+    )
+    .with_context(|| format!("creating {}", output.display()))?;
     // Input channels keep their ids so whole chunks can be copied; derived channels of an
     // earlier fuse are dropped (they are derived again).
     let derived_ids: std::collections::BTreeSet<u16> = reader
@@ -473,7 +484,6 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
             .to_toml_string()
             .context("serialising parameters")?,
     );
-    fusion_meta.insert("input_sha256".into(), input_sha);
     fusion_meta.insert(
         "static_window_ns".into(),
         format!("{}..{}", static_w.0, static_w.1),
@@ -502,7 +512,6 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         }
         .into(),
     );
-    w.write_metadata(meta::FUSION, &fusion_meta)?;
     // Attachments travel with the session (one at a time: they may be large).
     for a in reader.attachments() {
         let data = reader
@@ -547,36 +556,84 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     };
     if verbatim {
         // The fast path: input chunks go to the output as they are (no re-compression);
-        // only chunks holding derived channels of an earlier fuse are rewritten.
-        for c in reader.chunks() {
-            let c = c?;
-            let views = c.message_views()?;
-            let rewrite = views.iter().any(|v| derived_ids.contains(&v.channel_id));
-            for v in &views {
-                if derived_ids.contains(&v.channel_id) {
-                    summary.replaced += 1;
-                    continue;
+        // only chunks holding derived channels of an earlier fuse are rewritten. A second
+        // thread reads, decompresses and decodes the next chunks while this one fuses and
+        // writes (docs/performance.md); the output is the same bytes either way, because
+        // every write still happens here, in chunk order.
+        let derived_ids = &derived_ids;
+        let reader = &reader;
+        std::thread::scope(|scope| -> anyhow::Result<()> {
+            // Chunks travel in batches: every hand-over between threads costs a wake-up,
+            // which on this kind of VM is tens of microseconds.
+            let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<anyhow::Result<PreparedChunk>>>(2);
+            let read_ahead = std::thread::Builder::new()
+                .name("kneelog-read".into())
+                .spawn_scoped(scope, move || {
+                    let mut batch = Vec::with_capacity(READ_AHEAD_BATCH);
+                    for c in reader.chunks() {
+                        let item = c
+                            .map_err(anyhow::Error::from)
+                            .and_then(|c| PreparedChunk::new(c, derived_ids));
+                        let failed = item.is_err();
+                        batch.push(item);
+                        if batch.len() >= READ_AHEAD_BATCH || failed {
+                            // A closed channel: the fusing side stopped on an error of its own.
+                            if tx.send(std::mem::take(&mut batch)).is_err() || failed {
+                                return;
+                            }
+                        }
+                    }
+                    if !batch.is_empty() {
+                        let _ = tx.send(batch);
+                    }
+                });
+            read_ahead.context("starting the reading thread")?;
+            for item in rx.into_iter().flatten() {
+                let PreparedChunk {
+                    chunk,
+                    samples,
+                    messages,
+                } = item?;
+                let c = &chunk;
+                match samples {
+                    Some(samples) => {
+                        summary.copied += messages;
+                        for s in samples {
+                            aligner.push(s, &mut |f| pending.push(f));
+                            for f in pending.drain(..) {
+                                let input = to_sensor_frame(&f);
+                                inputs.push_back(input);
+                                fuser.push(&input, &mut outputs)?;
+                                summary.frames += 1;
+                            }
+                        }
+                        w.copy_chunk(c)?;
+                    }
+                    None => {
+                        for v in &c.message_views()? {
+                            if derived_ids.contains(&v.channel_id) {
+                                summary.replaced += 1;
+                                continue;
+                            }
+                            w.write_raw(v.channel, v.log_time_ns, v.publish_time_ns, v.data)?;
+                            summary.copied += 1;
+                            if let Some(s) = kneelog_mcap::decode_sample_view(v, c.offset())? {
+                                aligner.push(s, &mut |f| pending.push(f));
+                            }
+                            for f in pending.drain(..) {
+                                let input = to_sensor_frame(&f);
+                                inputs.push_back(input);
+                                fuser.push(&input, &mut outputs)?;
+                                summary.frames += 1;
+                            }
+                        }
+                    }
                 }
-                if rewrite {
-                    w.write_raw(v.channel, v.log_time_ns, v.publish_time_ns, v.data)?;
-                }
-                summary.copied += 1;
-                if let Some(s) = kneelog_mcap::decode_sample_view(v, c.offset())? {
-                    aligner.push(s, &mut |f| pending.push(f));
-                }
-                for f in pending.drain(..) {
-                    let input = to_sensor_frame(&f);
-                    inputs.push_back(input);
-                    fuser.push(&input, &mut outputs)?;
-                    summary.frames += 1;
-                }
+                emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
+                fuser.write_events(&mut w)?;
             }
-            if !rewrite {
-                w.copy_chunk(&c)?;
-            }
-            emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
-            fuser.write_events(&mut w)?;
-        }
+            Ok(())
+        })?;
     } else {
         for m in reader.messages(&Filter::default())? {
             let m = m?;
@@ -615,8 +672,57 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         sink.health(&mut w, &h)?;
     }
     summary.gated = fuser.fuser.gated();
+    let input_sha = input_sha
+        .join()
+        .map_err(|_| anyhow::anyhow!("internal: the hashing thread panicked"))??;
+    fusion_meta.insert("input_sha256".into(), input_sha);
+    w.write_metadata(meta::FUSION, &fusion_meta)?;
     w.finish().context("finishing the output")?;
     Ok(summary)
+}
+
+/// Chunks per hand-over from the reading thread to the fusing one; at most three batches
+/// are decoded ahead (a few MB).
+const READ_AHEAD_BATCH: usize = 8;
+
+/// Log-time span of the output's own (derived-channel) chunks, ns.
+const DERIVED_CHUNK_NS: u64 = 5_000_000_000;
+
+/// An input chunk, decompressed and decoded off the fusing thread.
+struct PreparedChunk<'r> {
+    chunk: kneelog_mcap::Chunk<'r>,
+    /// Its samples in record order, or `None` when the chunk holds derived channels of an
+    /// earlier fuse and must be rewritten message by message on the fusing thread.
+    samples: Option<Vec<kneelog_mcap::Sample>>,
+    /// Messages in the chunk.
+    messages: u64,
+}
+
+impl<'r> PreparedChunk<'r> {
+    fn new(
+        chunk: kneelog_mcap::Chunk<'r>,
+        derived_ids: &std::collections::BTreeSet<u16>,
+    ) -> anyhow::Result<Self> {
+        let views = chunk.message_views()?;
+        let messages = views.len() as u64;
+        let samples = if views.iter().any(|v| derived_ids.contains(&v.channel_id)) {
+            None
+        } else {
+            let mut out = Vec::with_capacity(views.len());
+            for v in &views {
+                if let Some(s) = kneelog_mcap::decode_sample_view(v, chunk.offset())? {
+                    out.push(s);
+                }
+            }
+            Some(out)
+        };
+        drop(views);
+        Ok(Self {
+            chunk,
+            samples,
+            messages,
+        })
+    }
 }
 
 /// How far into a session the window detector looks for a stand and flexions, s.

@@ -137,7 +137,7 @@ fn expected_windows(
     reader: &SessionReader,
     opts: &FuseOptions,
 ) -> anyhow::Result<Option<(String, String)>> {
-    let t0 = reader.info()?.start_ns.unwrap_or(0);
+    let t0 = reader.start_ns()?.unwrap_or(0);
     let events = kneelog_mcap::events(reader)?;
     let secs = |w: (f64, f64)| {
         (
