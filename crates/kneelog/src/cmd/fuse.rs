@@ -565,15 +565,18 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         std::thread::scope(|scope| -> anyhow::Result<()> {
             // Chunks travel in batches: every hand-over between threads costs a wake-up,
             // which on this kind of VM is tens of microseconds.
-            let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<anyhow::Result<PreparedChunk>>>(2);
+            let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<anyhow::Result<ReadItem>>>(2);
             let read_ahead = std::thread::Builder::new()
                 .name("kneelog-read".into())
                 .spawn_scoped(scope, move || {
+                    // The time alignment runs here too: frames, not samples, cross over.
+                    let mut aligner = Aligner::new(AlignOptions::default());
                     let mut batch = Vec::with_capacity(READ_AHEAD_BATCH);
                     for c in reader.chunks() {
                         let item = c
                             .map_err(anyhow::Error::from)
-                            .and_then(|c| PreparedChunk::new(c, derived_ids));
+                            .and_then(|c| PreparedChunk::new(c, derived_ids, &mut aligner))
+                            .map(ReadItem::Chunk);
                         let failed = item.is_err();
                         batch.push(item);
                         if batch.len() >= READ_AHEAD_BATCH || failed {
@@ -583,51 +586,41 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
                             }
                         }
                     }
-                    if !batch.is_empty() {
-                        let _ = tx.send(batch);
-                    }
+                    let mut tail = Vec::new();
+                    aligner.finish(&mut |f| tail.push(to_sensor_frame(&f)));
+                    batch.push(Ok(ReadItem::Tail(tail)));
+                    let _ = tx.send(batch);
                 });
             read_ahead.context("starting the reading thread")?;
             for item in rx.into_iter().flatten() {
-                let PreparedChunk {
-                    chunk,
-                    samples,
-                    messages,
-                } = item?;
-                let c = &chunk;
-                match samples {
-                    Some(samples) => {
-                        summary.copied += messages;
-                        for s in samples {
-                            aligner.push(s, &mut |f| pending.push(f));
-                            for f in pending.drain(..) {
-                                let input = to_sensor_frame(&f);
-                                inputs.push_back(input);
-                                fuser.push(&input, &mut outputs)?;
-                                summary.frames += 1;
-                            }
+                let p = match item? {
+                    ReadItem::Chunk(p) => p,
+                    ReadItem::Tail(frames) => {
+                        for input in frames {
+                            inputs.push_back(input);
+                            fuser.push(&input, &mut outputs)?;
+                            summary.frames += 1;
                         }
-                        w.copy_chunk(c)?;
+                        continue;
                     }
-                    None => {
-                        for v in &c.message_views()? {
-                            if derived_ids.contains(&v.channel_id) {
-                                summary.replaced += 1;
-                                continue;
-                            }
+                };
+                let c = &p.chunk;
+                summary.copied += p.copied;
+                summary.replaced += p.replaced;
+                if p.rewrite {
+                    for v in &c.message_views()? {
+                        if !derived_ids.contains(&v.channel_id) {
                             w.write_raw(v.channel, v.log_time_ns, v.publish_time_ns, v.data)?;
-                            summary.copied += 1;
-                            if let Some(s) = kneelog_mcap::decode_sample_view(v, c.offset())? {
-                                aligner.push(s, &mut |f| pending.push(f));
-                            }
-                            for f in pending.drain(..) {
-                                let input = to_sensor_frame(&f);
-                                inputs.push_back(input);
-                                fuser.push(&input, &mut outputs)?;
-                                summary.frames += 1;
-                            }
                         }
                     }
+                }
+                for input in p.frames {
+                    inputs.push_back(input);
+                    fuser.push(&input, &mut outputs)?;
+                    summary.frames += 1;
+                }
+                if !p.rewrite {
+                    w.copy_chunk(c)?;
                 }
                 emit(&mut w, &mut inputs, &mut outputs, &mut sink)?;
                 fuser.write_events(&mut w)?;
@@ -688,39 +681,52 @@ const READ_AHEAD_BATCH: usize = 8;
 /// Log-time span of the output's own (derived-channel) chunks, ns.
 const DERIVED_CHUNK_NS: u64 = 5_000_000_000;
 
-/// An input chunk, decompressed and decoded off the fusing thread.
+/// What the reading thread hands over: a chunk, or the aligner's last frames at the end.
+enum ReadItem<'r> {
+    Chunk(PreparedChunk<'r>),
+    Tail(Vec<SensorFrame>),
+}
+
+/// An input chunk, decompressed, decoded and aligned into frames off the fusing thread.
 struct PreparedChunk<'r> {
     chunk: kneelog_mcap::Chunk<'r>,
-    /// Its samples in record order, or `None` when the chunk holds derived channels of an
-    /// earlier fuse and must be rewritten message by message on the fusing thread.
-    samples: Option<Vec<kneelog_mcap::Sample>>,
-    /// Messages in the chunk.
-    messages: u64,
+    /// The chunk holds derived channels of an earlier fuse: its other messages are rewritten
+    /// one by one instead of copying the chunk.
+    rewrite: bool,
+    /// Frames the aligner completed with this chunk's samples, in order.
+    frames: Vec<SensorFrame>,
+    /// Messages kept (copied) and dropped (derived, replaced).
+    copied: u64,
+    replaced: u64,
 }
 
 impl<'r> PreparedChunk<'r> {
     fn new(
         chunk: kneelog_mcap::Chunk<'r>,
         derived_ids: &std::collections::BTreeSet<u16>,
+        aligner: &mut Aligner,
     ) -> anyhow::Result<Self> {
         let views = chunk.message_views()?;
-        let messages = views.len() as u64;
-        let samples = if views.iter().any(|v| derived_ids.contains(&v.channel_id)) {
-            None
-        } else {
-            let mut out = Vec::with_capacity(views.len());
-            for v in &views {
-                if let Some(s) = kneelog_mcap::decode_sample_view(v, chunk.offset())? {
-                    out.push(s);
-                }
+        let rewrite = views.iter().any(|v| derived_ids.contains(&v.channel_id));
+        let (mut copied, mut replaced) = (0, 0);
+        let mut frames = Vec::with_capacity(views.len() / 4 + 1);
+        for v in &views {
+            if derived_ids.contains(&v.channel_id) {
+                replaced += 1;
+                continue;
             }
-            Some(out)
-        };
+            copied += 1;
+            if let Some(s) = kneelog_mcap::decode_sample_view(v, chunk.offset())? {
+                aligner.push(s, &mut |f| frames.push(to_sensor_frame(&f)));
+            }
+        }
         drop(views);
         Ok(Self {
             chunk,
-            samples,
-            messages,
+            rewrite,
+            frames,
+            copied,
+            replaced,
         })
     }
 }
