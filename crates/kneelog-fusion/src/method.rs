@@ -15,12 +15,15 @@
 //!    predicted from the goniometer's own rate and acceleration, the norm-difference and
 //!    gravity gates, and a Huber weight on the normalised innovation.
 //! 3. A Rauch-Tung-Striebel smoother over the forward filter, run in overlapping windows so
-//!    memory stays bounded (at most `lag_s + block_s` of frames are held).
+//!    memory stays bounded (at most `lag_s + 2 block_s` of frames are held). Its backward
+//!    passes run on a thread of their own while the forward filter goes on; a pass's frames
+//!    are taken at the next pass, so what comes out, and when, never depends on timing.
 //!
-//! Frames come out with a delay (about `lag_s + block_s`, plus `play_lookahead_frames`), in
+//! Frames come out with a delay (about `lag_s + 2 block_s`, plus `play_lookahead_frames`), in
 //! input order, each carrying its own `t_ns`; [`KneelogFuser::finish`] flushes the rest.
 
 use std::collections::VecDeque;
+use std::sync::Arc;
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -400,11 +403,13 @@ struct Filtered {
     xf: StateVector,
     pf: StateMatrix,
     innovation: Option<InnovationRecord>,
-    /// RTS gain toward the next frame, `Pf(k) Pp(k+1)^-1`, once that frame is filtered
+    /// RTS gain from the frame before to this one, `G(k-1) = Pf(k-1) Pp(k)^-1`, computed when
+    /// this frame is filtered, so a held frame never changes and a backward pass can read it
+    /// on the smoother's thread
     /// (`None`: not yet, or `Pp(k+1)` singular, when the state passes through). It depends
     /// only on forward quantities, so it is computed once per frame, not once per smoother
     /// pass over the frame (that inverse was a fifth of a whole `kneelog fuse`).
-    gain: Option<StateMatrix>,
+    gain_prev: Option<StateMatrix>,
 }
 
 /// Counters of the kneelog method over a run.
@@ -424,7 +429,7 @@ pub struct KneelogStats {
 
 /// The kneelog fusion: paper front end (alignment, baselines, health) + extended goniometer
 /// model + robust forward filter + windowed RTS smoother.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct KneelogFuser {
     inner: Fuser,
     cfg: KneelogParams,
@@ -443,7 +448,19 @@ pub struct KneelogFuser {
     pending: VecDeque<Pending>,
     next: usize,
     last_phi: Option<(u64, StateVector)>,
-    filtered: VecDeque<Filtered>,
+    /// Filtered posterior of the last forward step (for the next frame's gain).
+    last_pf: Option<StateMatrix>,
+    /// Held frames: segments closed at each smoother pass (shared with the pass running on
+    /// the smoother's thread), the first `skip` frames of the first one already emitted...
+    segs: VecDeque<Arc<Vec<Filtered>>>,
+    skip: usize,
+    /// ... and the frames filtered since the last pass.
+    cur: Vec<Filtered>,
+    /// The smoother's thread, started at the first pass; its result is taken at the next
+    /// pass (or at `finish`), so output order and timing never depend on thread timing.
+    worker: Option<SmootherWorker>,
+    /// Frames the pass in flight will emit.
+    in_flight: usize,
     t_max: u64,
     stats: KneelogStats,
 }
@@ -509,7 +526,12 @@ impl KneelogFuser {
             pending: VecDeque::new(),
             next: 0,
             last_phi: None,
-            filtered: VecDeque::new(),
+            last_pf: None,
+            segs: VecDeque::new(),
+            skip: 0,
+            cur: Vec::new(),
+            worker: None,
+            in_flight: 0,
             t_max: 0,
             stats: KneelogStats::default(),
         })
@@ -612,7 +634,7 @@ impl KneelogFuser {
     }
 
     fn track_buffer(&mut self) {
-        let n = self.pending.len() + self.filtered.len();
+        let n = self.pending.len() + self.held() + self.in_flight;
         self.stats.max_buffered = self.stats.max_buffered.max(n);
     }
 
@@ -679,11 +701,13 @@ impl KneelogFuser {
         if self.cfg.smooth_reading_half_frames > 0 {
             c.delta_r = self.smoothed_reading(idx).unwrap_or(c.delta_r);
         }
-        let (rec, pp) = self.forward_step(&c, rate, accel);
-        if let Some(prev) = self.filtered.back_mut() {
-            prev.gain = rts_gain(&prev.pf, &pp);
+        let (mut rec, pp) = self.forward_step(&c, rate, accel);
+        rec.gain_prev = self.last_pf.as_ref().and_then(|pf| rts_gain(pf, &pp));
+        self.last_pf = Some(rec.pf);
+        self.cur.push(rec);
+        if self.cur.len() >= SEGMENT_FRAMES {
+            self.close_segment();
         }
-        self.filtered.push_back(rec);
         self.next += 1;
         if self.next > self.cfg.deriv_half_frames {
             self.pending.pop_front();
@@ -756,7 +780,7 @@ impl KneelogFuser {
             xf: self.x,
             pf: self.p,
             innovation,
-            gain: None,
+            gain_prev: None,
         };
         (rec, pp)
     }
@@ -927,59 +951,144 @@ impl KneelogFuser {
         }
     }
 
-    /// RTS backward pass over the held frames; emits those with at least `lag_s` of future
-    /// (all of them when `flush`).
+    /// Moves the frames filtered since the last segment into a shared segment.
+    fn close_segment(&mut self) {
+        if !self.cur.is_empty() {
+            let next = Vec::with_capacity(SEGMENT_FRAMES);
+            self.segs
+                .push_back(Arc::new(std::mem::replace(&mut self.cur, next)));
+        }
+    }
+
+    /// Frames held for the smoother (not yet handed to a pass for emission).
+    fn held(&self) -> usize {
+        self.segs.iter().map(|s| s.len()).sum::<usize>() - self.skip + self.cur.len()
+    }
+
+    /// Time of the oldest held frame.
+    fn front_t(&self) -> Option<u64> {
+        match self.segs.front() {
+            Some(s) => s.get(self.skip).map(|f| f.base.t_ns),
+            None => self.cur.first().map(|f| f.base.t_ns),
+        }
+    }
+
+    /// Appends the result of the pass in flight, if any (waits for it).
+    fn collect(&mut self, out: &mut Vec<FusedFrame>) {
+        if self.in_flight == 0 {
+            return;
+        }
+        self.in_flight = 0;
+        if let Some(w) = self.worker.as_mut() {
+            out.extend(w.result());
+        }
+    }
+
+    /// Every `block_s` of data: takes the previous pass's frames, then hands the held frames
+    /// to the smoother's thread for a backward pass that emits those with at least `lag_s`
+    /// of future (all of them when `flush`, which also waits for that pass).
     fn smooth_and_emit(&mut self, flush: bool, out: &mut Vec<FusedFrame>) {
-        let Some(front) = self.filtered.front() else {
+        if !self.cfg.smoother {
+            for f in self.cur.drain(..) {
+                out.push(emit(&f, &f.xf, &f.pf));
+            }
+            return;
+        }
+        let Some(front_t) = self.front_t() else {
+            if flush {
+                self.collect(out);
+            }
             return;
         };
         let lag_ns = (self.cfg.lag_s * 1e9) as u64;
         let block_ns = (self.cfg.block_s * 1e9) as u64;
-        if !self.cfg.smoother {
-            while let Some(f) = self.filtered.pop_front() {
-                let (x, p) = (f.xf, f.pf);
-                out.push(emit(&f, &x, &p));
-            }
-            return;
-        }
         // A cap on frames keeps memory bounded even when timestamps stall.
         let cap = ((self.cfg.lag_s + self.cfg.block_s) * 1000.0) as usize + 1000;
-        let due = self.t_max.saturating_sub(front.base.t_ns) >= lag_ns.saturating_add(block_ns)
-            || self.filtered.len() > cap;
+        let n = self.held();
+        let due = self.t_max.saturating_sub(front_t) >= lag_ns.saturating_add(block_ns) || n > cap;
         if !(flush || due) {
             return;
         }
+        self.collect(out);
         self.stats.smoother_passes += 1;
-        let n = self.filtered.len();
+        self.close_segment();
         let horizon = self.t_max.saturating_sub(lag_ns);
         let mut count = if flush {
             n
         } else {
-            self.filtered
+            self.segs
                 .iter()
+                .flat_map(|s| s.iter())
+                .skip(self.skip)
                 .take_while(|f| f.base.t_ns <= horizon)
                 .count()
         };
         if count == 0 && n > cap {
             count = n / 2;
         }
-        // Backward pass over every held frame; only the `count` frames emitted now keep
-        // their smoothed state, written over their filtered one (the recursion reads only
-        // the prior of the frame after); the others are smoothed again, with more future,
-        // next pass.
-        let Some(last) = self.filtered.back() else {
-            return;
+        let job = SmootherJob {
+            segs: self.segs.iter().cloned().collect(),
+            skip: self.skip,
+            count,
+            q_rate: self.q_rate,
+        };
+        if count > 0 {
+            self.worker
+                .get_or_insert_with(SmootherWorker::start)
+                .send(job);
+            self.in_flight = count;
+        }
+        self.skip += count;
+        while self.segs.front().is_some_and(|s| s.len() <= self.skip) {
+            if let Some(s) = self.segs.pop_front() {
+                self.skip -= s.len();
+            }
+        }
+        if flush {
+            self.collect(out);
+        }
+    }
+}
+
+/// Frames per shared segment of held frames: emitted frames are freed at this granularity.
+const SEGMENT_FRAMES: usize = 1024;
+
+/// One backward pass: the held frames (segments, the first `skip` frames already emitted)
+/// and how many of them to emit.
+struct SmootherJob {
+    segs: Vec<Arc<Vec<Filtered>>>,
+    skip: usize,
+    count: usize,
+    q_rate: StateMatrix,
+}
+
+impl SmootherJob {
+    /// The RTS backward pass over every held frame; returns the first `count` smoothed
+    /// frames in order (the others are smoothed again, with more future, next pass).
+    fn run(&self) -> Vec<FusedFrame> {
+        let held: Vec<&Filtered> = self
+            .segs
+            .iter()
+            .flat_map(|s| s.iter())
+            .skip(self.skip)
+            .collect();
+        let n = held.len();
+        let count = self.count.min(n);
+        let mut out = Vec::with_capacity(count);
+        let Some(last) = held.last() else {
+            return out;
         };
         let mut xs = last.xf;
         let mut ps = last.pf;
-        let q_rate = self.q_rate;
+        if n - 1 < count {
+            out.push(emit(last, &xs, &ps));
+        }
         for i in (0..n - 1).rev() {
-            let dt_next = self.filtered[i + 1].dt_q;
-            let cur = &mut self.filtered[i];
+            let (cur, next) = (held[i], held[i + 1]);
             // A = I: G = Pf(k) Pp(k+1)^-1; a singular Pp (nothing moved) passes through.
-            if let Some(g) = &cur.gain {
+            if let Some(g) = &next.gain_prev {
                 // The prior of k+1 is x-(k+1) = xf(k), P-(k+1) = Pf(k) + q_rate dt (forward_step).
-                let dp = ps - (cur.pf + q_rate * dt_next);
+                let dp = ps - (cur.pf + self.q_rate * next.dt_q);
                 xs = cur.xf + g * (xs - cur.xf);
                 ps = add_sandwich(&cur.pf, g, &dp);
             } else {
@@ -987,12 +1096,87 @@ impl KneelogFuser {
                 ps = cur.pf;
             }
             if i < count {
-                cur.xf = xs;
-                cur.pf = ps;
+                out.push(emit(cur, &xs, &ps));
             }
         }
-        for f in self.filtered.drain(..count) {
-            out.push(emit(&f, &f.xf, &f.pf));
+        out.reverse();
+        out
+    }
+}
+
+/// The thread that runs the smoother's backward passes, one at a time, while the forward
+/// filter goes on (half of the kneelog method's work, off the caller's thread).
+struct SmootherWorker {
+    jobs: Option<std::sync::mpsc::SyncSender<SmootherJob>>,
+    results: std::sync::mpsc::Receiver<Vec<FusedFrame>>,
+    handle: Option<std::thread::JoinHandle<()>>,
+    /// Without a thread: the pass to run in line when its result is taken.
+    last: Option<SmootherJob>,
+}
+
+impl std::fmt::Debug for SmootherWorker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SmootherWorker").finish_non_exhaustive()
+    }
+}
+
+impl SmootherWorker {
+    /// Starts the thread. If the system refuses one, each pass runs in line when its result
+    /// is taken: the same frames at the same point, only slower.
+    fn start() -> Self {
+        let (jobs, rx) = std::sync::mpsc::sync_channel::<SmootherJob>(1);
+        let (tx, results) = std::sync::mpsc::sync_channel::<Vec<FusedFrame>>(1);
+        let handle = std::thread::Builder::new()
+            .name("kneelog-smooth".into())
+            .spawn(move || {
+                for job in rx {
+                    if tx.send(job.run()).is_err() {
+                        break;
+                    }
+                }
+            })
+            .ok();
+        Self {
+            jobs: handle.as_ref().map(|_| jobs),
+            results,
+            handle,
+            last: None,
+        }
+    }
+
+    fn send(&mut self, job: SmootherJob) {
+        match self.jobs.as_ref() {
+            Some(j) => {
+                // Fails only if the thread panicked; `result` reports that.
+                let _ = j.send(job);
+            }
+            None => self.last = Some(job),
+        }
+    }
+
+    /// The frames of the pass sent last.
+    fn result(&mut self) -> Vec<FusedFrame> {
+        if self.jobs.is_none() {
+            return self.last.take().map(|j| j.run()).unwrap_or_default();
+        }
+        match self.results.recv() {
+            Ok(v) => v,
+            // The pass itself panicked (a bug, never bad input): re-raise it here rather
+            // than lose its frames.
+            Err(_) => match self.handle.take().map(|h| h.join()) {
+                Some(Err(payload)) => std::panic::resume_unwind(payload),
+                _ => panic!("the smoother's thread stopped without a result"),
+            },
+        }
+    }
+}
+
+impl Drop for SmootherWorker {
+    fn drop(&mut self) {
+        self.jobs = None;
+        while self.results.try_recv().is_ok() {}
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
         }
     }
 }
@@ -1050,7 +1234,7 @@ fn emit(f: &Filtered, x: &StateVector, p: &StateMatrix) -> FusedFrame {
 }
 
 /// Either method behind one interface (what `kneelog fuse --method` needs).
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub enum MethodFuser {
     /// The paper's method: one frame out per frame in, immediately.
     Tognetti2015(Box<Fuser>),

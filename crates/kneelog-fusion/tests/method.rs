@@ -160,12 +160,13 @@ fn frames_come_out_once_in_order_with_bounded_memory() {
     for (o, f) in out.iter().zip(&data.frames) {
         assert_eq!(o.t_ns, f.t_ns);
     }
-    // First output after lag + block of data (+ the play look-ahead); at most lag + block
-    // (+ derivative window and look-ahead) held.
+    // A pass runs after lag + block of data and its frames come out at the next pass (the
+    // smoother's thread works in between): first output after lag + 2 blocks (+ the play
+    // look-ahead); at most lag + 2 blocks (+ derivative window and look-ahead) held.
     let first = first_emit.expect("emitted before finish");
     let look = p.kneelog.play_lookahead_frames;
     assert!(
-        (1490 + look..=1520 + look).contains(&first),
+        (1990 + look..=2020 + look).contains(&first),
         "first emission at frame {first}"
     );
     let held = fuser.stats().max_buffered;
@@ -174,7 +175,7 @@ fn frames_come_out_once_in_order_with_bounded_memory() {
         std::mem::size_of::<FusedFrame>()
     );
     assert!(
-        held <= 1500 + 2 * p.kneelog.deriv_half_frames + look + 2,
+        held <= 2000 + 2 * p.kneelog.deriv_half_frames + look + 2,
         "held {held}"
     );
     assert!(fuser.stats().smoother_passes >= 50);

@@ -449,6 +449,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
             // copied as they are): longer chunks mean fewer hand-overs to the compressing
             // thread and a smaller chunk index; crash safety does not apply to a fuse.
             chunk_duration_ns: DERIVED_CHUNK_NS,
+            // Derived data is mostly floats: level 1 gives the same size as the default 3
+            // (207.5 vs 207.1 MB per fused hour) for ~12 % less fuse time (docs/performance.md).
+            zstd_level: 1,
             ..WriterOptions::default()
         },
     )
@@ -576,7 +579,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
                         let item = c
                             .map_err(anyhow::Error::from)
                             .and_then(|c| PreparedChunk::new(c, derived_ids, &mut aligner))
-                            .map(ReadItem::Chunk);
+                            .map(|p| ReadItem::Chunk(Box::new(p)));
                         let failed = item.is_err();
                         batch.push(item);
                         if batch.len() >= READ_AHEAD_BATCH || failed {
@@ -683,7 +686,7 @@ const DERIVED_CHUNK_NS: u64 = 5_000_000_000;
 
 /// What the reading thread hands over: a chunk, or the aligner's last frames at the end.
 enum ReadItem<'r> {
-    Chunk(PreparedChunk<'r>),
+    Chunk(Box<PreparedChunk<'r>>),
     Tail(Vec<SensorFrame>),
 }
 
