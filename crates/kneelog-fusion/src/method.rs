@@ -638,16 +638,21 @@ impl KneelogFuser {
         self.stats.max_buffered = self.stats.max_buffered.max(n);
     }
 
-    /// The resistance reading at pending[idx] from a local quadratic fit over its in-order,
-    /// finite neighbours (`None`: the frame's own reading is not usable or too few points).
-    fn smoothed_reading(&self, idx: usize) -> Option<f64> {
+    /// Fits `local_fit` to `value(dR)` of the in-order, finite neighbours of pending[idx]
+    /// within `half` frames (time relative to the frame); `None` when the frame's own
+    /// reading is not usable or there are too few points.
+    fn fit_around(
+        &self,
+        idx: usize,
+        half: usize,
+        value: impl Fn(f64) -> f64,
+    ) -> Option<(f64, f64, f64)> {
         let c = self.pending.get(idx)?;
         if c.out_of_order || !c.delta_r.is_finite() {
             return None;
         }
-        let h = self.cfg.smooth_reading_half_frames;
-        let lo = idx.saturating_sub(h);
-        let hi = (idx + h).min(self.pending.len().saturating_sub(1));
+        let lo = idx.saturating_sub(half);
+        let hi = (idx + half).min(self.pending.len().saturating_sub(1));
         let mut pts = [(0.0, 0.0); 64];
         let mut n = 0;
         for j in lo..=hi {
@@ -657,37 +662,27 @@ impl KneelogFuser {
             if p.out_of_order || !p.delta_r.is_finite() || n >= pts.len() {
                 continue;
             }
-            pts[n] = ((p.base.t_ns as f64 - c.base.t_ns as f64) * 1e-9, p.delta_r);
+            pts[n] = (
+                (p.base.t_ns as f64 - c.base.t_ns as f64) * 1e-9,
+                value(p.delta_r),
+            );
             n += 1;
         }
-        local_fit(&pts[..n]).map(|(a, _, _)| a)
+        local_fit(&pts[..n])
     }
 
-    /// Derivatives of theta_g at pending[idx] from its neighbours (finite readings only).
+    /// The resistance reading at pending[idx] from a local quadratic fit over its neighbours.
+    fn smoothed_reading(&self, idx: usize) -> Option<f64> {
+        self.fit_around(idx, self.cfg.smooth_reading_half_frames, |r| r)
+            .map(|(a, _, _)| a)
+    }
+
+    /// Derivatives of theta_g (rad) at pending[idx] from its neighbours.
     fn derivatives(&self, idx: usize) -> (f64, f64) {
-        let Some(c) = self.pending.get(idx) else {
-            return (0.0, 0.0);
-        };
-        if c.out_of_order || !c.delta_r.is_finite() {
-            return (0.0, 0.0);
-        }
-        let h = self.cfg.deriv_half_frames;
-        let lo = idx.saturating_sub(h);
-        let hi = (idx + h).min(self.pending.len().saturating_sub(1));
-        let mut pts = [(0.0, 0.0); 64];
-        let mut n = 0;
-        for j in lo..=hi {
-            let Some(p) = self.pending.get(j) else {
-                continue;
-            };
-            if p.out_of_order || !p.delta_r.is_finite() || n >= pts.len() {
-                continue;
-            }
-            let t = (p.base.t_ns as f64 - c.base.t_ns as f64) * 1e-9;
-            pts[n] = (t, self.nominal.theta_deg(p.delta_r) * DEG);
-            n += 1;
-        }
-        local_derivatives(&pts[..n]).unwrap_or((0.0, 0.0))
+        self.fit_around(idx, self.cfg.deriv_half_frames, |r| {
+            self.nominal.theta_deg(r) * DEG
+        })
+        .map_or((0.0, 0.0), |(_, b, c2)| (b, c2))
     }
 
     /// Runs the forward filter on `pending[next]` (its look-back and look-ahead are in
