@@ -41,6 +41,26 @@ fn run_method(
     out
 }
 
+/// The quiet-accelerometer rig (15 deg mounting, 0.03 m/s^2 noise) and a 2 / 15 goniometer,
+/// flexing to 80 deg with period `period_s` for `duration_s` at 100 Hz; the RNG goes on for
+/// any noise the test adds.
+fn flexion_rig(seed: u64, period_s: f64, duration_s: f64) -> (Rng, Rig, Gonio, Generated) {
+    let mut rng = Rng::new(seed);
+    let mut rig = Rig::new(&mut rng, 15.0);
+    rig.acc_noise = 0.03;
+    let gonio = Gonio::constant(2.0, 15.0);
+    let data = generate(
+        &rig,
+        &flexions(80.0, period_s, 0.25),
+        &gonio,
+        0.0,
+        duration_s,
+        100.0,
+        &mut rng,
+    );
+    (rng, rig, gonio, data)
+}
+
 fn hy(out: &[FusedFrame]) -> Vec<f64> {
     out.iter()
         .map(|o| o.theta_hy_deg.expect("finite goniometer"))
@@ -233,19 +253,7 @@ fn hy_opt(out: &[FusedFrame]) -> Vec<Option<f64>> {
 
 #[test]
 fn hysteresis_model_beats_the_paper_on_a_play_goniometer() {
-    let mut rng = Rng::new(7);
-    let mut rig = Rig::new(&mut rng, 15.0);
-    rig.acc_noise = 0.03;
-    let gonio = Gonio::constant(2.0, 15.0);
-    let mut data = generate(
-        &rig,
-        &flexions(80.0, 5.0, 0.25),
-        &gonio,
-        0.0,
-        120.0,
-        100.0,
-        &mut rng,
-    );
+    let (_, rig, gonio, mut data) = flexion_rig(7, 5.0, 120.0);
     with_play(&mut data, &gonio, 4.0);
     let (c1, c2) = gonio.coeffs(0.0);
     let c0 = (c1 * 1.05, c2 + 3.0);
@@ -310,19 +318,7 @@ fn play_transition_shape_turns_from_old_to_new_sign() {
 fn play_transition_fixes_the_dead_zone_of_fast_flexions() {
     // Fast flexions (1 s period) on a 4 deg play: the reading freezes for a good part of
     // each turn, which a sign that flips only after the reversal threshold gets wrong.
-    let mut rng = Rng::new(11);
-    let mut rig = Rig::new(&mut rng, 15.0);
-    rig.acc_noise = 0.03;
-    let gonio = Gonio::constant(2.0, 15.0);
-    let data0 = generate(
-        &rig,
-        &flexions(80.0, 1.0, 0.25),
-        &gonio,
-        0.0,
-        120.0,
-        100.0,
-        &mut rng,
-    );
+    let (_, rig, gonio, data0) = flexion_rig(11, 1.0, 120.0);
     let mut data = data0;
     with_play(&mut data, &gonio, 4.0);
     let (c1, c2) = gonio.coeffs(0.0);
@@ -380,19 +376,7 @@ fn play_transition_on_a_still_reading_changes_nothing() {
 fn smoothed_reading_removes_goniometer_noise() {
     // 0.5 deg of white noise on the reading goes straight into c1 dR; the local fit over
     // +-10 frames (0.2 s) removes most of it without lagging a 5 s flexion.
-    let mut rng = Rng::new(13);
-    let mut rig = Rig::new(&mut rng, 15.0);
-    rig.acc_noise = 0.03;
-    let gonio = Gonio::constant(2.0, 15.0);
-    let mut data = generate(
-        &rig,
-        &flexions(80.0, 5.0, 0.25),
-        &gonio,
-        0.0,
-        60.0,
-        100.0,
-        &mut rng,
-    );
+    let (mut rng, rig, gonio, mut data) = flexion_rig(13, 5.0, 60.0);
     for f in data.frames.iter_mut() {
         f.delta_r += 2.0 * 0.5 * rng.normal();
     }
