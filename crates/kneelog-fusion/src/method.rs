@@ -377,6 +377,75 @@ pub fn local_fit(points: &[(f64, f64)]) -> Option<(f64, f64, f64)> {
     (sol[0].is_finite() && b.is_finite() && c.is_finite()).then_some((sol[0], b, 2.0 * c))
 }
 
+/// [`local_fit`] as weights on the values, kept while the sample times repeat (a steady
+/// rate): each fit is then three dot products instead of a 3x3 solve, which the kneelog
+/// method makes twice per frame.
+#[derive(Debug, Clone, Default)]
+pub struct LocalFitter {
+    times: Vec<f64>,
+    weights: Option<Vec<[f64; 3]>>,
+}
+
+impl LocalFitter {
+    /// A fitter with no weights yet.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The same fit as [`local_fit`] (equal up to rounding); reuses the weights when the
+    /// times are exactly those of the previous call.
+    pub fn fit(&mut self, points: &[(f64, f64)]) -> Option<(f64, f64, f64)> {
+        let same = points.len() == self.times.len()
+            && points.iter().zip(&self.times).all(|(p, t)| p.0 == *t);
+        if !same {
+            self.times.clear();
+            self.times.extend(points.iter().map(|p| p.0));
+            self.weights = local_fit_weights(&self.times);
+        }
+        let w = self.weights.as_ref()?;
+        let mut r = [0.0f64; 3];
+        for (wj, p) in w.iter().zip(points) {
+            for (rk, wk) in r.iter_mut().zip(wj) {
+                *rk += wk * p.1;
+            }
+        }
+        r.iter()
+            .all(|v| v.is_finite())
+            .then_some((r[0], r[1], r[2]))
+    }
+}
+
+/// Per point, the weights of (a, b, 2c) in `local_fit`'s solution: `(A^-1 v_j)` scaled back
+/// to unscaled time, with `A = sum v v^T`, `v = [1, u, u^2]`, `u = t / scale`.
+fn local_fit_weights(times: &[f64]) -> Option<Vec<[f64; 3]>> {
+    if times.len() < 3 {
+        return None;
+    }
+    let scale = times.iter().fold(0.0f64, |m, t| m.max(t.abs()));
+    if !(scale > 0.0 && scale.is_finite()) {
+        return None;
+    }
+    let v = |t: f64| {
+        let u = t / scale;
+        Vector3::new(1.0, u, u * u)
+    };
+    let mut a = Matrix3::zeros();
+    for &t in times {
+        let vt = v(t);
+        a += vt * vt.transpose();
+    }
+    let inv = a.try_inverse()?;
+    Some(
+        times
+            .iter()
+            .map(|&t| {
+                let w = inv * v(t);
+                [w[0], w[1] / scale, 2.0 * w[2] / (scale * scale)]
+            })
+            .collect(),
+    )
+}
+
 /// A frame waiting for its look-ahead (derivatives need future goniometer samples).
 #[derive(Debug, Clone)]
 struct Pending {
@@ -450,6 +519,8 @@ pub struct KneelogFuser {
     last_phi: Option<(u64, StateVector)>,
     /// Filtered posterior of the last forward step (for the next frame's gain).
     last_pf: Option<StateMatrix>,
+    /// Weights of the two local fits (smoothed reading, derivatives), reused at a steady rate.
+    fitters: [std::cell::RefCell<LocalFitter>; 2],
     /// Held frames: segments closed at each smoother pass (shared with the pass running on
     /// the smoother's thread), the first `skip` frames of the first one already emitted...
     segs: VecDeque<Arc<Vec<Filtered>>>,
@@ -527,6 +598,7 @@ impl KneelogFuser {
             next: 0,
             last_phi: None,
             last_pf: None,
+            fitters: Default::default(),
             segs: VecDeque::new(),
             skip: 0,
             cur: Vec::new(),
@@ -643,6 +715,7 @@ impl KneelogFuser {
     /// reading is not usable or there are too few points.
     fn fit_around(
         &self,
+        fitter: usize,
         idx: usize,
         half: usize,
         value: impl Fn(f64) -> f64,
@@ -662,24 +735,26 @@ impl KneelogFuser {
             if p.out_of_order || !p.delta_r.is_finite() || n >= pts.len() {
                 continue;
             }
+            // The difference in integer ns first: epoch-based times as f64 are only good to
+            // 256 ns, which would make steady sample times look uneven.
             pts[n] = (
-                (p.base.t_ns as f64 - c.base.t_ns as f64) * 1e-9,
+                p.base.t_ns.wrapping_sub(c.base.t_ns) as i64 as f64 * 1e-9,
                 value(p.delta_r),
             );
             n += 1;
         }
-        local_fit(&pts[..n])
+        self.fitters[fitter].borrow_mut().fit(&pts[..n])
     }
 
     /// The resistance reading at pending[idx] from a local quadratic fit over its neighbours.
     fn smoothed_reading(&self, idx: usize) -> Option<f64> {
-        self.fit_around(idx, self.cfg.smooth_reading_half_frames, |r| r)
+        self.fit_around(0, idx, self.cfg.smooth_reading_half_frames, |r| r)
             .map(|(a, _, _)| a)
     }
 
     /// Derivatives of theta_g (rad) at pending[idx] from its neighbours.
     fn derivatives(&self, idx: usize) -> (f64, f64) {
-        self.fit_around(idx, self.cfg.deriv_half_frames, |r| {
+        self.fit_around(1, idx, self.cfg.deriv_half_frames, |r| {
             self.nominal.theta_deg(r) * DEG
         })
         .map_or((0.0, 0.0), |(_, b, c2)| (b, c2))
@@ -975,7 +1050,13 @@ impl KneelogFuser {
         }
         self.in_flight = 0;
         if let Some(w) = self.worker.as_mut() {
-            out.extend(w.result());
+            let frames = w.result();
+            // Usually the caller has drained `out`: take the pass's buffer instead of copying.
+            if out.is_empty() {
+                *out = frames;
+            } else {
+                out.extend(frames);
+            }
         }
     }
 
@@ -1180,34 +1261,97 @@ impl Drop for SmootherWorker {
 /// symmetric); `None` when `Pp` is not positive definite, and the smoother then passes the
 /// filtered state through.
 pub fn rts_gain(pf: &StateMatrix, pp_next: &StateMatrix) -> Option<StateMatrix> {
-    let gt = pp_next.cholesky()?.solve(pf);
-    gt.iter().all(|v| v.is_finite()).then(|| gt.transpose())
+    // Written out over fixed arrays, the solve a whole row at a time (every right-hand side
+    // at once, which vectorises): this runs once per frame on the fusing thread, and the
+    // generic factorisation and column-by-column solve cost about five times as many
+    // instructions.
+    const N: usize = N_STATES;
+    // Column-major storage: element (i, j) is at i + N j. `l[i][j]`, j <= i: the factor L
+    // of Pp = L L^T.
+    let a = pp_next.as_slice();
+    let mut l = [[0.0f64; N]; N];
+    let mut inv_diag = [0.0f64; N];
+    for j in 0..N {
+        let mut d = a[j + N * j];
+        for ljk in &l[j][..j] {
+            d -= ljk * ljk;
+        }
+        if d.is_nan() || d <= 0.0 {
+            return None;
+        }
+        let ljj = d.sqrt();
+        inv_diag[j] = 1.0 / ljj;
+        l[j][j] = ljj;
+        for i in j + 1..N {
+            let mut v = a[i + N * j];
+            for (lik, ljk) in l[i][..j].iter().zip(&l[j][..j]) {
+                v -= lik * ljk;
+            }
+            l[i][j] = v * inv_diag[j];
+        }
+    }
+    // Y = L^-1 Pf row by row, then X = L^-T Y = Pp^-1 Pf = G^T (Pf symmetric).
+    let b = pf.as_slice();
+    let mut x = [[0.0f64; N]; N];
+    for i in 0..N {
+        let mut r: [f64; N] = std::array::from_fn(|c| b[i + N * c]);
+        for k in 0..i {
+            let lik = l[i][k];
+            for (rc, yc) in r.iter_mut().zip(&x[k]) {
+                *rc -= lik * yc;
+            }
+        }
+        x[i] = r.map(|v| v * inv_diag[i]);
+    }
+    for i in (0..N).rev() {
+        let mut r = x[i];
+        for k in i + 1..N {
+            let lki = l[k][i];
+            for (rc, xc) in r.iter_mut().zip(&x[k]) {
+                *rc -= lki * xc;
+            }
+        }
+        x[i] = r.map(|v| v * inv_diag[i]);
+    }
+    // Column c of G is row c of G^T.
+    let flat = x.as_flattened();
+    flat.iter()
+        .all(|v| v.is_finite())
+        .then(|| StateMatrix::from_column_slice(flat))
 }
 
 /// `base + g d g^T` for symmetric `base` and `d`, exactly symmetric: the RTS covariance step
-/// `Ps(k) = Pf(k) + G (Ps(k+1) - Pp(k+1)) G^T`, the smoother's inner loop, computed over the
-/// upper triangle only (539 multiplications instead of 686, no symmetrisation pass).
+/// `Ps(k) = Pf(k) + G (Ps(k+1) - Pp(k+1)) G^T`, the smoother's inner loop. Both products
+/// go a whole column at a time over fixed arrays (which vectorises); the upper triangle is
+/// mirrored into the lower one, so no symmetrisation pass is needed.
 pub fn add_sandwich(base: &StateMatrix, g: &StateMatrix, d: &StateMatrix) -> StateMatrix {
     const N: usize = N_STATES;
-    // Column-major storage: element (i, j) is at i + N j.
+    // Column-major storage: element (i, j) is at i + N j, so column k is [N k, N k + N).
     let (gs, ds) = (g.as_slice(), d.as_slice());
-    let mut t = [0.0f64; N * N];
-    for j in 0..N {
-        for k in 0..N {
+    let col = |m: &[f64], k: usize| -> [f64; N] { std::array::from_fn(|i| m[i + N * k]) };
+    let gcols: [[f64; N]; N] = std::array::from_fn(|k| col(gs, k));
+    // t = G D, column by column: t(:, j) = sum_k G(:, k) D(k, j).
+    let mut t = [[0.0f64; N]; N];
+    for (j, tj) in t.iter_mut().enumerate() {
+        for (k, gk) in gcols.iter().enumerate() {
             let dkj = ds[k + N * j];
-            for i in 0..N {
-                t[i + N * j] += gs[i + N * k] * dkj;
+            for (ti, gi) in tj.iter_mut().zip(gk) {
+                *ti += gi * dkj;
             }
         }
     }
+    // u = t G^T: u(:, j) = sum_k t(:, k) G(j, k).
     let mut out = *base;
     for j in 0..N {
-        for i in 0..=j {
-            let mut acc = 0.0;
-            for k in 0..N {
-                acc += t[i + N * k] * gs[j + N * k];
+        let mut u = [0.0f64; N];
+        for (k, tk) in t.iter().enumerate() {
+            let gjk = gs[j + N * k];
+            for (ui, ti) in u.iter_mut().zip(tk) {
+                *ui += ti * gjk;
             }
-            let v = base[(i, j)] + acc;
+        }
+        for (i, ui) in u.iter().enumerate().take(j + 1) {
+            let v = base[(i, j)] + ui;
             out[(i, j)] = v;
             out[(j, i)] = v;
         }

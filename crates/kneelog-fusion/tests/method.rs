@@ -4,8 +4,8 @@ mod common;
 
 use common::*;
 use kneelog_fusion::method::{
-    KneelogFuser, Method, MethodFuser, StateMatrix, StateVector, add_sandwich, lever_matrix,
-    local_derivatives, local_fit, observation_matrix, play_transition_shape,
+    KneelogFuser, LocalFitter, Method, MethodFuser, StateMatrix, StateVector, add_sandwich,
+    lever_matrix, local_derivatives, local_fit, observation_matrix, play_transition_shape,
     predicted_rotational_accel, regressor, rts_gain,
 };
 use kneelog_fusion::{AlignmentResult, FusedFrame, Params, SensorFrame};
@@ -464,6 +464,32 @@ fn spd(v: &[f64]) -> StateMatrix {
 }
 
 proptest::proptest! {
+    #[test]
+    fn local_fitter_equals_local_fit_and_follows_new_times(
+        ys in proptest::collection::vec(-50.0f64..50.0, 21),
+        zs in proptest::collection::vec(-50.0f64..50.0, 21),
+        jitter in proptest::collection::vec(-0.004f64..0.004, 21),
+        n in 3usize..=21,
+    ) {
+        let steady: Vec<f64> = (0..n).map(|j| (j as f64 - (n / 2) as f64) * 0.01).collect();
+        let uneven: Vec<f64> = steady.iter().zip(&jitter).map(|(t, e)| t + e).collect();
+        let mut fitter = LocalFitter::new();
+        // Steady times twice (the second call reuses the weights), then new times, then
+        // the steady ones again: every answer must be local_fit's.
+        for (times, vals) in [(&steady, &ys), (&steady, &zs), (&uneven, &ys), (&steady, &zs)] {
+            let pts: Vec<(f64, f64)> = times.iter().zip(vals.iter()).map(|(t, y)| (*t, *y)).collect();
+            let want = local_fit(&pts);
+            let got = fitter.fit(&pts);
+            proptest::prop_assert_eq!(want.is_some(), got.is_some());
+            if let (Some(w), Some(g)) = (want, got) {
+                for (a, b) in [(w.0, g.0), (w.1, g.1), (w.2, g.2)] {
+                    let tol = 1e-7 * (1.0 + a.abs());
+                    proptest::prop_assert!((a - b).abs() <= tol, "{} vs {}", a, b);
+                }
+            }
+        }
+    }
+
     #[test]
     fn smoother_sandwich_equals_the_plain_product(
         b in proptest::collection::vec(-3.0f64..3.0, 49),

@@ -1390,26 +1390,34 @@ impl<'r> Chunk<'r> {
         let mut order: Vec<usize> = (0..self.msgs.len()).collect();
         order.sort_by_key(|i| self.msgs[*i].log_time);
         let reader: &'r SessionReader = self.reader;
-        order
-            .into_iter()
-            .map(|i| {
-                let m = &self.msgs[i];
-                let channel = reader.channels.get(&m.channel_id).map(|c| &c.spec).ok_or(
-                    Error::UnknownChannel {
-                        offset: self.offset,
-                        channel_id: m.channel_id,
-                    },
-                )?;
-                Ok(MessageView {
-                    channel,
-                    channel_id: m.channel_id,
-                    sequence: m.sequence,
-                    log_time_ns: m.log_time,
-                    publish_time_ns: m.publish_time,
-                    data: &self.data[m.start..m.end],
-                })
-            })
-            .collect()
+        let mut out = Vec::with_capacity(order.len());
+        // Channels repeat in runs within a chunk: look each one up once per run.
+        let mut last: Option<(u16, &Arc<ChannelSpec>)> = None;
+        for i in order {
+            let m = &self.msgs[i];
+            let channel = match last {
+                Some((id, spec)) if id == m.channel_id => spec,
+                _ => {
+                    let spec = reader.channels.get(&m.channel_id).map(|c| &c.spec).ok_or(
+                        Error::UnknownChannel {
+                            offset: self.offset,
+                            channel_id: m.channel_id,
+                        },
+                    )?;
+                    last = Some((m.channel_id, spec));
+                    spec
+                }
+            };
+            out.push(MessageView {
+                channel,
+                channel_id: m.channel_id,
+                sequence: m.sequence,
+                log_time_ns: m.log_time,
+                publish_time_ns: m.publish_time,
+                data: &self.data[m.start..m.end],
+            });
+        }
+        Ok(out)
     }
 
     /// The chunk's messages in log-time order (stable: equal times keep their record
@@ -1518,7 +1526,8 @@ impl<'r> ChunkIter<'r> {
         let ch = parse::chunk_header(body, b.offset)?;
         let mut data = Vec::new();
         self.decomp.decompress(r, body, &ch, b.offset, &mut data)?;
-        let mut msgs = Vec::new();
+        // At most one message per record header's worth of bytes: no regrowth while filling.
+        let mut msgs = Vec::with_capacity(data.len() / (9 + parse::MESSAGE_HEADER_LEN));
         let mut index: ChunkMessageIndex = Vec::new();
         let mut bounds: Option<(u64, u64)> = None;
         let mut inner_schemas = Vec::new();
@@ -1549,7 +1558,8 @@ impl<'r> ChunkIter<'r> {
             let i = match index.binary_search_by_key(&h.channel_id, |(c, _)| *c) {
                 Ok(i) => i,
                 Err(i) => {
-                    index.insert(i, (h.channel_id, Vec::new()));
+                    // A chunk usually holds a run of each channel (about a second of it).
+                    index.insert(i, (h.channel_id, Vec::with_capacity(128)));
                     i
                 }
             };

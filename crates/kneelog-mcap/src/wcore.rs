@@ -281,13 +281,22 @@ fn message_index_records(
     }
 }
 
+/// The fastest zstd level accepted (zstd's "fast" levels are negative: less compression,
+/// less time).
+const ZSTD_FASTEST_LEVEL: i32 = -7;
+
 impl<W: Write> McapWriter<W> {
     /// Starts a file on `w` (magic and Header written at once). Uses the compression, zstd
     /// level, chunk limits and profile of `opts`; the header's library is [`crate::LIBRARY`].
     pub fn new(w: W, opts: &WriterOptions) -> Result<Self> {
-        if opts.zstd_level < 0 || opts.zstd_level > 22 {
+        let lowest = if opts.compression == Compression::Zstd {
+            ZSTD_FASTEST_LEVEL
+        } else {
+            0
+        };
+        if opts.zstd_level < lowest || opts.zstd_level > 22 {
             return Err(Error::InvalidOption(format!(
-                "zstd_level {} outside 0..=22",
+                "zstd_level {} outside {lowest}..=22",
                 opts.zstd_level
             )));
         }

@@ -33,8 +33,8 @@ pub struct WriterOptions {
     pub chunk_duration_ns: u64,
     /// A chunk is also closed once its uncompressed size passes this many bytes. Default 4 MiB.
     pub chunk_size: u64,
-    /// zstd level (1..=22; 0 means zstd's default, 3); also the lz4 level. Negative levels
-    /// are rejected.
+    /// zstd level (1..=22; 0 means zstd's default, 3; -7..=-1 are zstd's fast levels, for
+    /// data that hardly compresses); also the lz4 level (0..=22 there).
     pub zstd_level: i32,
     /// Chunk compression. Default zstd.
     pub compression: Compression,

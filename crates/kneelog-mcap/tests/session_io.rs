@@ -663,7 +663,29 @@ fn unknown_schema_and_undecodable_messages_are_typed_errors() {
         SessionWriter::new(
             Cursor::new(Vec::new()),
             WriterOptions {
+                zstd_level: -8,
+                ..Default::default()
+            }
+        ),
+        Err(Error::InvalidOption(_))
+    ));
+    // zstd's fast levels are accepted for zstd, not as lz4 levels.
+    assert!(
+        SessionWriter::new(
+            Cursor::new(Vec::new()),
+            WriterOptions {
+                zstd_level: -7,
+                ..Default::default()
+            }
+        )
+        .is_ok()
+    );
+    assert!(matches!(
+        SessionWriter::new(
+            Cursor::new(Vec::new()),
+            WriterOptions {
                 zstd_level: -1,
+                compression: kneelog_mcap::Compression::Lz4,
                 ..Default::default()
             }
         ),

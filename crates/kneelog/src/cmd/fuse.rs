@@ -449,9 +449,10 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
             // copied as they are): longer chunks mean fewer hand-overs to the compressing
             // thread and a smaller chunk index; crash safety does not apply to a fuse.
             chunk_duration_ns: DERIVED_CHUNK_NS,
-            // Derived data is mostly floats: level 1 gives the same size as the default 3
-            // (207.5 vs 207.1 MB per fused hour) for ~12 % less fuse time (docs/performance.md).
-            zstd_level: 1,
+            // Derived data is mostly floats, which zstd hardly compresses (to ~80 %): its
+            // fast level -4 makes a fused hour 3 % larger than level 1 (213.4 vs 207.5 MB) for
+            // ~45 % fewer compression instructions (docs/performance.md).
+            zstd_level: DERIVED_ZSTD_LEVEL,
             ..WriterOptions::default()
         },
     )
@@ -462,6 +463,13 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         .channel_ids()
         .iter()
         .filter(|(_, _, c)| derived::ALL.contains(&c.topic.as_str()))
+        .map(|(id, _, _)| *id)
+        .collect();
+    // Channels the fusion never reads (the simulator's truth): copied, not decoded.
+    let unused_ids: std::collections::BTreeSet<u16> = reader
+        .channel_ids()
+        .iter()
+        .filter(|(_, _, c)| c.topic == kneelog_mcap::topics::TRUTH_KNEE_ANGLE)
         .map(|(id, _, _)| *id)
         .collect();
     let verbatim = reader.chunks_in_time_order();
@@ -546,15 +554,18 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
                 outputs: &mut Vec<FusedFrame>,
                 sink: &mut DerivedWriter|
      -> anyhow::Result<()> {
-        for out in outputs.drain(..) {
+        // By reference: both kinds of frame are a few hundred bytes, and this runs per frame.
+        for out in outputs.iter() {
             let input = inputs
-                .pop_front()
+                .front()
                 .filter(|i| i.t_ns == out.t_ns)
                 .ok_or_else(|| {
                     anyhow::anyhow!("internal: fused frame {} ns has no input", out.t_ns)
                 })?;
-            sink.frame(w, &input, &out)?;
+            sink.frame(w, input, out)?;
+            inputs.pop_front();
         }
+        outputs.clear();
         Ok(())
     };
     if verbatim {
@@ -564,6 +575,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         // writes (docs/performance.md); the output is the same bytes either way, because
         // every write still happens here, in chunk order.
         let derived_ids = &derived_ids;
+        let unused_ids = &unused_ids;
         let reader = &reader;
         std::thread::scope(|scope| -> anyhow::Result<()> {
             // Chunks travel in batches: every hand-over between threads costs a wake-up,
@@ -578,7 +590,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
                     for c in reader.chunks() {
                         let item = c
                             .map_err(anyhow::Error::from)
-                            .and_then(|c| PreparedChunk::new(c, derived_ids, &mut aligner))
+                            .and_then(|c| {
+                                PreparedChunk::new(c, derived_ids, unused_ids, &mut aligner)
+                            })
                             .map(|p| ReadItem::Chunk(Box::new(p)));
                         let failed = item.is_err();
                         batch.push(item);
@@ -639,7 +653,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
             }
             w.write_raw(&m.channel, m.log_time_ns, m.publish_time_ns, &m.data)?;
             summary.copied += 1;
-            if let Some(s) = kneelog_mcap::decode_sample(&m)? {
+            if !unused_ids.contains(&m.channel_id)
+                && let Some(s) = kneelog_mcap::decode_sample(&m)?
+            {
                 aligner.push(s, &mut |f| pending.push(f));
             }
             for f in pending.drain(..) {
@@ -681,6 +697,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
 /// are decoded ahead (a few MB).
 const READ_AHEAD_BATCH: usize = 8;
 
+/// zstd level of the output's own (derived-channel) chunks: one of zstd's fast levels.
+const DERIVED_ZSTD_LEVEL: i32 = -4;
+
 /// Log-time span of the output's own (derived-channel) chunks, ns.
 const DERIVED_CHUNK_NS: u64 = 5_000_000_000;
 
@@ -707,6 +726,7 @@ impl<'r> PreparedChunk<'r> {
     fn new(
         chunk: kneelog_mcap::Chunk<'r>,
         derived_ids: &std::collections::BTreeSet<u16>,
+        unused_ids: &std::collections::BTreeSet<u16>,
         aligner: &mut Aligner,
     ) -> anyhow::Result<Self> {
         let views = chunk.message_views()?;
@@ -719,6 +739,9 @@ impl<'r> PreparedChunk<'r> {
                 continue;
             }
             copied += 1;
+            if unused_ids.contains(&v.channel_id) {
+                continue;
+            }
             if let Some(s) = kneelog_mcap::decode_sample_view(v, chunk.offset())? {
                 aligner.push(s, &mut |f| frames.push(to_sensor_frame(&f)));
             }
