@@ -11,6 +11,7 @@
 //! The file format (channels, metadata keys, evolution rule) is documented in docs/format.md.
 
 mod align;
+mod bgfile;
 mod error;
 mod info;
 mod parse;
@@ -26,6 +27,7 @@ pub mod recover;
 pub mod scan;
 
 pub use align::{AlignOptions, AlignReport, Aligner, Frame, StreamReport};
+pub use bgfile::BackgroundFile;
 pub use error::{Error, Result};
 pub use info::{AttachmentSummary, ChannelSummary, MetadataSummary, SchemaSummary, SessionInfo};
 pub use reader::{

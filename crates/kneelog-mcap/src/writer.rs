@@ -101,6 +101,21 @@ impl SessionWriter<BufWriter<File>> {
     }
 }
 
+impl SessionWriter<crate::BackgroundFile> {
+    /// Creates (truncates) `path` and starts a session file there whose writes happen on a
+    /// thread of their own ([`crate::BackgroundFile`]: `flush` does not wait for the kernel,
+    /// so use it for jobs a crash only has to repeat). Finish with
+    /// [`finish_into_inner`](Self::finish_into_inner) and then the file's own `finish`, which
+    /// waits for every byte and reports a write error.
+    pub fn create_background(path: &Path, opts: WriterOptions) -> Result<Self> {
+        let f = crate::BackgroundFile::create(path).map_err(|source| Error::Open {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::new(f, opts)
+    }
+}
+
 impl<W: Write> SessionWriter<W> {
     /// Starts a session on any stream (a file, a `Cursor<Vec<u8>>`); nothing seeks.
     pub fn new(w: W, opts: WriterOptions) -> Result<Self> {

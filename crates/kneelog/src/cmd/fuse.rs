@@ -441,7 +441,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         realignments: 0,
     };
 
-    let mut w = SessionWriter::create(
+    // Writes on a thread of their own: the kernel's page-cache copy of a 5 GB day is 8-13 s
+    // of system time on our machines, which would otherwise land on the fusing thread.
+    let mut w = SessionWriter::create_background(
         output,
         WriterOptions {
             background_compression: true,
@@ -689,7 +691,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         .map_err(|_| anyhow::anyhow!("internal: the hashing thread panicked"))??;
     fusion_meta.insert("input_sha256".into(), input_sha);
     w.write_metadata(meta::FUSION, &fusion_meta)?;
-    w.finish().context("finishing the output")?;
+    let (file, _) = w.finish_into_inner().context("finishing the output")?;
+    file.finish()
+        .with_context(|| format!("writing {}", output.display()))?;
     Ok(summary)
 }
 
@@ -902,10 +906,7 @@ impl Step {
         Ok(())
     }
 
-    fn write_events<W: std::io::Write + std::io::Seek>(
-        &mut self,
-        w: &mut SessionWriter<W>,
-    ) -> anyhow::Result<()> {
+    fn write_events<W: std::io::Write>(&mut self, w: &mut SessionWriter<W>) -> anyhow::Result<()> {
         for (t, e) in self.events.drain(..) {
             w.write(derived::EVENTS, t, &e)?;
         }
@@ -1023,7 +1024,7 @@ impl DerivedWriter {
         }
     }
 
-    fn alignment<W: std::io::Write + std::io::Seek>(
+    fn alignment<W: std::io::Write>(
         &mut self,
         w: &mut SessionWriter<W>,
         a: &AlignmentResult,
@@ -1062,7 +1063,7 @@ impl DerivedWriter {
         Ok(())
     }
 
-    fn frame<W: std::io::Write + std::io::Seek>(
+    fn frame<W: std::io::Write>(
         &mut self,
         w: &mut SessionWriter<W>,
         input: &SensorFrame,
@@ -1119,10 +1120,7 @@ impl DerivedWriter {
     }
 
     /// Writes the pending `/fusion/frames` block, if any.
-    fn flush<W: std::io::Write + std::io::Seek>(
-        &mut self,
-        w: &mut SessionWriter<W>,
-    ) -> anyhow::Result<()> {
+    fn flush<W: std::io::Write>(&mut self, w: &mut SessionWriter<W>) -> anyhow::Result<()> {
         if let Some(first) = self.block.t_ns.first().copied() {
             w.write(derived::FRAMES, first, &self.block)?;
             self.block.clear();
@@ -1130,7 +1128,7 @@ impl DerivedWriter {
         Ok(())
     }
 
-    fn health<W: std::io::Write + std::io::Seek>(
+    fn health<W: std::io::Write>(
         &mut self,
         w: &mut SessionWriter<W>,
         h: &HealthReport,
