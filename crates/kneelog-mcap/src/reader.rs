@@ -1526,8 +1526,12 @@ impl<'r> ChunkIter<'r> {
         let ch = parse::chunk_header(body, b.offset)?;
         let mut data = Vec::new();
         self.decomp.decompress(r, body, &ch, b.offset, &mut data)?;
-        // At most one message per record header's worth of bytes: no regrowth while filling.
-        let mut msgs = Vec::with_capacity(data.len() / (9 + parse::MESSAGE_HEADER_LEN));
+        // The chunk's message index holds 16 bytes per message (plus a small header per
+        // channel): room for that many, so the list is not regrown while filling; never more
+        // than the records the data could hold (an index length can be wrong).
+        let expected = (b.index_len / 16) as usize;
+        let mut msgs =
+            Vec::with_capacity(expected.min(data.len() / (9 + parse::MESSAGE_HEADER_LEN)));
         let mut index: ChunkMessageIndex = Vec::new();
         let mut bounds: Option<(u64, u64)> = None;
         let mut inner_schemas = Vec::new();
@@ -1559,7 +1563,7 @@ impl<'r> ChunkIter<'r> {
                 Ok(i) => i,
                 Err(i) => {
                     // A chunk usually holds a run of each channel (about a second of it).
-                    index.insert(i, (h.channel_id, Vec::with_capacity(128)));
+                    index.insert(i, (h.channel_id, Vec::with_capacity(64)));
                     i
                 }
             };
