@@ -472,13 +472,6 @@ struct Filtered {
     xf: StateVector,
     pf: StateMatrix,
     innovation: Option<InnovationRecord>,
-    /// RTS gain from the frame before to this one, `G(k-1) = Pf(k-1) Pp(k)^-1`, computed when
-    /// this frame is filtered, so a held frame never changes and a backward pass can read it
-    /// on the smoother's thread
-    /// (`None`: not yet, or `Pp(k+1)` singular, when the state passes through). It depends
-    /// only on forward quantities, so it is computed once per frame, not once per smoother
-    /// pass over the frame (that inverse was a fifth of a whole `kneelog fuse`).
-    gain_prev: Option<StateMatrix>,
 }
 
 /// Counters of the kneelog method over a run.
@@ -517,8 +510,6 @@ pub struct KneelogFuser {
     pending: VecDeque<Pending>,
     next: usize,
     last_phi: Option<(u64, StateVector)>,
-    /// Filtered posterior of the last forward step (for the next frame's gain).
-    last_pf: Option<StateMatrix>,
     /// Weights of the two local fits (smoothed reading, derivatives), reused at a steady rate.
     fitters: [std::cell::RefCell<LocalFitter>; 2],
     /// Held frames: segments closed at each smoother pass (shared with the pass running on
@@ -597,7 +588,6 @@ impl KneelogFuser {
             pending: VecDeque::new(),
             next: 0,
             last_phi: None,
-            last_pf: None,
             fitters: Default::default(),
             segs: VecDeque::new(),
             skip: 0,
@@ -771,9 +761,7 @@ impl KneelogFuser {
         if self.cfg.smooth_reading_half_frames > 0 {
             c.delta_r = self.smoothed_reading(idx).unwrap_or(c.delta_r);
         }
-        let (mut rec, pp) = self.forward_step(&c, rate, accel);
-        rec.gain_prev = self.last_pf.as_ref().and_then(|pf| rts_gain(pf, &pp));
-        self.last_pf = Some(rec.pf);
+        let rec = self.forward_step(&c, rate, accel);
         self.cur.push(rec);
         if self.cur.len() >= SEGMENT_FRAMES {
             self.close_segment();
@@ -786,8 +774,8 @@ impl KneelogFuser {
         self.smooth_and_emit(false, out);
     }
 
-    /// One forward step; returns the filtered frame and its prior covariance.
-    fn forward_step(&mut self, c: &Pending, rate: f64, accel: f64) -> (Filtered, StateMatrix) {
+    /// One forward step; returns the filtered frame.
+    fn forward_step(&mut self, c: &Pending, rate: f64, accel: f64) -> Filtered {
         let base = c.base;
         let mut dt_q = 0.0;
         if !c.out_of_order {
@@ -808,7 +796,6 @@ impl KneelogFuser {
             self.t_max = self.t_max.max(base.t_ns);
         }
         let xp = self.x;
-        let pp = self.p;
         let mut innovation = None;
         let phi = base.theta_g_deg.filter(|_| c.delta_r.is_finite()).map(|y| {
             if !c.out_of_order && self.creep_lp.is_none() {
@@ -842,7 +829,7 @@ impl KneelogFuser {
             ));
         }
         self.last_phi = phi.map(|p| (base.t_ns, p));
-        let rec = Filtered {
+        Filtered {
             base,
             phi,
             theta_prior: phi.map(|phi| phi.dot(&xp)),
@@ -850,9 +837,7 @@ impl KneelogFuser {
             xf: self.x,
             pf: self.p,
             innovation,
-            gain_prev: None,
-        };
-        (rec, pp)
+        }
     }
 
     /// Reshapes the direction of the frames in the dead zone that just ended: the frames since
@@ -1161,12 +1146,16 @@ impl SmootherJob {
         }
         for i in (0..n - 1).rev() {
             let (cur, next) = (held[i], held[i + 1]);
-            // A = I: G = Pf(k) Pp(k+1)^-1; a singular Pp (nothing moved) passes through.
-            if let Some(g) = &next.gain_prev {
-                // The prior of k+1 is x-(k+1) = xf(k), P-(k+1) = Pf(k) + q_rate dt (forward_step).
-                let dp = ps - (cur.pf + self.q_rate * next.dt_q);
+            // The prior of k+1 is x-(k+1) = xf(k), P-(k+1) = Pf(k) + q_rate dt, the same
+            // expression as in forward_step (so bit-identical). A = I: G = Pf(k) Pp(k+1)^-1,
+            // computed here on the smoother's thread, not held per frame: 400 bytes less per
+            // held frame and less work on the fusing thread, for a solve per frame and pass.
+            // A singular Pp (nothing moved) passes through.
+            let pp = cur.pf + self.q_rate * next.dt_q;
+            if let Some(g) = rts_gain(&cur.pf, &pp) {
+                let dp = ps - pp;
                 xs = cur.xf + g * (xs - cur.xf);
-                ps = add_sandwich(&cur.pf, g, &dp);
+                ps = add_sandwich(&cur.pf, &g, &dp);
             } else {
                 xs = cur.xf;
                 ps = cur.pf;
