@@ -302,6 +302,15 @@ impl Runner {
         let report = self.scratch.join(".bench-exec.json");
         let out_file = self.scratch.join(".bench-exec.stdout");
         let _ = std::fs::remove_file(&report);
+        // Every pass starts without the previous pass's dirty pages: otherwise the kernel
+        // writes a fused file back while the next pass (often the floor) is being timed,
+        // which moved single figures by 20-30 % on our machines. Outside the timing; a
+        // system without `sync` just skips it.
+        let _ = Command::new("sync")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
         let out = Command::new(&self.exe)
             .arg("bench-exec")
             .arg("--report")
