@@ -80,10 +80,13 @@ impl BackgroundFile {
             .try_recv()
             .unwrap_or_else(|_| Vec::with_capacity(BUF_BYTES));
         let full = std::mem::replace(&mut self.buf, next);
-        let sent = self.tx.as_ref().map(|tx| tx.send(full));
-        match sent {
+        self.send(full)
+    }
+
+    /// Queues one buffer; when the thread has stopped, its own error says why.
+    fn send(&mut self, b: Vec<u8>) -> io::Result<()> {
+        match self.tx.as_ref().map(|tx| tx.send(b)) {
             Some(Ok(())) => Ok(()),
-            // The thread stopped: its own error says why.
             _ => Err(self.stop().err().unwrap_or_else(|| {
                 io::Error::other("the writing thread stopped before the end of the file")
             })),
@@ -120,13 +123,7 @@ impl Write for BackgroundFile {
             self.hand_over()?;
         }
         if b.len() >= BUF_BYTES {
-            let sent = self.tx.as_ref().map(|tx| tx.send(b.to_vec()));
-            return match sent {
-                Some(Ok(())) => Ok(b.len()),
-                _ => Err(self.stop().err().unwrap_or_else(|| {
-                    io::Error::other("the writing thread stopped before the end of the file")
-                })),
-            };
+            return self.send(b.to_vec()).map(|()| b.len());
         }
         self.buf.extend_from_slice(b);
         Ok(b.len())
