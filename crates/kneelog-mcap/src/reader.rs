@@ -465,7 +465,9 @@ impl SessionReader {
     fn read_summary(&mut self, summary: &[u8], base: u64) -> Result<bool> {
         let mut stats = None;
         let mut channels = Vec::new();
-        let mut chunk_indexes = Vec::new();
+        // Each chunk index becomes its compact block at once: a day-long file has ~90 k of
+        // them, and their parsed form (a map per chunk) held all at once was ~25 MB.
+        let mut chunk_blocks = Vec::new();
         let mut attachment_indexes = 0u64;
         for rec in parse::Records::new(summary, base, "summary") {
             let (opcode, pos, body) = rec?;
@@ -476,7 +478,26 @@ impl SessionReader {
                     self.add_schema(s);
                 }
                 op::CHANNEL => channels.push((parse::channel(body, off)?, off)),
-                op::CHUNK_INDEX => chunk_indexes.push(parse::chunk_index(body, off)?),
+                op::CHUNK_INDEX => {
+                    let ci = parse::chunk_index(body, off)?;
+                    chunk_blocks.push(Block {
+                        start_ns: ci.message_start_time,
+                        end_ns: ci.message_end_time,
+                        offset: ci.chunk_start_offset,
+                        length: ci.chunk_length,
+                        kind: BlockKind::Chunk,
+                        channels: if ci.message_index_offsets.is_empty() {
+                            None
+                        } else {
+                            Some(ci.message_index_offsets.keys().copied().collect())
+                        },
+                        index_len: if ci.message_index_offsets.is_empty() {
+                            0
+                        } else {
+                            ci.message_index_length
+                        },
+                    });
+                }
                 op::ATTACHMENT_INDEX => {
                     let a = parse::attachment_index(body, off)?;
                     attachment_indexes += 1;
@@ -513,7 +534,7 @@ impl SessionReader {
             return Ok(false);
         };
         self.summary_message_count = Some(st.message_count);
-        let complete = chunk_indexes.len() as u64 == u64::from(st.chunk_count)
+        let complete = chunk_blocks.len() as u64 == u64::from(st.chunk_count)
             && self.schemas.len() == usize::from(st.schema_count)
             && self.channels.len() as u64 == u64::from(st.channel_count)
             && self.metadata.len() as u64 == u64::from(st.metadata_count)
@@ -522,26 +543,8 @@ impl SessionReader {
         if !complete {
             return Ok(false);
         }
-        self.chunk_count = chunk_indexes.len() as u64;
-        for ci in chunk_indexes {
-            self.blocks.push(Block {
-                start_ns: ci.message_start_time,
-                end_ns: ci.message_end_time,
-                offset: ci.chunk_start_offset,
-                length: ci.chunk_length,
-                kind: BlockKind::Chunk,
-                channels: if ci.message_index_offsets.is_empty() {
-                    None
-                } else {
-                    Some(ci.message_index_offsets.keys().copied().collect())
-                },
-                index_len: if ci.message_index_offsets.is_empty() {
-                    0
-                } else {
-                    ci.message_index_length
-                },
-            });
-        }
+        self.chunk_count = chunk_blocks.len() as u64;
+        self.blocks.append(&mut chunk_blocks);
         Ok(true)
     }
 

@@ -41,16 +41,33 @@ struct ChannelDef {
     metadata: BTreeMap<String, String>,
 }
 
+/// One chunk's Chunk Index entry, kept until the summary. Compact, because a day-long
+/// fuse holds ~100 k of them: its message-index offsets live in the writer's flat
+/// `index_channels` / `index_positions` arrays (`first..first + count`), not in a vector
+/// per chunk (which cost ~100 bytes of heap and allocator overhead per chunk).
 struct ChunkIndexRec {
     start: u64,
     end: u64,
     offset: u64,
     length: u64,
-    index_offsets: Vec<(u16, u64)>,
     index_length: u64,
-    compression: &'static str,
     compressed_size: u64,
     uncompressed_size: u64,
+    first: u32,
+    count: u16,
+    /// Index into [`COMPRESSIONS`].
+    compression: u8,
+}
+
+/// The chunk compressions a Chunk Index can name, by [`ChunkIndexRec::compression`].
+const COMPRESSIONS: [&str; 3] = ["", "zstd", "lz4"];
+
+/// The [`COMPRESSIONS`] index of `name` (`None`: one this writer cannot copy).
+fn compression_code(name: &str) -> Option<u8> {
+    COMPRESSIONS
+        .iter()
+        .position(|c| *c == name)
+        .map(|i| i as u8)
 }
 
 struct AttachmentIndexRec {
@@ -188,6 +205,10 @@ pub struct McapWriter<W: Write> {
     bg: Option<Background>,
     rec: Vec<u8>,
     chunk_indexes: Vec<ChunkIndexRec>,
+    /// Channel ids of every chunk's message indexes, in chunk order (see [`ChunkIndexRec`]).
+    index_channels: Vec<u16>,
+    /// File offsets of those message indexes, parallel to `index_channels`.
+    index_positions: Vec<u64>,
     attachment_indexes: Vec<AttachmentIndexRec>,
     metadata_indexes: Vec<MetadataIndexRec>,
     summary: CoreSummary,
@@ -266,10 +287,12 @@ fn message_index_records(
     b: &mut Vec<u8>,
     base: u64,
     index: &[(u16, Vec<(u64, u64)>)],
-    offsets: &mut Vec<(u16, u64)>,
+    channels: &mut Vec<u16>,
+    positions: &mut Vec<u64>,
 ) {
     for (ch, entries) in index {
-        offsets.push((*ch, base + b.len() as u64));
+        channels.push(*ch);
+        positions.push(base + b.len() as u64);
         let at = begin(b, MESSAGE_INDEX);
         put_u16(b, *ch);
         put_u32(b, (entries.len() * 16) as u32);
@@ -278,6 +301,36 @@ fn message_index_records(
             put_u64(b, *o);
         }
         end(b, at);
+    }
+}
+
+/// Bytes of summary [`McapWriter::finish`] builds before writing them out.
+const SUMMARY_PIECE: usize = 64 * 1024;
+
+/// The summary section as [`McapWriter::finish`] writes it: the unwritten tail, what went
+/// out before it, and the running summary CRC of what went out.
+struct SummaryOut {
+    buf: Vec<u8>,
+    flushed: u64,
+    crc: crc32fast::Hasher,
+}
+
+impl SummaryOut {
+    /// Summary bytes so far, written or not.
+    fn len(&self) -> u64 {
+        self.flushed + self.buf.len() as u64
+    }
+
+    /// Writes the tail out once it is a piece long (whole records only: callers call this
+    /// between records).
+    fn piece<W: Write>(&mut self, w: &mut McapWriter<W>) -> Result<()> {
+        if self.buf.len() >= SUMMARY_PIECE {
+            self.crc.update(&self.buf);
+            w.emit(&self.buf)?;
+            self.flushed += self.buf.len() as u64;
+            self.buf.clear();
+        }
+        Ok(())
     }
 }
 
@@ -320,6 +373,8 @@ impl<W: Write> McapWriter<W> {
             bg: None,
             rec: Vec::with_capacity(4096),
             chunk_indexes: Vec::new(),
+            index_channels: Vec::new(),
+            index_positions: Vec::new(),
             attachment_indexes: Vec::new(),
             metadata_indexes: Vec::new(),
             summary: CoreSummary::default(),
@@ -700,7 +755,7 @@ impl<W: Write> McapWriter<W> {
             chunk_length,
             bounds,
             index,
-            name,
+            compression_code(name).unwrap_or(0),
             payload.len() as u64,
             raw_len,
         )
@@ -770,29 +825,45 @@ impl<W: Write> McapWriter<W> {
         chunk_length: u64,
         bounds: (u64, u64),
         index: &[(u16, Vec<(u64, u64)>)],
-        compression: &'static str,
+        compression: u8,
         compressed_size: u64,
         uncompressed_size: u64,
     ) -> Result<()> {
-        let mut offsets = Vec::with_capacity(index.len());
         let base = self.pos;
+        let first = self.index_channels.len();
+        let (Ok(first32), Ok(count)) = (u32::try_from(first), u16::try_from(index.len())) else {
+            return Err(Error::InvalidOption(
+                "too many message indexes for one file (over 4 G)".into(),
+            ));
+        };
         let mut b = std::mem::take(&mut self.rec);
         b.clear();
-        message_index_records(&mut b, base, index, &mut offsets);
+        message_index_records(
+            &mut b,
+            base,
+            index,
+            &mut self.index_channels,
+            &mut self.index_positions,
+        );
         let r = self.emit(&b);
         let index_length = b.len() as u64;
         self.rec = b;
-        r?;
+        if let Err(e) = r {
+            self.index_channels.truncate(first);
+            self.index_positions.truncate(first);
+            return Err(e);
+        }
         self.chunk_indexes.push(ChunkIndexRec {
             start: bounds.0,
             end: bounds.1,
             offset: chunk_offset,
             length: chunk_length,
-            index_offsets: offsets,
             index_length,
-            compression,
             compressed_size,
             uncompressed_size,
+            first: first32,
+            count,
+            compression,
         });
         self.summary.chunks += 1;
         self.note_messages(index, bounds);
@@ -864,16 +935,11 @@ impl<W: Write> McapWriter<W> {
             }
         }
         let h = chunk.header();
-        let compression: &'static str = match h.compression.as_str() {
-            "" => "",
-            "zstd" => "zstd",
-            "lz4" => "lz4",
-            other => {
-                return Err(Error::UnsupportedCompression {
-                    offset: chunk.offset(),
-                    compression: other.to_string(),
-                });
-            }
+        let Some(compression) = compression_code(&h.compression) else {
+            return Err(Error::UnsupportedCompression {
+                offset: chunk.offset(),
+                compression: h.compression.clone(),
+            });
         };
         let offset = self.pos;
         self.emit(chunk.record())?;
@@ -977,92 +1043,116 @@ impl<W: Write> McapWriter<W> {
         end(&mut b, at);
         self.emit(&b)?;
         let start = self.pos;
-        let mut s = Vec::with_capacity(4096 + 64 * self.chunk_indexes.len());
+        // The summary goes out in pieces of ~64 KiB (its CRC taken as it goes): a day-long
+        // fuse's chunk indexes alone are ~16 MB, which built whole (and grown by doubling)
+        // was the largest allocation of the run.
+        let mut out = SummaryOut {
+            buf: Vec::with_capacity(SUMMARY_PIECE + 4096),
+            flushed: 0,
+            crc: crc32fast::Hasher::new(),
+        };
         let mut groups: Vec<(u8, u64, u64)> = Vec::new();
-        let mut group = |s: &Vec<u8>, opcode: u8, from: usize| {
-            if s.len() > from {
-                groups.push((opcode, start + from as u64, (s.len() - from) as u64));
+        let group = |groups: &mut Vec<(u8, u64, u64)>, out: &SummaryOut, opcode: u8, from: u64| {
+            if out.len() > from {
+                groups.push((opcode, start + from, out.len() - from));
             }
         };
-        let g = s.len();
+        let g = out.len();
         for (id, sc) in &self.schemas {
-            schema_record(&mut s, *id, sc)?;
+            schema_record(&mut out.buf, *id, sc)?;
         }
-        group(&s, op::SCHEMA, g);
-        let g = s.len();
+        group(&mut groups, &out, op::SCHEMA, g);
+        let g = out.len();
         for (id, c) in &self.channels {
-            channel_record(&mut s, *id, c)?;
+            channel_record(&mut out.buf, *id, c)?;
         }
-        group(&s, op::CHANNEL, g);
-        let g = s.len();
-        let st = &self.summary;
-        let (t0, t1) = st.time_range_ns.unwrap_or((0, 0));
-        let at = begin(&mut s, op::STATISTICS);
-        put_u64(&mut s, st.messages);
-        put_u16(&mut s, self.schemas.len() as u16);
-        put_u32(&mut s, self.channels.len() as u32);
-        put_u32(&mut s, st.attachments as u32);
-        put_u32(&mut s, st.metadata as u32);
-        put_u32(&mut s, st.chunks as u32);
-        put_u64(&mut s, t0);
-        put_u64(&mut s, t1);
-        put_u16_u64_map(&mut s, st.channel_message_counts.iter());
-        end(&mut s, at);
-        group(&s, op::STATISTICS, g);
-        let g = s.len();
-        for ci in &self.chunk_indexes {
-            let at = begin(&mut s, op::CHUNK_INDEX);
-            put_u64(&mut s, ci.start);
-            put_u64(&mut s, ci.end);
-            put_u64(&mut s, ci.offset);
-            put_u64(&mut s, ci.length);
-            put_u16_u64_map(&mut s, ci.index_offsets.iter().map(|(k, v)| (k, v)));
-            put_u64(&mut s, ci.index_length);
-            put_str(&mut s, ci.compression)?;
-            put_u64(&mut s, ci.compressed_size);
-            put_u64(&mut s, ci.uncompressed_size);
-            end(&mut s, at);
+        group(&mut groups, &out, op::CHANNEL, g);
+        let g = out.len();
+        {
+            let s = &mut out.buf;
+            let st = &self.summary;
+            let (t0, t1) = st.time_range_ns.unwrap_or((0, 0));
+            let at = begin(s, op::STATISTICS);
+            put_u64(s, st.messages);
+            put_u16(s, self.schemas.len() as u16);
+            put_u32(s, self.channels.len() as u32);
+            put_u32(s, st.attachments as u32);
+            put_u32(s, st.metadata as u32);
+            put_u32(s, st.chunks as u32);
+            put_u64(s, t0);
+            put_u64(s, t1);
+            put_u16_u64_map(s, st.channel_message_counts.iter());
+            end(s, at);
         }
-        group(&s, op::CHUNK_INDEX, g);
-        let g = s.len();
+        out.piece(&mut self)?;
+        group(&mut groups, &out, op::STATISTICS, g);
+        let g = out.len();
+        for i in 0..self.chunk_indexes.len() {
+            let ci = &self.chunk_indexes[i];
+            let s = &mut out.buf;
+            let at = begin(s, op::CHUNK_INDEX);
+            put_u64(s, ci.start);
+            put_u64(s, ci.end);
+            put_u64(s, ci.offset);
+            put_u64(s, ci.length);
+            let range = ci.first as usize..ci.first as usize + usize::from(ci.count);
+            put_u16_u64_map(
+                s,
+                self.index_channels[range.clone()]
+                    .iter()
+                    .zip(&self.index_positions[range]),
+            );
+            put_u64(s, ci.index_length);
+            put_str(s, COMPRESSIONS[usize::from(ci.compression)])?;
+            put_u64(s, ci.compressed_size);
+            put_u64(s, ci.uncompressed_size);
+            end(s, at);
+            out.piece(&mut self)?;
+        }
+        group(&mut groups, &out, op::CHUNK_INDEX, g);
+        let g = out.len();
         for ai in &self.attachment_indexes {
-            let at = begin(&mut s, op::ATTACHMENT_INDEX);
-            put_u64(&mut s, ai.offset);
-            put_u64(&mut s, ai.length);
-            put_u64(&mut s, ai.log_time);
-            put_u64(&mut s, ai.create_time);
-            put_u64(&mut s, ai.data_size);
-            put_str(&mut s, &ai.name)?;
-            put_str(&mut s, &ai.media_type)?;
-            end(&mut s, at);
+            let s = &mut out.buf;
+            let at = begin(s, op::ATTACHMENT_INDEX);
+            put_u64(s, ai.offset);
+            put_u64(s, ai.length);
+            put_u64(s, ai.log_time);
+            put_u64(s, ai.create_time);
+            put_u64(s, ai.data_size);
+            put_str(s, &ai.name)?;
+            put_str(s, &ai.media_type)?;
+            end(s, at);
         }
-        group(&s, op::ATTACHMENT_INDEX, g);
-        let g = s.len();
+        group(&mut groups, &out, op::ATTACHMENT_INDEX, g);
+        let g = out.len();
         for mi in &self.metadata_indexes {
-            let at = begin(&mut s, op::METADATA_INDEX);
-            put_u64(&mut s, mi.offset);
-            put_u64(&mut s, mi.length);
-            put_str(&mut s, &mi.name)?;
-            end(&mut s, at);
+            let s = &mut out.buf;
+            let at = begin(s, op::METADATA_INDEX);
+            put_u64(s, mi.offset);
+            put_u64(s, mi.length);
+            put_str(s, &mi.name)?;
+            end(s, at);
         }
-        group(&s, op::METADATA_INDEX, g);
-        let summary_offset_start = start + s.len() as u64;
+        group(&mut groups, &out, op::METADATA_INDEX, g);
+        let summary_offset_start = start + out.len();
+        let s = &mut out.buf;
         for (opcode, gs, gl) in groups {
-            let at = begin(&mut s, SUMMARY_OFFSET);
+            let at = begin(s, SUMMARY_OFFSET);
             s.push(opcode);
-            put_u64(&mut s, gs);
-            put_u64(&mut s, gl);
-            end(&mut s, at);
+            put_u64(s, gs);
+            put_u64(s, gl);
+            end(s, at);
         }
         // The summary CRC covers the footer's opcode, length and both offsets.
         s.push(op::FOOTER);
-        put_u64(&mut s, 20);
-        put_u64(&mut s, start);
-        put_u64(&mut s, summary_offset_start);
-        let summary_crc = crc32fast::hash(&s);
-        put_u32(&mut s, summary_crc);
-        s.extend_from_slice(MAGIC);
-        self.emit(&s)?;
+        put_u64(s, 20);
+        put_u64(s, start);
+        put_u64(s, summary_offset_start);
+        out.crc.update(&out.buf);
+        let summary_crc = out.crc.clone().finalize();
+        put_u32(&mut out.buf, summary_crc);
+        out.buf.extend_from_slice(MAGIC);
+        self.emit(&out.buf)?;
         self.w.flush()?;
         Ok((self.w, self.summary))
     }

@@ -297,6 +297,28 @@ fn core_files_read_back_through_every_reader() {
 }
 
 #[test]
+fn a_summary_of_many_pieces_is_whole_and_verifies() {
+    // 10 ms chunks: ~2000 chunk indexes, a summary of ~220 kB, which the writer sends out
+    // in 64 KiB pieces with a running CRC (and the chunk indexes' offsets come from its
+    // flat arrays).
+    let d = tempfile::tempdir().expect("tmp");
+    let opts = WriterOptions {
+        chunk_duration_ns: 10 * MS,
+        ..WriterOptions::default()
+    };
+    let bytes = write_session(opts, 20);
+    let footer = mcap::read::footer(&bytes).expect("footer");
+    let summary_len = bytes.len() as u64 - footer.summary_start;
+    assert!(summary_len > 2 * 64 * 1024, "summary {summary_len} bytes");
+    check_structure(&bytes);
+    let p = save(d.path(), "many.mcap", &bytes);
+    let r = SessionReader::open(&p).expect("open");
+    assert_eq!(r.mode(), ReadMode::Indexed);
+    assert!(r.chunk_count() >= 1900, "chunks: {}", r.chunk_count());
+    assert_eq!(ours(&r), sorted_by_time(theirs(&bytes)));
+}
+
+#[test]
 fn chunk_iteration_gives_every_message_once_in_file_order() {
     let d = tempfile::tempdir().expect("tmp");
     let bytes = write_session(WriterOptions::default(), 5);
