@@ -17,6 +17,7 @@ mod info;
 mod parse;
 mod reader;
 mod sample;
+mod wire;
 mod writer;
 
 pub mod copy;

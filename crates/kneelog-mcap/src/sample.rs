@@ -11,6 +11,7 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::reader::{ChannelSpec, Filter, MessageIter, RawMessage, SessionReader};
 use crate::topics;
+use crate::wire;
 
 /// Which leg segment a sensor is on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
@@ -314,7 +315,8 @@ impl<'a> From<&'a RawMessage> for Parts<'a> {
     }
 }
 
-fn decode<M: SchemaMessage>(m: &Parts<'_>) -> Result<M> {
+/// Refuses a channel whose schema is not `M`'s.
+fn check_schema<M: SchemaMessage>(m: &Parts<'_>) -> Result<()> {
     let ch = &m.channel;
     if ch.schema_name != M::FULL_NAME || ch.message_encoding != kneelog_schema::MESSAGE_ENCODING {
         return Err(Error::UnknownSchema {
@@ -324,6 +326,27 @@ fn decode<M: SchemaMessage>(m: &Parts<'_>) -> Result<M> {
             expected: M::FULL_NAME.to_string(),
         });
     }
+    Ok(())
+}
+
+/// Decodes with `fast` (the [`crate::wire`] fast path) when it understands the bytes, else
+/// with prost into `M` and `slow`: the same value either way, and prost's error when the
+/// bytes are bad.
+fn decode_with<M: SchemaMessage, T>(
+    m: &Parts<'_>,
+    fast: impl FnOnce(&[u8]) -> Option<T>,
+    slow: impl FnOnce(M) -> T,
+) -> Result<T> {
+    check_schema::<M>(m)?;
+    match fast(m.data) {
+        Some(v) => Ok(v),
+        None => decode::<M>(m).map(slow),
+    }
+}
+
+fn decode<M: SchemaMessage>(m: &Parts<'_>) -> Result<M> {
+    check_schema::<M>(m)?;
+    let ch = &m.channel;
     M::decode(m.data).map_err(|source| Error::Decode {
         topic: ch.topic.clone(),
         log_time_ns: m.log_time_ns,
@@ -356,7 +379,13 @@ fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
     };
     let s = match topic {
         topics::GONIOMETER => {
-            let g: GoniometerSample = decode(m)?;
+            let g = decode_with(m, wire::goniometer, |g: GoniometerSample| {
+                wire::Goniometer {
+                    timestamp: g.timestamp,
+                    delta_r: g.delta_r,
+                    sequence: g.sequence,
+                }
+            })?;
             Sample::Goniometer {
                 t_ns: time_of(g.timestamp.as_ref(), m.log_time_ns),
                 delta_r: g.delta_r,
@@ -364,36 +393,50 @@ fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
             }
         }
         topics::THIGH_ACCEL | topics::SHANK_ACCEL => {
-            let a: Acceleration = decode(m)?;
+            let a = decode_with(m, wire::vector, |a: Acceleration| wire::Vector {
+                timestamp: a.timestamp,
+                v: [a.x, a.y, a.z],
+                sequence: a.sequence,
+            })?;
             Sample::Accel {
                 segment: seg(topic),
                 t_ns: time_of(a.timestamp.as_ref(), m.log_time_ns),
-                v: [a.x, a.y, a.z],
+                v: a.v,
                 sequence: a.sequence,
             }
         }
         topics::THIGH_GYRO | topics::SHANK_GYRO => {
-            let a: AngularVelocity = decode(m)?;
+            let a = decode_with(m, wire::vector, |a: AngularVelocity| wire::Vector {
+                timestamp: a.timestamp,
+                v: [a.x, a.y, a.z],
+                sequence: a.sequence,
+            })?;
             Sample::Gyro {
                 segment: seg(topic),
                 t_ns: time_of(a.timestamp.as_ref(), m.log_time_ns),
-                v: [a.x, a.y, a.z],
+                v: a.v,
                 sequence: a.sequence,
             }
         }
         topics::THIGH_ORIENTATION | topics::SHANK_ORIENTATION => {
-            let f: FrameTransform = decode(m)?;
+            let f = decode_with(m, wire::transform, |f: FrameTransform| wire::Transform {
+                timestamp: f.timestamp,
+                rotation: f.rotation.map(|r| [r.w, r.x, r.y, r.z]),
+            })?;
             // A missing rotation is the identity in protobuf's default-value sense, but a
             // transform without one carries no orientation: treat it as non-finite data.
-            let q = f.rotation.map_or([f64::NAN; 4], |r| [r.w, r.x, r.y, r.z]);
             Sample::Orientation {
                 segment: seg(topic),
                 t_ns: time_of(f.timestamp.as_ref(), m.log_time_ns),
-                q,
+                q: f.rotation.unwrap_or([f64::NAN; 4]),
             }
         }
         topics::REFERENCE_KNEE_ANGLE | topics::TRUTH_KNEE_ANGLE => {
-            let k: KneeAngle = decode(m)?;
+            let k = decode_with(m, wire::angle, |k: KneeAngle| wire::Angle {
+                timestamp: k.timestamp,
+                degrees: k.degrees,
+                valid: k.valid,
+            })?;
             if !k.valid {
                 return Ok(Decoded::Invalid);
             }
