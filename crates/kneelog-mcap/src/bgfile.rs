@@ -20,9 +20,11 @@ const IN_FLIGHT: usize = 3;
 
 /// A file written on a background thread; see the module docs.
 ///
-/// `flush` hands the buffered bytes to the writing thread without waiting for them to
-/// reach the kernel, so a crash can lose what is in flight (about 2 MB): use it where a
-/// crash means redoing the job anyway (a fuse), not for recordings. Call
+/// `flush` does not hand a partly filled buffer over (the MCAP writer flushes after every
+/// chunk, and each hand-over wakes the writing thread: ~1500 wake-ups per fused hour,
+/// most of them for a few kB); bytes go in full buffers, and a crash can lose what is
+/// buffered or in flight (about 2.5 MB): use it where a crash means redoing the job anyway
+/// (a fuse), not for recordings. Call
 /// [`finish`](Self::finish) to wait for every byte and to see a write error; dropping the
 /// file without it still waits but can only discard an error.
 pub struct BackgroundFile {
@@ -129,9 +131,10 @@ impl Write for BackgroundFile {
         Ok(b.len())
     }
 
-    /// Hands the buffered bytes over without waiting for them (see the type's docs).
+    /// Does nothing: bytes go to the thread in full buffers and at `finish` (see the type's
+    /// docs); a write error of the thread still surfaces at the next hand-over.
     fn flush(&mut self) -> io::Result<()> {
-        self.hand_over()
+        Ok(())
     }
 }
 

@@ -122,7 +122,10 @@ struct InFlight {
 }
 
 /// The chunk-compressing thread (`WriterOptions::background_compression`): one job at a
-/// time, so memory stays at two chunks and the write order is the call order.
+/// time, so memory stays at two chunks. The compressed chunk is written when the next one
+/// is handed over (or at metadata, attachments, flush, finish), not at the next write:
+/// waiting at the next write (a copied chunk, usually at once) kept the caller idle for
+/// every compression, which made the thread useless.
 struct Background {
     jobs: Option<std::sync::mpsc::SyncSender<(Vec<u8>, Vec<u8>)>>,
     done: std::sync::mpsc::Receiver<Compressed>,
@@ -394,8 +397,8 @@ impl<W: Write> McapWriter<W> {
 
     /// Writes bytes of the data section (CRC and position tracked).
     fn emit(&mut self, b: &[u8]) -> Result<()> {
-        // A chunk still being compressed comes first: the file order is the call order.
-        self.settle()?;
+        // A chunk still being compressed is not waited for here: it is written at the next
+        // `settle` (see `Background`), always at the same point of the call sequence.
         if self.failed {
             return Err(Error::InvalidOption(
                 "the writer failed earlier; the file is incomplete".into(),
@@ -630,8 +633,13 @@ impl<W: Write> McapWriter<W> {
         if let Some(t0) = self.chunk.first_ns {
             // Either direction: a clock jump backwards cannot keep one chunk open forever.
             if log_time_ns.abs_diff(t0) >= self.opts.chunk_duration_ns {
-                // Flushed too, so a crash loses at most about one chunk duration of data.
-                self.flush()?;
+                // Flushed too, so a crash loses at most about one chunk duration of data;
+                // except with background compression, whose point is not to wait.
+                if self.opts.background_compression && self.opts.compression == Compression::Zstd {
+                    self.close_chunk()?;
+                } else {
+                    self.flush()?;
+                }
             } else if self.chunk.buf.len() as u64 > self.opts.chunk_size {
                 self.close_chunk()?;
             }
@@ -879,7 +887,6 @@ impl<W: Write> McapWriter<W> {
     /// records inside the chunk are registered under their ids when new, and a conflicting
     /// one is [`Error::ChannelConflict`]. A chunk without messages is skipped.
     pub fn copy_chunk(&mut self, chunk: &Chunk<'_>) -> Result<()> {
-        self.settle()?;
         // Definitions inside the chunk reach every reader of the output: register them
         // (before the chunk, in the data section) or refuse a conflicting one.
         for sc in &chunk.inner_schemas {

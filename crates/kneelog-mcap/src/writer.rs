@@ -40,9 +40,13 @@ pub struct WriterOptions {
     pub compression: Compression,
     /// MCAP header profile. Default empty (no well-known profile applies).
     pub profile: String,
-    /// Compress closed zstd chunks on a second thread while the next chunk fills (the
-    /// file's bytes are the same either way: the chunk is still written at its place in
-    /// the write order). Default off: one thread.
+    /// Compress closed zstd chunks on a second thread while the next chunk fills. A closed
+    /// chunk is written when the next one closes (or at a metadata, attachment, flush or
+    /// finish), so records written meanwhile (copied chunks, channel definitions) come
+    /// before it in the file: the bytes differ from one-thread compression but depend only
+    /// on the calls, never on timing. The duration rule then closes chunks without flushing,
+    /// so a crash can lose about two chunk durations instead of one. Default off: one
+    /// thread.
     pub background_compression: bool,
 }
 

@@ -291,6 +291,13 @@ struct Run {
     stderr: String,
 }
 
+/// The output file a pass names with `-o` or `--save`, if any.
+fn output_arg(args: &[OsString]) -> Option<&OsString> {
+    args.windows(2)
+        .find(|w| w[0] == "-o" || w[0] == "--save")
+        .map(|w| &w[1])
+}
+
 /// Runs commands under `bench-exec` in the scratch directory.
 struct Runner {
     exe: PathBuf,
@@ -302,6 +309,12 @@ impl Runner {
         let report = self.scratch.join(".bench-exec.json");
         let out_file = self.scratch.join(".bench-exec.stdout");
         let _ = std::fs::remove_file(&report);
+        // A pass's output from the previous run goes first (outside the timing): replacing
+        // a file truncates it, and the kernel's freeing of a fused hour's blocks took 40-100
+        // ms of the timed fuse on our machines, a cost of the benchmark, not of the pass.
+        if let Some(out) = output_arg(args) {
+            let _ = std::fs::remove_file(self.scratch.join(out));
+        }
         // Every pass starts without the previous pass's dirty pages: otherwise the kernel
         // writes a fused file back while the next pass (often the floor) is being timed,
         // which moved single figures by 20-30 % on our machines. Outside the timing; a
@@ -1135,6 +1148,17 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pass_output_is_found_after_o_or_save() {
+        let a = |v: &[&str]| v.iter().map(OsString::from).collect::<Vec<_>>();
+        let out = a(&["fuse", "raw.mcap", "-o", "fused.mcap"]);
+        assert_eq!(output_arg(&out), Some(&OsString::from("fused.mcap")));
+        let view = a(&["view", "f.mcap", "--save", "v.rrd"]);
+        assert_eq!(output_arg(&view), Some(&OsString::from("v.rrd")));
+        assert_eq!(output_arg(&a(&["doctor", "f.mcap"])), None);
+        assert_eq!(output_arg(&a(&["cat", "-o"])), None);
+    }
 
     #[test]
     fn medians_of_odd_and_even_counts() {
