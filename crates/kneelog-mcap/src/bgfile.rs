@@ -1,22 +1,112 @@
-//! A file whose writes happen on a thread of their own.
+//! A file whose writes happen on a thread of their own, bypassing the page cache where the
+//! system allows it.
 //!
 //! Why: on the machines kneelog is measured on, the kernel's copy of written bytes into the
-//! page cache costs ~1.6 s per GB once a file grows past a few hundred MB (a fused day is
-//! 5 GB: 8-13 s of system time). With a plain `BufWriter<File>` that time is spent on the
-//! thread that also fuses; here the caller only copies into a buffer, and full buffers go
-//! to the writing thread in order, so the file's bytes are exactly those written.
+//! page cache costs ~2 s of system time per GB once a file grows past a few hundred MB (a
+//! fused day is 5 GB: 8-13 s), plus the writeback threads' time; `dd` of 2 GB took 4.8 s
+//! of system time buffered and 0.3 s with `O_DIRECT` (1.2 s wall, 1.8 GB/s). So
+//! [`BackgroundFile::create`] opens the file with `O_DIRECT` on Linux and writes it in
+//! aligned 512 KiB blocks; where the file system refuses that (tmpfs, some network file
+//! systems) it writes through the page cache as before. Either way the caller only copies
+//! into a buffer, full buffers go to the writing thread in order, and the file's bytes are
+//! exactly those written.
 
 use std::fs::File;
 use std::io::{self, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 
-/// Bytes per hand-over to the writing thread.
+/// Bytes per hand-over to the writing thread (a multiple of [`ALIGN`]).
 const BUF_BYTES: usize = 512 * 1024;
+/// Alignment of direct writes: buffer address, length and file offset (4 KiB covers every
+/// common logical block size).
+const ALIGN: usize = 4096;
 /// Buffers queued for the thread (the caller blocks beyond this). With the one being
 /// written, the one filling and at most two kept for reuse: under 4 MB in all.
 const IN_FLIGHT: usize = 3;
+
+/// A buffer whose bytes start at an [`ALIGN`]ed address (found with `align_offset`, so no
+/// unsafe code): `v[off..off + len]` are the bytes.
+struct Block {
+    v: Vec<u8>,
+    off: usize,
+    len: usize,
+}
+
+impl Block {
+    fn new() -> Self {
+        let v = vec![0u8; BUF_BYTES + ALIGN];
+        let off = v.as_ptr().align_offset(ALIGN).min(ALIGN);
+        Self { v, off, len: 0 }
+    }
+
+    fn bytes(&self) -> &[u8] {
+        &self.v[self.off..self.off + self.len]
+    }
+
+    /// Appends as much of `b` as fits; how much that was.
+    fn fill(&mut self, b: &[u8]) -> usize {
+        let n = b.len().min(BUF_BYTES - self.len);
+        let at = self.off + self.len;
+        self.v[at..at + n].copy_from_slice(&b[..n]);
+        self.len += n;
+        n
+    }
+}
+
+/// Where the writing thread puts the blocks.
+enum Sink {
+    /// A file opened with `O_DIRECT`: whole aligned blocks; the last one is padded to
+    /// [`ALIGN`] and the file cut back to its length. `path` reopens it through the page
+    /// cache if a direct write is refused after all.
+    Direct { file: File, path: PathBuf, pos: u64 },
+    /// Any writer (a file opened normally, or a test's sink).
+    Plain(Box<dyn Write + Send>),
+}
+
+impl Sink {
+    fn write_block(&mut self, b: &mut Block, last: bool) -> io::Result<()> {
+        match self {
+            Sink::Plain(w) => w.write_all(b.bytes()),
+            Sink::Direct { file, path, pos } => {
+                let len = b.len;
+                // Only the last block may be short: pad it (zeros) to the alignment.
+                let padded = len.div_ceil(ALIGN) * ALIGN;
+                b.v[b.off + len..b.off + padded].fill(0);
+                let r = file.write_all(&b.v[b.off..b.off + padded]);
+                match r {
+                    Ok(()) => {
+                        *pos += len as u64;
+                        if padded != len {
+                            debug_assert!(last, "only the last block is short");
+                            file.set_len(*pos)?;
+                        }
+                        Ok(())
+                    }
+                    Err(e) if e.kind() == io::ErrorKind::InvalidInput => {
+                        // The file system took the open but not the write: go on through
+                        // the page cache from where the direct writes stopped.
+                        let mut f = std::fs::OpenOptions::new().write(true).open(&*path)?;
+                        f.set_len(*pos)?;
+                        io::Seek::seek(&mut f, io::SeekFrom::Start(*pos))?;
+                        f.write_all(b.bytes())?;
+                        *self = Sink::Plain(Box::new(f));
+                        Ok(())
+                    }
+                    Err(e) => Err(e),
+                }
+            }
+        }
+    }
+
+    fn finish(&mut self) -> io::Result<()> {
+        match self {
+            Sink::Plain(w) => w.flush(),
+            Sink::Direct { .. } => Ok(()),
+        }
+    }
+}
 
 /// A file written on a background thread; see the module docs.
 ///
@@ -24,70 +114,84 @@ const IN_FLIGHT: usize = 3;
 /// chunk, and each hand-over wakes the writing thread: ~1500 wake-ups per fused hour,
 /// most of them for a few kB); bytes go in full buffers, and a crash can lose what is
 /// buffered or in flight (about 2.5 MB): use it where a crash means redoing the job anyway
-/// (a fuse), not for recordings. Call
-/// [`finish`](Self::finish) to wait for every byte and to see a write error; dropping the
-/// file without it still waits but can only discard an error.
+/// (a fuse), not for recordings. Call [`finish`](Self::finish) to wait for every byte and
+/// to see a write error; dropping the file without it still waits but can only discard an
+/// error.
 pub struct BackgroundFile {
-    buf: Vec<u8>,
-    tx: Option<SyncSender<Vec<u8>>>,
-    recycled: Receiver<Vec<u8>>,
+    buf: Block,
+    tx: Option<SyncSender<(Block, bool)>>,
+    recycled: Receiver<Block>,
     handle: Option<JoinHandle<io::Result<()>>>,
+    direct: bool,
 }
 
 impl std::fmt::Debug for BackgroundFile {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("BackgroundFile")
-            .field("buffered", &self.buf.len())
+            .field("buffered", &self.buf.len)
+            .field("direct", &self.direct)
             .finish_non_exhaustive()
     }
 }
 
 impl BackgroundFile {
-    /// Creates (truncates) `path` and starts its writing thread.
+    /// Creates (truncates) `path` and starts its writing thread; with `O_DIRECT` where the
+    /// system and file system allow it (see the module docs).
     pub fn create(path: &Path) -> io::Result<Self> {
-        Self::new(File::create(path)?)
+        match open_direct(path) {
+            Some(file) => Self::start(Sink::Direct {
+                file,
+                path: path.to_path_buf(),
+                pos: 0,
+            }),
+            None => Self::start(Sink::Plain(Box::new(File::create(path)?))),
+        }
     }
 
-    /// Writes `sink` on a new thread (any `Write + Send`; a file in practice).
-    pub fn new<S: Write + Send + 'static>(mut sink: S) -> io::Result<Self> {
-        let (tx, rx) = sync_channel::<Vec<u8>>(IN_FLIGHT);
-        let (back_tx, recycled) = sync_channel::<Vec<u8>>(2);
+    /// Writes `sink` on a new thread (any `Write + Send`; a file in practice), through
+    /// whatever buffering `sink` has.
+    pub fn new<S: Write + Send + 'static>(sink: S) -> io::Result<Self> {
+        Self::start(Sink::Plain(Box::new(sink)))
+    }
+
+    /// True when the bytes bypass the page cache (`O_DIRECT`).
+    pub fn is_direct(&self) -> bool {
+        self.direct
+    }
+
+    fn start(mut sink: Sink) -> io::Result<Self> {
+        let direct = matches!(sink, Sink::Direct { .. });
+        let (tx, rx) = sync_channel::<(Block, bool)>(IN_FLIGHT);
+        let (back_tx, recycled) = sync_channel::<Block>(2);
         let handle = std::thread::Builder::new()
             .name("kneelog-write".into())
             .spawn(move || -> io::Result<()> {
-                for mut b in rx {
-                    sink.write_all(&b)?;
-                    b.clear();
+                for (mut b, last) in rx {
+                    sink.write_block(&mut b, last)?;
+                    b.len = 0;
                     // A full return queue only means the caller has enough buffers.
                     let _ = back_tx.try_send(b);
                 }
-                sink.flush()
+                sink.finish()
             })?;
         Ok(Self {
-            buf: Vec::with_capacity(BUF_BYTES),
+            buf: Block::new(),
             tx: Some(tx),
             recycled,
             handle: Some(handle),
+            direct,
         })
     }
 
     /// Hands the buffered bytes to the writing thread (blocks only while `IN_FLIGHT`
-    /// buffers are queued).
-    fn hand_over(&mut self) -> io::Result<()> {
-        if self.buf.is_empty() {
+    /// buffers are queued); `last` marks the file's final, possibly short, block.
+    fn hand_over(&mut self, last: bool) -> io::Result<()> {
+        if self.buf.len == 0 {
             return Ok(());
         }
-        let next = self
-            .recycled
-            .try_recv()
-            .unwrap_or_else(|_| Vec::with_capacity(BUF_BYTES));
+        let next = self.recycled.try_recv().unwrap_or_else(|_| Block::new());
         let full = std::mem::replace(&mut self.buf, next);
-        self.send(full)
-    }
-
-    /// Queues one buffer; when the thread has stopped, its own error says why.
-    fn send(&mut self, b: Vec<u8>) -> io::Result<()> {
-        match self.tx.as_ref().map(|tx| tx.send(b)) {
+        match self.tx.as_ref().map(|tx| tx.send((full, last))) {
             Some(Ok(())) => Ok(()),
             _ => Err(self.stop().err().unwrap_or_else(|| {
                 io::Error::other("the writing thread stopped before the end of the file")
@@ -109,9 +213,31 @@ impl BackgroundFile {
     /// Writes what is buffered, waits until the thread has written every byte and returns
     /// the first write error, if any.
     pub fn finish(mut self) -> io::Result<()> {
-        self.hand_over()?;
+        self.hand_over(true)?;
         self.stop()
     }
+}
+
+/// `path` created (truncated) with `O_DIRECT`, or `None` where that is not available.
+#[cfg(target_os = "linux")]
+fn open_direct(path: &Path) -> Option<File> {
+    use std::os::unix::fs::OpenOptionsExt;
+    if std::env::var_os("KNEELOG_NO_DIRECT_IO").is_some() {
+        return None;
+    }
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .custom_flags(libc::O_DIRECT)
+        .open(path)
+        .ok()
+}
+
+/// `O_DIRECT` is used on Linux only.
+#[cfg(not(target_os = "linux"))]
+fn open_direct(_path: &Path) -> Option<File> {
+    None
 }
 
 impl Write for BackgroundFile {
@@ -121,13 +247,14 @@ impl Write for BackgroundFile {
                 "the file was finished or its writer failed",
             ));
         }
-        if self.buf.len() + b.len() > BUF_BYTES {
-            self.hand_over()?;
+        // Every block but the last is exactly BUF_BYTES: direct writes need whole blocks.
+        let mut done = 0;
+        while done < b.len() {
+            done += self.buf.fill(&b[done..]);
+            if self.buf.len == BUF_BYTES {
+                self.hand_over(false)?;
+            }
         }
-        if b.len() >= BUF_BYTES {
-            return self.send(b.to_vec()).map(|()| b.len());
-        }
-        self.buf.extend_from_slice(b);
         Ok(b.len())
     }
 
@@ -141,7 +268,7 @@ impl Write for BackgroundFile {
 impl Drop for BackgroundFile {
     fn drop(&mut self) {
         // Without `finish` an error has nowhere to go; the bytes are still written.
-        let _ = self.hand_over();
+        let _ = self.hand_over(true);
         let _ = self.stop();
     }
 }
@@ -241,14 +368,41 @@ mod tests {
 
     #[test]
     fn a_file_on_disk_gets_every_byte() {
+        // Direct I/O where the temporary directory's file system allows it (then the last
+        // block is padded and cut back), through the page cache otherwise: same bytes.
         let d = std::env::temp_dir().join(format!("kneelog-bgfile-{}", std::process::id()));
         std::fs::create_dir_all(&d).expect("dir");
-        let p = d.join("out.bin");
-        let mut f = BackgroundFile::create(&p).expect("create");
-        let b = pattern(3 * BUF_BYTES + 123, 7);
-        f.write_all(&b).expect("write");
-        f.finish().expect("finish");
-        assert_eq!(std::fs::read(&p).expect("read"), b);
+        for (k, n) in [
+            0,
+            1,
+            ALIGN - 1,
+            ALIGN,
+            BUF_BYTES,
+            BUF_BYTES + 1,
+            3 * BUF_BYTES + 123,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let p = d.join(format!("out{k}.bin"));
+            let mut f = BackgroundFile::create(&p).expect("create");
+            let b = pattern(n, k as u8);
+            // Odd write sizes, so blocks fill across writes.
+            for part in b.chunks(7777) {
+                f.write_all(part).expect("write");
+            }
+            f.finish().expect("finish");
+            assert_eq!(std::fs::read(&p).expect("read"), b, "{n} bytes");
+            // An existing file is truncated, not overwritten in place.
+            let mut f = BackgroundFile::create(&p).expect("create again");
+            f.write_all(&b[..n / 2]).expect("write");
+            f.finish().expect("finish");
+            assert_eq!(
+                std::fs::read(&p).expect("read"),
+                &b[..n / 2],
+                "{n} bytes, again"
+            );
+        }
         let _ = std::fs::remove_dir_all(&d);
     }
 }
