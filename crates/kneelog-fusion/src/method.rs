@@ -1051,7 +1051,7 @@ impl KneelogFuser {
     fn smooth_and_emit(&mut self, flush: bool, out: &mut Vec<FusedFrame>) {
         if !self.cfg.smoother {
             for f in self.cur.drain(..) {
-                out.push(emit(&f, &f.xf, &f.pf));
+                out.push(emit(&f, &f.xf, &cov_block(&f.pf)));
             }
             return;
         }
@@ -1135,14 +1135,17 @@ impl SmootherJob {
             .collect();
         let n = held.len();
         let count = self.count.min(n);
-        let mut out = Vec::with_capacity(count);
+        // The backward pass keeps only what the output needs (the state and the (c1, c2)
+        // block of its covariance, 88 bytes), in reverse order; the frames (~400 bytes) are
+        // then built once, in order, instead of being pushed backwards and reversed.
+        let mut smoothed: Vec<(StateVector, [[f64; 2]; 2])> = Vec::with_capacity(count);
         let Some(last) = held.last() else {
-            return out;
+            return Vec::new();
         };
         let mut xs = last.xf;
         let mut ps = last.pf;
         if n - 1 < count {
-            out.push(emit(last, &xs, &ps));
+            smoothed.push((xs, cov_block(&ps)));
         }
         for i in (0..n - 1).rev() {
             let (cur, next) = (held[i], held[i + 1]);
@@ -1161,11 +1164,14 @@ impl SmootherJob {
                 ps = cur.pf;
             }
             if i < count {
-                out.push(emit(cur, &xs, &ps));
+                smoothed.push((xs, cov_block(&ps)));
             }
         }
-        out.reverse();
-        out
+        held[..count]
+            .iter()
+            .zip(smoothed.iter().rev())
+            .map(|(f, (x, p))| emit(f, x, p))
+            .collect()
     }
 }
 
@@ -1348,14 +1354,19 @@ pub fn add_sandwich(base: &StateMatrix, g: &StateMatrix, d: &StateMatrix) -> Sta
     out
 }
 
-fn emit(f: &Filtered, x: &StateVector, p: &StateMatrix) -> FusedFrame {
+/// The (c1, c2) block of a state covariance: what a fused frame reports.
+fn cov_block(p: &StateMatrix) -> [[f64; 2]; 2] {
+    [[p[(0, 0)], p[(0, 1)]], [p[(1, 0)], p[(1, 1)]]]
+}
+
+fn emit(f: &Filtered, x: &StateVector, p: &[[f64; 2]; 2]) -> FusedFrame {
     let mut o = f.base;
     o.theta_hy_deg = f.phi.map(|phi| phi.dot(x));
     o.theta_prior_deg = f.theta_prior;
     o.calibration = CalibrationState {
         c1: x[0],
         c2: x[1],
-        p: [[p[(0, 0)], p[(0, 1)]], [p[(1, 0)], p[(1, 1)]]],
+        p: *p,
     };
     o.innovation = f.innovation;
     o

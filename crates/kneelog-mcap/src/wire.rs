@@ -38,7 +38,19 @@ impl<'a> Cur<'a> {
     }
 
     /// A varint of at most 10 bytes whose 10th byte is 0 or 1 (what prost accepts).
+    #[inline]
     fn varint(&mut self) -> Option<u64> {
+        // Keys and small values are one byte: most varints of a message.
+        let first = *self.b.get(self.pos)?;
+        if first < 0x80 {
+            self.pos += 1;
+            return Some(u64::from(first));
+        }
+        self.varint_long()
+    }
+
+    /// [`varint`](Self::varint) past its one-byte case.
+    fn varint_long(&mut self) -> Option<u64> {
         let mut v = 0u64;
         for i in 0..10 {
             let byte = *self.b.get(self.pos)?;
