@@ -28,9 +28,27 @@ fn fuse_is_byte_identical_and_refusing_replaces_derived_channels() {
     let c = dir.path().join("c.refused.mcap");
     sim(3, &raw);
     kneelog_ok(&["fuse", p(&raw), "-o", p(&a)]);
-    kneelog_ok(&["fuse", p(&raw), "-o", p(&b)]);
+    // The second run through the page cache (the first writes with O_DIRECT where the
+    // temporary directory's file system allows it): the same bytes either way.
+    let out = std::process::Command::new(kneelog_tests::kneelog_bin())
+        .args(["fuse", p(&raw), "-o", p(&b)])
+        .env("KNEELOG_NO_DIRECT_IO", "1")
+        .output()
+        .expect("spawn kneelog");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let (ab, bb) = (std::fs::read(&a).expect("a"), std::fs::read(&b).expect("b"));
     assert!(ab == bb, "two fuse runs differ");
+    // Over an existing, longer file (truncated first).
+    std::fs::write(&b, vec![7u8; ab.len() + 12345]).expect("junk");
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&b)]);
+    assert!(
+        std::fs::read(&b).expect("b") == ab,
+        "fusing over a longer file differs"
+    );
 
     // Fusing the fused file: same channels and counts, not doubled.
     kneelog_ok(&["fuse", p(&a), "-o", p(&c)]);

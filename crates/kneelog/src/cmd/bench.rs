@@ -1121,7 +1121,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             "runs": args.runs,
             "python": python,
             "python_long_runs": args.python_long_runs,
-            "threads": "one per pass, except fuse: read-ahead, fusing, smoothing, chunk-compressing and hashing threads (CPU s column)",
+            "threads": "one per pass, except fuse: read-ahead, fusing, smoothing, chunk-compressing, writing and hashing threads (CPU s column)",
             "scratch_dir": scratch,
             "regenerate": format!(
                 "kneelog bench --hours {} --runs {} --out {} --markdown FILE",
