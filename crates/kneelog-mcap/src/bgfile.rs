@@ -366,6 +366,47 @@ mod tests {
         }
     }
 
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_refused_direct_write_goes_on_through_the_page_cache() {
+        // A misaligned block makes a direct write fail with EINVAL (as a file system that
+        // takes the open but not the write would); the sink reopens the file and goes on
+        // from where the direct writes stopped. Skipped where O_DIRECT cannot be opened.
+        let d = std::env::temp_dir().join(format!("kneelog-bgfile-einval-{}", std::process::id()));
+        std::fs::create_dir_all(&d).expect("dir");
+        let p = d.join("out.bin");
+        let Some(file) = open_direct(&p) else {
+            let _ = std::fs::remove_dir_all(&d);
+            return;
+        };
+        let mut sink = super::Sink::Direct {
+            file,
+            path: p.clone(),
+            pos: 0,
+        };
+        let first = pattern(BUF_BYTES, 1);
+        let mut b = Block::new();
+        b.fill(&first);
+        sink.write_block(&mut b, false)
+            .expect("aligned direct write");
+        assert!(matches!(sink, super::Sink::Direct { .. }));
+        let second = pattern(1000, 2);
+        let mut b = Block::new();
+        b.off += 1;
+        b.fill(&second);
+        sink.write_block(&mut b, true)
+            .expect("write after the fallback");
+        if matches!(sink, super::Sink::Direct { .. }) {
+            // A file system that does not check alignment: nothing to fall back from.
+            eprintln!("misaligned direct write accepted here: the fallback is not exercised");
+        }
+        sink.finish().expect("finish");
+        let mut want = first;
+        want.extend_from_slice(&second);
+        assert_eq!(std::fs::read(&p).expect("read"), want);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
     #[test]
     fn a_file_on_disk_gets_every_byte() {
         // Direct I/O where the temporary directory's file system allows it (then the last
