@@ -1156,7 +1156,7 @@ impl<W: Write> McapWriter<W> {
         put_u64(s, start);
         put_u64(s, summary_offset_start);
         out.crc.update(&out.buf);
-        let summary_crc = out.crc.clone().finalize();
+        let summary_crc = out.crc.finalize();
         put_u32(&mut out.buf, summary_crc);
         out.buf.extend_from_slice(MAGIC);
         self.emit(&out.buf)?;
