@@ -77,11 +77,11 @@ fn demo_fuses_five_subjects_and_the_fused_angle_beats_the_goniometer() {
         hy < 0.6 * g && hy < 0.5 * acc,
         "means hy {hy:.2} g {g:.2} acc {acc:.2}"
     );
-    // The default method (kneelog) against the paper's own result (1.96) and our last
-    // measurement (1.28; docs/fusion.md), with room for platform floating-point noise.
+    // The default method (kneelog, with the pocket gyros) against our last measurement
+    // (1.07; docs/fusion.md) and the paper's own result (1.96).
     assert!(
-        hy < 1.45,
-        "mean fused RMSE {hy:.2} deg regressed (measured 1.28, the paper 1.96)"
+        hy < 1.14,
+        "mean fused RMSE {hy:.2} deg regressed (measured 1.07, the paper 1.96)"
     );
     // Nominal calibration error of the textile goniometer, as in the paper (5.15).
     assert!((3.5..7.0).contains(&g), "goniometer mean {g:.2}");
@@ -93,6 +93,63 @@ fn demo_fuses_five_subjects_and_the_fused_angle_beats_the_goniometer() {
             assert!(after < before, "{s}: mis_S {before} -> {after}");
         }
     }
+    // Issue 10's targets against the paper's method re-run on the same raw sessions: at most
+    // half its mean RMSE, no subject-trial worse, fast flexion under 2 degrees.
+    let mut paper_files = Vec::new();
+    for s in 1..=5 {
+        let fused = out.join(format!("S{s}.paper.mcap"));
+        kneelog_ok(&[
+            "fuse",
+            "--method",
+            "tognetti2015",
+            out.join(format!("S{s}.raw.mcap")).to_str().expect("utf-8"),
+            "-o",
+            fused.to_str().expect("utf-8"),
+        ]);
+        paper_files.push(fused.to_str().expect("utf-8").to_string());
+    }
+    let mut args = vec!["eval", "--json"];
+    args.extend(paper_files.iter().map(String::as_str));
+    let paper: serde_json::Value = serde_json::from_str(&kneelog_ok(&args)).expect("json");
+    let paper_hy = get(&paper, &["mean", "hy"]);
+    println!("mean RMSE vs theta_r: kneelog {hy:.3}, tognetti2015 {paper_hy:.3}");
+    assert!(
+        hy <= 0.5 * paper_hy,
+        "kneelog {hy:.3} vs tognetti2015 {paper_hy:.3}"
+    );
+    let trials = |v: &serde_json::Value| -> Vec<(String, String, f64)> {
+        let mut t = Vec::new();
+        for s in v["sessions"].as_array().expect("sessions") {
+            for tr in s["trials"].as_array().expect("trials") {
+                t.push((
+                    s["subject"].as_str().expect("subject").to_string(),
+                    tr["name"].as_str().expect("name").to_string(),
+                    get(tr, &["reference", "hy"]),
+                ));
+            }
+        }
+        t
+    };
+    let (ours, theirs) = (trials(&v), trials(&paper));
+    assert_eq!(ours.len(), 30);
+    for (a, b) in ours.iter().zip(&theirs) {
+        assert_eq!((&a.0, &a.1), (&b.0, &b.1));
+        assert!(
+            a.2 < b.2,
+            "{} {}: kneelog {:.2} vs paper {:.2}",
+            a.0,
+            a.1,
+            a.2,
+            b.2
+        );
+    }
+    let fast: Vec<f64> = ours
+        .iter()
+        .filter(|t| t.1 == "fast_flexion")
+        .map(|t| t.2)
+        .collect();
+    let fast_mean = fast.iter().sum::<f64>() / fast.len() as f64;
+    assert!(fast_mean < 2.0, "fast flexion {fast_mean:.2}");
 }
 
 #[test]

@@ -1,7 +1,8 @@
 //! `--method kneelog`: fusion beyond the paper (docs/fusion.md, "Beyond the paper").
 //!
-//! Three additions on top of the paper's error-state filter, all using only the band's own
-//! sensors (goniometer + two accelerometers):
+//! Four additions on top of the paper's error-state filter; the first three use only the
+//! band's own sensors (goniometer + two accelerometers), the fourth the pocket gyroscopes
+//! where they are recorded:
 //!
 //! 1. A richer goniometer model, linear in its coefficients:
 //!    `theta = c1 dR + c2 + h s + k hp + a nl`, with `s` the direction of motion of the
@@ -18,6 +19,9 @@
 //!    memory stays bounded (at most `lag_s + 2 block_s` of frames are held). Its backward
 //!    passes run on a thread of their own while the forward filter goes on; a pass's frames
 //!    are taken at the next pass, so what comes out, and when, never depends on timing.
+//! 4. The knee rate from the two gyroscopes, `z . (R2 g2) - z . (R1 g1)`, observed as the
+//!    model's rate over each step, `(pi/180) (phi_k - phi_(k-1)) . x / dt` (`gyro_rate`).
+//!    Without gyro channels the output is exactly the band-only method's.
 //!
 //! Frames come out with a delay (about `lag_s + 2 block_s`, plus `play_lookahead_frames`), in
 //! input order, each carrying its own `t_ns`; [`KneelogFuser::finish`] flushes the rest.
@@ -171,6 +175,19 @@ pub struct KneelogParams {
     pub lag_s: f64,
     /// Frames emitted per smoother pass, s of data.
     pub block_s: f64,
+    /// Observe the knee's flexion rate from the pocket gyroscopes where both are recorded.
+    pub gyro_rate: bool,
+    /// Noise of the gyro knee-rate observation, rad/s (it also covers the model's own error
+    /// in the rate, which is far larger than the gyros' noise).
+    pub gyro_rate_sd_rad_s: f64,
+    /// Gyro rate observations whose innovation exceeds this many sigma are skipped.
+    pub gyro_rate_gate_sigma: f64,
+    /// Estimate the lag of the gyros behind the goniometer (a clock offset between them).
+    pub gyro_lag_estimate: bool,
+    /// Lag assumed at the start (and throughout without the estimate), s.
+    pub gyro_lag_initial_s: f64,
+    /// Largest lag the estimate may reach, either sign, s.
+    pub gyro_lag_max_s: f64,
 }
 
 impl Default for KneelogParams {
@@ -210,6 +227,12 @@ impl Default for KneelogParams {
             smoother: true,
             lag_s: 60.0,
             block_s: 90.0,
+            gyro_rate: true,
+            gyro_rate_sd_rad_s: 0.2,
+            gyro_rate_gate_sigma: 5.0,
+            gyro_lag_estimate: true,
+            gyro_lag_initial_s: 0.0,
+            gyro_lag_max_s: 0.05,
         }
     }
 }
@@ -217,7 +240,14 @@ impl Default for KneelogParams {
 impl KneelogParams {
     /// Checks ranges (called by [`Params::validate`]).
     pub fn validate(&self) -> Result<(), ParamsError> {
-        let checks: [(&'static str, f64, bool); 26] = [
+        let checks: [(&'static str, f64, bool); 29] = [
+            ("kneelog.gyro_rate_sd_rad_s", self.gyro_rate_sd_rad_s, true),
+            ("kneelog.gyro_lag_max_s", self.gyro_lag_max_s, false),
+            (
+                "kneelog.gyro_rate_gate_sigma",
+                self.gyro_rate_gate_sigma,
+                true,
+            ),
             ("kneelog.play_band_deg", self.play_band_deg, false),
             ("kneelog.play_shape_exp", self.play_shape_exp, true),
             (
@@ -296,6 +326,14 @@ impl KneelogParams {
                 });
             }
         }
+        let within = self.gyro_lag_initial_s.abs() <= self.gyro_lag_max_s;
+        if !within {
+            return Err(ParamsError::Invalid {
+                field: "kneelog.gyro_lag_initial_s",
+                value: self.gyro_lag_initial_s,
+                reason: "must be finite and within +-gyro_lag_max_s",
+            });
+        }
         Ok(())
     }
 }
@@ -332,6 +370,36 @@ pub fn observation_matrix(
 ) -> SMatrix<f64, 2, N_STATES> {
     let g = dr21_dtheta(theta_prior_deg * DEG) * eta1;
     Vector2::new(g.x, g.y) * DEG * phi.transpose()
+}
+
+/// Half width (frames) of the reading's local fit that the gyro rate observation uses at
+/// least: a difference of raw readings (0.3 deg of noise per sample) is noise at 100 Hz.
+pub const RATE_READING_HALF_FRAMES: usize = 10;
+
+/// Prior information of the gyro-lag estimate, (rad/s^2)^2: about 40 frames of walking, so
+/// the first strides cannot throw it to its limit.
+pub const LAG_PRIOR_INFO: f64 = 1.0e5;
+
+/// Knee flexion rate (rad/s) from the two gyroscopes (raw sensor frames, rad/s) and the
+/// sensor-to-segment rotations: `z . (R2 g2) - z . (R1 g1)`. The shank frame is the thigh
+/// frame turned by theta about their common z, so the z components of the two segments'
+/// angular velocities differ by exactly theta_dot; `None` if a value is not finite.
+pub fn gyro_knee_rate(
+    thigh: &Matrix3<f64>,
+    shank: &Matrix3<f64>,
+    gyro_thigh: [f64; 3],
+    gyro_shank: [f64; 3],
+) -> Option<f64> {
+    let w1 = thigh * Vector3::from(gyro_thigh);
+    let w2 = shank * Vector3::from(gyro_shank);
+    Some(w2.z - w1.z).filter(|v| v.is_finite())
+}
+
+/// Observation row of the knee rate (rad/s) over one step: with the coefficients constant
+/// over the step, `theta_dot = (phi_k - phi_(k-1)) . x / dt` (deg/s), so `H = (pi/180)
+/// (phi_k - phi_(k-1)) / dt`. Linear in `x`, like the accelerometer observation.
+pub fn rate_observation(phi: &StateVector, phi_prev: &StateVector, dt_s: f64) -> StateVector {
+    (phi - phi_prev) * (DEG / dt_s)
 }
 
 /// Rotational acceleration at a sensor a lever arm `l` from the knee predicted from the
@@ -456,6 +524,8 @@ struct Pending {
     direction: f64,
     /// Frame counter, to stop a dead-zone scan at the previous reversal.
     seq: u64,
+    /// Knee flexion rate from the two gyroscopes (segment z), rad/s.
+    gyro_rate: Option<f64>,
 }
 
 /// A forward-filtered frame waiting for the smoother.
@@ -487,6 +557,10 @@ pub struct KneelogStats {
     pub smoother_passes: u64,
     /// Most frames held at once (the memory bound in frames).
     pub max_buffered: usize,
+    /// Gyro knee-rate updates applied.
+    pub gyro_updates: u64,
+    /// Gyro knee-rate observations skipped by their gate.
+    pub gyro_gated: u64,
 }
 
 /// The kneelog fusion: paper front end (alignment, baselines, health) + extended goniometer
@@ -510,8 +584,16 @@ pub struct KneelogFuser {
     pending: VecDeque<Pending>,
     next: usize,
     last_phi: Option<(u64, StateVector)>,
+    /// Gyro knee rate of the most recently filtered frame (time, rad/s).
+    last_gyro: Option<(u64, f64)>,
+    /// Estimated lag of the gyros behind the goniometer, s, and the information behind it
+    /// (sum of the squared rate derivatives used), (rad/s^2)^2.
+    gyro_lag_s: f64,
+    lag_info: f64,
     /// Weights of the two local fits (smoothed reading, derivatives), reused at a steady rate.
-    fitters: [std::cell::RefCell<LocalFitter>; 2],
+    fitters: [std::cell::RefCell<LocalFitter>; 3],
+    /// Regressor of the rate observation at the most recently filtered frame (time, phi).
+    last_rate_phi: Option<(u64, StateVector)>,
     /// Held frames: segments closed at each smoother pass (shared with the pass running on
     /// the smoother's thread), the first `skip` frames of the first one already emitted...
     segs: VecDeque<Arc<Vec<Filtered>>>,
@@ -588,7 +670,11 @@ impl KneelogFuser {
             pending: VecDeque::new(),
             next: 0,
             last_phi: None,
+            last_gyro: None,
+            gyro_lag_s: k.gyro_lag_initial_s,
+            lag_info: 0.0,
             fitters: Default::default(),
+            last_rate_phi: None,
             segs: VecDeque::new(),
             skip: 0,
             cur: Vec::new(),
@@ -637,6 +723,11 @@ impl KneelogFuser {
             .map(|(_, p)| p.into())
     }
 
+    /// Estimated lag of the gyros behind the goniometer, s (`None` without gyro updates).
+    pub fn gyro_lag_s(&self) -> Option<f64> {
+        (self.stats.gyro_updates > 0).then_some(self.gyro_lag_s)
+    }
+
     /// Current forward-filter state (c1, c2, h, k, a).
     pub fn forward_state(&self) -> StateVector {
         self.x
@@ -657,12 +748,22 @@ impl KneelogFuser {
             flip = self.track_direction(y);
         }
         self.seq += 1;
+        // The front end has just aligned this frame's accelerometers; its rotations are the
+        // ones in force for this frame (a re-alignment applies from the next push on).
+        let gyro_rate = match (self.cfg.gyro_rate, f.gyro_thigh, f.gyro_shank) {
+            (true, Some(g1), Some(g2)) => {
+                let (r1, r2) = self.inner.alignment();
+                gyro_knee_rate(&r1, &r2, g1, g2)
+            }
+            _ => None,
+        };
         self.pending.push_back(Pending {
             base,
             delta_r: f.delta_r,
             out_of_order: base.flags.out_of_order,
             direction: self.direction,
             seq: self.seq,
+            gyro_rate,
         });
         if let Some((old, extremum)) = flip {
             if self.cfg.play_transition {
@@ -676,6 +777,9 @@ impl KneelogFuser {
             .max(self.cfg.smooth_reading_half_frames);
         if self.cfg.play_transition {
             look = look.max(self.cfg.play_lookahead_frames);
+        }
+        if self.cfg.gyro_rate {
+            look = look.max(RATE_READING_HALF_FRAMES);
         }
         while self.pending.len() > self.next + look {
             self.process_next(out);
@@ -736,6 +840,40 @@ impl KneelogFuser {
         self.fitters[fitter].borrow_mut().fit(&pts[..n])
     }
 
+    /// The gyro knee rate `lag_s` after pending[idx]'s time (gyros late by `lag_s` show the
+    /// knee's rate then), linear between the buffered frames that bracket it; `None` outside
+    /// the buffer (the look-back is `deriv_half_frames`, the look-ahead at least 10 frames).
+    fn gyro_at(&self, idx: usize, lag_s: f64) -> Option<f64> {
+        let t0 = self.pending.get(idx)?.base.t_ns;
+        let at = |j: usize| -> Option<(f64, f64)> {
+            let p = self.pending.get(j)?;
+            let w = p.gyro_rate.filter(|_| !p.out_of_order)?;
+            Some((p.base.t_ns.wrapping_sub(t0) as i64 as f64 * 1e-9, w))
+        };
+        let (mut j, step) = if lag_s >= 0.0 {
+            (idx, 1isize)
+        } else {
+            (idx, -1)
+        };
+        let mut a = at(j)?;
+        loop {
+            if (a.0 - lag_s).abs() <= f64::EPSILON * 16.0 {
+                return Some(a.1);
+            }
+            let next = j.checked_add_signed(step)?;
+            let b = at(next)?;
+            let (lo, hi) = if step > 0 { (a, b) } else { (b, a) };
+            if hi.0 > lo.0 && lo.0 <= lag_s && lag_s <= hi.0 {
+                let u = (lag_s - lo.0) / (hi.0 - lo.0);
+                return Some(lo.1 + u * (hi.1 - lo.1));
+            }
+            if (step > 0 && b.0 > lag_s) || (step < 0 && b.0 < lag_s) {
+                return None;
+            }
+            (j, a) = (next, b);
+        }
+    }
+
     /// The resistance reading at pending[idx] from a local quadratic fit over its neighbours.
     fn smoothed_reading(&self, idx: usize) -> Option<f64> {
         self.fit_around(0, idx, self.cfg.smooth_reading_half_frames, |r| r)
@@ -758,10 +896,20 @@ impl KneelogFuser {
         let Some(mut c) = self.pending.get(idx).cloned() else {
             return;
         };
+        let rate_reading = match (c.gyro_rate, self.cfg.smooth_reading_half_frames) {
+            (None, _) => None,
+            (Some(_), h) if h >= RATE_READING_HALF_FRAMES => None,
+            (Some(_), _) => self
+                .fit_around(2, idx, RATE_READING_HALF_FRAMES, |r| r)
+                .map(|(a, _, _)| a),
+        };
         if self.cfg.smooth_reading_half_frames > 0 {
             c.delta_r = self.smoothed_reading(idx).unwrap_or(c.delta_r);
         }
-        let rec = self.forward_step(&c, rate, accel);
+        if c.gyro_rate.is_some() {
+            c.gyro_rate = self.gyro_at(idx, self.gyro_lag_s);
+        }
+        let rec = self.forward_step(&c, rate, accel, rate_reading);
         self.cur.push(rec);
         if self.cur.len() >= SEGMENT_FRAMES {
             self.close_segment();
@@ -775,7 +923,15 @@ impl KneelogFuser {
     }
 
     /// One forward step; returns the filtered frame.
-    fn forward_step(&mut self, c: &Pending, rate: f64, accel: f64) -> Filtered {
+    /// `rate_reading`: the reading for the rate observation's regressor when the model's own
+    /// reading is smoothed less than [`RATE_READING_HALF_FRAMES`].
+    fn forward_step(
+        &mut self,
+        c: &Pending,
+        rate: f64,
+        accel: f64,
+        rate_reading: Option<f64>,
+    ) -> Filtered {
         let base = c.base;
         let mut dt_q = 0.0;
         if !c.out_of_order {
@@ -828,6 +984,40 @@ impl KneelogFuser {
                 accel,
             ));
         }
+        let rate_phi = phi.map(|mut p| {
+            p[0] = rate_reading.unwrap_or(p[0]);
+            p
+        });
+        if let (Some(phi), Some((tl, pl)), Some(w), false) =
+            (rate_phi, self.last_rate_phi, c.gyro_rate, c.out_of_order)
+        {
+            let dt = base.t_ns.saturating_sub(tl) as f64 * 1e-9;
+            // Over a gap the difference of the readings is no longer a rate, and a sign that
+            // jumps (a dead zone too short to reshape, or `play_transition = false`) would
+            // claim a turn of 2h within one step.
+            if dt > 0.0 && dt <= self.max_dt_s && (phi[2] - pl[2]).abs() < 1.0 {
+                // The difference of phi is the mean rate over the step: compare it with the
+                // mean of the gyro rates at its two ends.
+                let prev = self.last_gyro.filter(|(t, _)| *t == tl).map(|(_, wl)| wl);
+                let wdot = prev.map_or(0.0, |wl| (w - wl) / dt);
+                let w = prev.map_or(w, |wl| 0.5 * (w + wl));
+                let h = rate_observation(&phi, &pl, dt);
+                // Gyros late by `lag` read w(t) = theta_dot(t - lag) ~ theta_dot - lag w_dot;
+                // the innovation left after the update then regresses on w_dot with slope
+                // (lag_est - lag): a scalar recursive least-squares step moves the estimate.
+                if let Some(e) = self.gyro_update(&h, w)
+                    && self.cfg.gyro_lag_estimate
+                {
+                    self.lag_info += wdot * wdot;
+                    let max = self.cfg.gyro_lag_max_s;
+                    self.gyro_lag_s = (self.gyro_lag_s
+                        - wdot * e / (self.lag_info + LAG_PRIOR_INFO))
+                        .clamp(-max, max);
+                }
+            }
+        }
+        self.last_gyro = c.gyro_rate.map(|w| (base.t_ns, w));
+        self.last_rate_phi = rate_phi.map(|p| (base.t_ns, p));
         self.last_phi = phi.map(|p| (base.t_ns, p));
         Filtered {
             base,
@@ -917,6 +1107,29 @@ impl KneelogFuser {
             self.extremum = y;
         }
         None
+    }
+
+    /// Scalar update with the gyro knee rate `w` (rad/s) observed as `h . x`; the covariance
+    /// update is the rank-one `P - P h h^T P / s` (optimal gain), symmetrised.
+    /// Returns the innovation after the update (`None`: not applied).
+    fn gyro_update(&mut self, h: &StateVector, w: f64) -> Option<f64> {
+        let ph = self.p * h;
+        let r = self.cfg.gyro_rate_sd_rad_s * self.cfg.gyro_rate_sd_rad_s;
+        let s = h.dot(&ph) + r;
+        let innov = w - h.dot(&self.x);
+        if !(s.is_finite() && s > 0.0 && innov.is_finite()) {
+            return None;
+        }
+        if innov * innov > self.cfg.gyro_rate_gate_sigma.powi(2) * s {
+            self.stats.gyro_gated += 1;
+            return None;
+        }
+        let kg = ph / s;
+        self.x += kg * innov;
+        let p = self.p - kg * ph.transpose();
+        self.p = (p + p.transpose()) * 0.5;
+        self.stats.gyro_updates += 1;
+        Some(w - h.dot(&self.x))
     }
 
     fn measurement_update(
@@ -1439,6 +1652,14 @@ impl MethodFuser {
         match self {
             MethodFuser::Tognetti2015(x) => x.set_alignment(thigh, shank),
             MethodFuser::Kneelog(x) => x.set_alignment(thigh, shank),
+        }
+    }
+
+    /// Estimated lag of the gyros behind the goniometer, s (kneelog with gyro updates only).
+    pub fn gyro_lag_s(&self) -> Option<f64> {
+        match self {
+            MethodFuser::Tognetti2015(_) => None,
+            MethodFuser::Kneelog(x) => x.gyro_lag_s(),
         }
     }
 

@@ -3,6 +3,12 @@
 //!
 //! `cargo run --release -p kneelog --example method_eval -- [params.toml] s1.raw.mcap ...`
 //! (a `.toml` argument replaces the default parameters of both methods).
+//!
+//! Diagnostics (environment): `DECOMP`, `ORACLE` (`=truth`), `TRACE`, `STATE` (see
+//! docs/fusion.md); robustness of the gyro rate: `GYRO_BIAS_DEG_S=B` (extra shank gyro bias
+//! on every axis and a 3 % thigh gyro scale error), `GYRO_LAG_FRAMES=K` (gyro samples K
+//! frames late), `LAGEST` (print the estimated gyro lag); `ORACLE_BIAS` removes the
+//! simulator's true accelerometer bias and scale (an upper bound for a bias calibration).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -105,7 +111,67 @@ fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
         .filter_map(|e| window_of(&e.label).map(|w| (e.label.clone(), w.0, w.1)))
         .collect();
     trials.sort_by_key(|t| t.1);
-    let (frames, truth) = all_frames(&reader)?;
+    let (mut frames, truth) = all_frames(&reader)?;
+    if let Some(b) = std::env::var("GYRO_BIAS_DEG_S")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+    {
+        // Robustness check: a worse pocket gyro (extra bias on every shank axis, plus a 3 %
+        // scale error on the thigh).
+        for f in &mut frames {
+            if let Some(g) = &mut f.gyro_shank {
+                for v in g.iter_mut() {
+                    *v += b.to_radians();
+                }
+            }
+            if let Some(g) = &mut f.gyro_thigh {
+                for v in g.iter_mut() {
+                    *v *= 1.03;
+                }
+            }
+        }
+    }
+    if let Some(k) = std::env::var("GYRO_LAG_FRAMES")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+    {
+        // Robustness check: gyros k frames late against the goniometer (a clock offset).
+        let g: Vec<_> = frames
+            .iter()
+            .map(|f| (f.gyro_thigh, f.gyro_shank))
+            .collect();
+        for (i, f) in frames.iter_mut().enumerate() {
+            (f.gyro_thigh, f.gyro_shank) = g[i.saturating_sub(k)];
+        }
+    }
+    if std::env::var("ORACLE_BIAS").is_ok() {
+        // Diagnostic upper bound: remove the simulator's true accelerometer bias and scale.
+        let tm = reader
+            .metadata_record(meta::TRUTH)?
+            .context("no truth metadata")?;
+        let vec3 = |k: &str| -> anyhow::Result<[f64; 3]> {
+            let v: Vec<f64> = tm
+                .get(k)
+                .context("truth key")?
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()?;
+            Ok([v[0], v[1], v[2]])
+        };
+        let (bt, st) = (vec3("thigh_accel_bias_m_s2")?, vec3("thigh_accel_scale")?);
+        let (bs, ss) = (vec3("shank_accel_bias_m_s2")?, vec3("shank_accel_scale")?);
+        let fix = |a: &mut Option<[f64; 3]>, b: [f64; 3], s: [f64; 3]| {
+            if let Some(a) = a {
+                for i in 0..3 {
+                    a[i] = (a[i] - b[i]) / s[i];
+                }
+            }
+        };
+        for f in &mut frames {
+            fix(&mut f.acc_thigh, bt, st);
+            fix(&mut f.acc_shank, bs, ss);
+        }
+    }
     let sw = window_of("static_stand").context("static window")?;
     let fw = window_of("calibration_flexions").context("flexion window")?;
     let in_w = |w: (u64, u64)| -> Vec<SensorFrame> {
@@ -153,6 +219,13 @@ fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
             }
         }
         fuser.finish(&mut out);
+        if let (MethodFuser::Kneelog(k), true) = (&fuser, std::env::var("LAGEST").is_ok()) {
+            eprintln!(
+                "{}: gyro lag {:.1} ms",
+                path.display(),
+                k.gyro_lag_s().unwrap_or(f64::NAN) * 1e3
+            );
+        }
         if let (MethodFuser::Kneelog(k), true) = (&fuser, std::env::var("STATE").is_ok()) {
             let x = k.forward_state();
             let truth = reader

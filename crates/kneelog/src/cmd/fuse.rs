@@ -686,6 +686,10 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         sink.health(&mut w, &h)?;
     }
     summary.gated = fuser.fuser.gated();
+    if let Some(lag) = fuser.fuser.gyro_lag_s() {
+        // Engineers debugging a band read the clock offset between gyros and goniometer here.
+        fusion_meta.insert("gyro_lag_ms".into(), format!("{:.2}", lag * 1e3));
+    }
     let input_sha = input_sha
         .join()
         .map_err(|_| anyhow::anyhow!("internal: the hashing thread panicked"))??;
