@@ -376,6 +376,10 @@ pub fn observation_matrix(
 /// least: a difference of raw readings (0.3 deg of noise per sample) is noise at 100 Hz.
 pub const RATE_READING_HALF_FRAMES: usize = 10;
 
+/// Most frames kept behind (and, beyond the look-ahead, waited for ahead of) the one being
+/// filtered, for reading gyros early or late by up to `gyro_lag_max_s`.
+const MAX_GYRO_LOOKBACK_FRAMES: usize = 256;
+
 /// Prior information of the gyro-lag estimate, (rad/s^2)^2: about 40 frames of walking, so
 /// the first strides cannot throw it to its limit.
 pub const LAG_PRIOR_INFO: f64 = 1.0e5;
@@ -590,7 +594,8 @@ pub struct KneelogFuser {
     /// (sum of the squared rate derivatives used), (rad/s^2)^2.
     gyro_lag_s: f64,
     lag_info: f64,
-    /// Weights of the two local fits (smoothed reading, derivatives), reused at a steady rate.
+    /// Weights of the local fits (smoothed reading, derivatives, the rate observation's
+    /// reading), reused at a steady rate.
     fitters: [std::cell::RefCell<LocalFitter>; 3],
     /// Regressor of the rate observation at the most recently filtered frame (time, phi).
     last_rate_phi: Option<(u64, StateVector)>,
@@ -781,7 +786,7 @@ impl KneelogFuser {
         if self.cfg.gyro_rate {
             look = look.max(RATE_READING_HALF_FRAMES);
         }
-        while self.pending.len() > self.next + look {
+        while self.pending.len() > self.next + look && self.lookahead_covers_gyro_lag(look) {
             self.process_next(out);
         }
         self.track_buffer();
@@ -840,9 +845,23 @@ impl KneelogFuser {
         self.fitters[fitter].borrow_mut().fit(&pts[..n])
     }
 
+    /// Whether the frames after pending[next] reach `gyro_lag_max_s` ahead of it, so late gyros
+    /// can be read (`gyro_at`); always true without the gyro rate, and past a frame-count cap
+    /// (stalled timestamps never advance).
+    fn lookahead_covers_gyro_lag(&self, look: usize) -> bool {
+        if !self.cfg.gyro_rate || self.pending.len() > self.next + look + MAX_GYRO_LOOKBACK_FRAMES {
+            return true;
+        }
+        let keep_ns = (self.cfg.gyro_lag_max_s * 1e9).ceil() as u64;
+        match (self.pending.get(self.next), self.pending.back()) {
+            (Some(now), Some(last)) => now.base.t_ns.saturating_add(keep_ns) <= last.base.t_ns,
+            _ => true,
+        }
+    }
+
     /// The gyro knee rate `lag_s` after pending[idx]'s time (gyros late by `lag_s` show the
     /// knee's rate then), linear between the buffered frames that bracket it; `None` outside
-    /// the buffer (the look-back is `deriv_half_frames`, the look-ahead at least 10 frames).
+    /// the buffer (the look-back covers `gyro_lag_max_s`, the look-ahead at least 10 frames).
     fn gyro_at(&self, idx: usize, lag_s: f64) -> Option<f64> {
         let t0 = self.pending.get(idx)?.base.t_ns;
         let at = |j: usize| -> Option<(f64, f64)> {
@@ -915,9 +934,28 @@ impl KneelogFuser {
             self.close_segment();
         }
         self.next += 1;
-        if self.next > self.cfg.deriv_half_frames {
-            self.pending.pop_front();
-            self.next -= 1;
+        if !self.cfg.gyro_rate {
+            if self.next > self.cfg.deriv_half_frames {
+                self.pending.pop_front();
+                self.next -= 1;
+            }
+        } else {
+            // Gyros early by up to `gyro_lag_max_s` are read that far back (`gyro_at`): keep
+            // the frames that cover it, within a frame-count cap (stalled timestamps never age).
+            let keep_ns = (self.cfg.gyro_lag_max_s * 1e9).ceil() as u64;
+            while self.next > self.cfg.deriv_half_frames {
+                let covered = match (self.pending.get(1), self.pending.get(self.next)) {
+                    (Some(second), Some(now)) => {
+                        second.base.t_ns.saturating_add(keep_ns) <= now.base.t_ns
+                    }
+                    _ => true,
+                };
+                if !covered && self.next <= MAX_GYRO_LOOKBACK_FRAMES {
+                    break;
+                }
+                self.pending.pop_front();
+                self.next -= 1;
+            }
         }
         self.smooth_and_emit(false, out);
     }
@@ -1002,9 +1040,11 @@ impl KneelogFuser {
                 let wdot = prev.map_or(0.0, |wl| (w - wl) / dt);
                 let w = prev.map_or(w, |wl| 0.5 * (w + wl));
                 let h = rate_observation(&phi, &pl, dt);
-                // Gyros late by `lag` read w(t) = theta_dot(t - lag) ~ theta_dot - lag w_dot;
-                // the innovation left after the update then regresses on w_dot with slope
-                // (lag_est - lag): a scalar recursive least-squares step moves the estimate.
+                // `w` was read at t + lag^ (`gyro_at`); gyros truly late by `lag` then show
+                // theta_dot(t + lag^ - lag) ~ theta_dot + (lag^ - lag) w_dot, so the innovation
+                // left after the update regresses on w_dot with slope (lag^ - lag), nearly
+                // orthogonal to the rate-like errors the update takes out: a scalar recursive
+                // least-squares step moves the estimate.
                 if let Some(e) = self.gyro_update(&h, w)
                     && self.cfg.gyro_lag_estimate
                 {

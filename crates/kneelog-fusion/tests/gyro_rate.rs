@@ -267,3 +267,21 @@ fn gyro_settings_are_validated() {
         assert!(e.to_string().contains("kneelog.gyro_"), "{bad}: {e}");
     }
 }
+
+#[test]
+fn early_gyros_are_read_from_the_look_back() {
+    // Gyros 40 ms early with a look-back of only 2 frames for the derivatives: the frames
+    // behind must still reach 40 ms back, or the estimate would stall at -20 ms.
+    let (s, reference) = session(1);
+    let mut p = Params::default();
+    p.kneelog.deriv_half_frames = 2;
+    let run = fuse(&s, &shift_gyros(&s.frames, -4), reference, &p);
+    let lag = run.gyro_lag_s.expect("gyro updates");
+    let want = gonio_phase_s(1) - 0.04;
+    println!(
+        "gyros 40 ms early: estimated {:.2} ms, expected {:.2} ms",
+        lag * 1e3,
+        want * 1e3
+    );
+    assert!((lag - want).abs() < 0.004, "lag {lag} s, expected {want} s");
+}
