@@ -845,6 +845,11 @@ impl KneelogFuser {
         self.fitters[fitter].borrow_mut().fit(&pts[..n])
     }
 
+    /// How far (ns) behind and ahead of the frame being filtered gyros may have to be read.
+    fn gyro_lag_reach_ns(&self) -> u64 {
+        (self.cfg.gyro_lag_max_s * 1e9).ceil() as u64
+    }
+
     /// Whether the frames after pending[next] reach `gyro_lag_max_s` ahead of it, so late gyros
     /// can be read (`gyro_at`); always true without the gyro rate, and past a frame-count cap
     /// (stalled timestamps never advance).
@@ -852,7 +857,7 @@ impl KneelogFuser {
         if !self.cfg.gyro_rate || self.pending.len() > self.next + look + MAX_GYRO_LOOKBACK_FRAMES {
             return true;
         }
-        let keep_ns = (self.cfg.gyro_lag_max_s * 1e9).ceil() as u64;
+        let keep_ns = self.gyro_lag_reach_ns();
         match (self.pending.get(self.next), self.pending.back()) {
             (Some(now), Some(last)) => now.base.t_ns.saturating_add(keep_ns) <= last.base.t_ns,
             _ => true,
@@ -942,7 +947,7 @@ impl KneelogFuser {
         } else {
             // Gyros early by up to `gyro_lag_max_s` are read that far back (`gyro_at`): keep
             // the frames that cover it, within a frame-count cap (stalled timestamps never age).
-            let keep_ns = (self.cfg.gyro_lag_max_s * 1e9).ceil() as u64;
+            let keep_ns = self.gyro_lag_reach_ns();
             while self.next > self.cfg.deriv_half_frames {
                 let covered = match (self.pending.get(1), self.pending.get(self.next)) {
                     (Some(second), Some(now)) => {
