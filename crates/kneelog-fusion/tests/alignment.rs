@@ -1,6 +1,6 @@
 //! Alignment (Eq. 5-6) on synthetic data: recovery of known mountings and every failure mode.
 
-mod common;
+use crate::common;
 
 use common::*;
 use kneelog_fusion::metrics::{mis_s, mis_s_to_deg};

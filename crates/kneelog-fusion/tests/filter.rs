@@ -1,6 +1,6 @@
 //! The error-state Kalman filter on synthetic sessions: convergence, drift, gating, NIS.
 
-mod common;
+use crate::common;
 
 use common::*;
 use kneelog_fusion::{AlignmentResult, Fuser, GateReason, Params};

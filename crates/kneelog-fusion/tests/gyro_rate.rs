@@ -1,7 +1,7 @@
 //! `--method kneelog` with the pocket gyroscopes: the knee rate they give (`gyro_knee_rate`)
 //! and its observation (`rate_observation`), on the simulated tognetti2015 protocol.
 
-mod simio;
+use crate::simio;
 
 use kneelog_fusion::method::{
     KneelogFuser, N_STATES, StateVector, gyro_knee_rate, rate_observation, regressor,

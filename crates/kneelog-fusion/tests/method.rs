@@ -1,6 +1,6 @@
 //! `--method kneelog`: goniometer model, robust updates, windowed RTS smoother.
 
-mod common;
+use crate::common;
 
 use common::*;
 use kneelog_fusion::method::{

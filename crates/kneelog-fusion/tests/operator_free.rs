@@ -1,7 +1,7 @@
 //! Operator-free calibration (detector + chooser) and slip handling (realigner) on
 //! simulated sessions.
 
-mod simio;
+use crate::simio;
 
 use kneelog_fusion::detect::{choice_frames, choose};
 use kneelog_fusion::{
@@ -245,7 +245,7 @@ fn slip_is_detected_and_repaired() {
     assert!(ctl_post > pre + 5.0, "control {ctl_post}");
 }
 
-mod common;
+use crate::common;
 
 /// A slip with a large part about the thigh's long axis (invisible to the static step):
 /// the static step repairs what the stand sees at once, the next flexion episode gives the

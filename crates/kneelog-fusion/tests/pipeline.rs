@@ -1,7 +1,7 @@
 //! End to end: alignment from the calibration windows, streaming fusion, baselines, health,
 //! robustness to bad frames and determinism.
 
-mod common;
+use crate::common;
 
 use common::*;
 use kneelog_fusion::{AlignmentResult, Fuser, FusionError, Params, SensorFrame, align};

@@ -1,7 +1,7 @@
 //! Gyro baseline (Seel et al. 2014) on the simulated tognetti2015 protocol, 5 subjects:
 //! identified joint axes vs the true mountings' z axes, and RMSE of theta_gyro per trial.
 
-mod simio;
+use crate::simio;
 
 use kneelog_fusion::baselines::theta_r_deg;
 use kneelog_fusion::{SeelBaseline, SeelParams, SensorFrame};

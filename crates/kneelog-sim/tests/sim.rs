@@ -1,0 +1,6 @@
+//! The integration tests of kneelog-sim, one module per file beside this one, linked as one
+//! test binary (each separate binary was another link: CI time).
+
+mod physics;
+mod properties;
+mod realism;

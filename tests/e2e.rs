@@ -1,0 +1,14 @@
+//! The end-to-end tests, one module per file beside this one, linked as one test binary.
+
+mod bench_e2e;
+mod conformance;
+mod damage;
+mod demo_e2e;
+mod fuse_batch;
+mod fuse_e2e;
+mod ingest_e2e;
+mod live_view;
+mod python_client;
+mod report_e2e;
+mod tools_e2e;
+mod view;
