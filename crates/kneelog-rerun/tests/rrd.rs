@@ -169,11 +169,14 @@ fn bad_window_is_an_error_not_a_panic() {
 }
 
 fn rerun_cli() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("KNEELOG_RERUN_CLI") {
+        return Some(PathBuf::from(p));
+    }
     let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/.venv-rerun/bin/rerun");
     if venv.is_file() {
         return Some(venv);
     }
-    kneelog_rerun::rerun_on_path()
+    kneelog_rerun::rerun_on_path(std::env::var_os("PATH").as_deref())
 }
 
 #[test]
