@@ -56,6 +56,18 @@ pub struct CsvReport {
     pub time_range_ns: Option<(u64, u64)>,
 }
 
+/// At most ~100 bytes of an input cell, for error messages (a cell can be megabytes).
+fn quote(cell: &str) -> String {
+    if cell.len() <= 100 {
+        return cell.to_string();
+    }
+    let mut end = 100;
+    while !cell.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}... ({} bytes)", &cell[..end], cell.len())
+}
+
 fn err(path: &str, line: usize, message: impl Into<String>) -> Error {
     Error::Csv {
         path: path.to_string(),
@@ -195,14 +207,21 @@ pub fn import<R: BufRead, W: Write + Seek>(
                 format!("{} fields, the header has {}", cells.len(), cols.len()),
             ));
         }
+        // Non-finite values (NaN, inf, or a literal past f64's range such as 1e400) are
+        // rejected like text: a sample of the session never holds one.
         let num = |c: usize, name: &str| -> Result<f64, Error> {
-            cells[c].parse::<f64>().map_err(|_| {
-                err(
+            match cells[c].parse::<f64>() {
+                Ok(v) if v.is_finite() => Ok(v),
+                _ => Err(err(
                     path,
                     lineno,
-                    format!("{name}: `{}` is not a number", cells[c]),
-                )
-            })
+                    format!(
+                        "column {} ({name}): `{}` is not a finite number",
+                        c + 1,
+                        quote(cells[c])
+                    ),
+                )),
+            }
         };
         // A group is either all empty (no sample in this row) or all numbers.
         let group = |g: &str| -> Result<Option<Vec<f64>>, Error> {
@@ -227,11 +246,12 @@ pub fn import<R: BufRead, W: Write + Seek>(
         };
         let t_col = present["t"][0];
         let t_s = num(t_col, "t_s")?;
-        if !(t_s.is_finite() && t_s >= 0.0) {
+        // Session time is u64 nanoseconds: about 584 years at most.
+        if !(t_s.is_finite() && t_s >= 0.0 && t_s * 1e9 < u64::MAX as f64) {
             return Err(err(
                 path,
                 lineno,
-                format!("t_s = {t_s} must be a finite number >= 0"),
+                format!("t_s = {t_s} must be a number of seconds from 0 to 1.8e10"),
             ));
         }
         let t_ns = (t_s * 1e9).round() as u64;
@@ -436,6 +456,28 @@ mod tests {
             .collect();
         assert_eq!(g.len(), 200);
         assert!((g[199] - 59.7).abs() < 15.0, "{}", g[199]);
+    }
+
+    #[test]
+    fn non_finite_values_and_times_out_of_range_are_rejected_with_line_and_column() {
+        let h = "# gonio_cal: 0:1,90:2\nt_s,gonio_delta_r,thigh_ax,thigh_ay,thigh_az,shank_ax,shank_ay,shank_az\n0,1,1,1,1,1,1,1\n";
+        let long = "9".repeat(400);
+        for (row, needle) in [
+            ("0.01,1,NaN,1,1,1,1,1", "line 4: column 3 (thigh_ax): `NaN`"),
+            ("0.01,1,1,inf,1,1,1,1", "column 4 (thigh_ay): `inf`"),
+            ("0.01,1,1,1,1e400,1,1,1", "column 5 (thigh_az): `1e400`"),
+            ("0.01,1,1,1,1,1,1,-inf", "column 8 (shank_az)"),
+            (&format!("0.01,{long}e400,1,1,1,1,1,1"), "... (404 bytes)"),
+            (
+                "1e12,1,1,1,1,1,1,1",
+                "t_s = 1000000000000 must be a number of seconds",
+            ),
+        ] {
+            let e = run(&format!("{h}{row}\n"), CsvOptions::default()).expect_err(row);
+            let msg = e.to_string();
+            assert!(msg.contains(needle), "{row}: {msg}");
+            assert!(msg.len() < 300, "the message quotes a bounded part: {msg}");
+        }
     }
 
     #[test]

@@ -94,7 +94,9 @@ pub struct IngestCounts {
 impl IngestCounts {
     /// Sum over devices of the missing sequence numbers.
     pub fn missing(&self) -> u64 {
-        self.devices.values().map(|d| d.missing).sum()
+        self.devices
+            .values()
+            .fold(0u64, |acc, d| acc.saturating_add(d.missing))
     }
     /// Sum over devices of the dropped duplicates.
     pub fn duplicates(&self) -> u64 {
@@ -500,8 +502,9 @@ impl<W: Write + Seek> Recorder<W> {
             } => {
                 let t_ns = self.map_time(domain, t_dev_ns, best_effort);
                 if let Some(dc) = self.counts.devices.get_mut(&device) {
-                    dc.gaps += 1;
-                    dc.missing += count;
+                    dc.gaps = dc.gaps.saturating_add(1);
+                    // Sequence jumps of a broken sender can sum past u64: saturate, never wrap.
+                    dc.missing = dc.missing.saturating_add(count);
                 }
                 let ev = Sample::Event {
                     t_ns,

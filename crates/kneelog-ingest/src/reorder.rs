@@ -1,7 +1,7 @@
 //! Per-device reorder buffer: releases packets in sequence order, drops duplicates, and
 //! declares a gap when a missing sequence number has not come within the window.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 
 /// A sequence number this far below the next expected one (and never declared missing) is
 /// taken as a device restart rather than a very late packet.
@@ -45,7 +45,71 @@ pub struct ReorderBuffer<T> {
     next: Option<u64>,
     /// seq -> (arrival time ns, item).
     pending: BTreeMap<u64, (u64, T)>,
-    missing: BTreeSet<u64>,
+    missing: MissingSet,
+}
+
+/// The declared-missing numbers a buffer remembers, as disjoint ranges, so that a gap of any
+/// size costs the same bounded work: at most [`MISSING_MEMORY`] numbers in all (the first
+/// ones of each gap; the lowest forgotten first) in at most that many ranges.
+#[derive(Debug, Default)]
+struct MissingSet {
+    /// start -> end (exclusive).
+    ranges: BTreeMap<u64, u64>,
+    len: u64,
+}
+
+impl MissingSet {
+    /// Remembers `start..end` (above every range already held: gaps are declared in order).
+    fn insert(&mut self, start: u64, end: u64) {
+        let start = match self.ranges.last_key_value() {
+            Some((_, &top)) => start.max(top),
+            None => start,
+        };
+        if start < end {
+            self.ranges.insert(start, end);
+            self.len += end - start;
+        }
+        let cap = MISSING_MEMORY as u64;
+        while self.len > cap || self.ranges.len() > MISSING_MEMORY {
+            let Some(first) = self.ranges.first_entry() else {
+                break;
+            };
+            let (lo, hi) = (*first.key(), *first.get());
+            let excess = self.len.saturating_sub(cap);
+            if excess == 0 || hi - lo <= excess {
+                first.remove();
+                self.len -= hi - lo;
+            } else {
+                first.remove();
+                self.ranges.insert(lo + excess, hi);
+                self.len -= excess;
+            }
+        }
+    }
+
+    /// Forgets `seq` if it is remembered; true when it was.
+    fn remove(&mut self, seq: u64) -> bool {
+        let Some((&lo, &hi)) = self.ranges.range(..=seq).next_back() else {
+            return false;
+        };
+        if seq >= hi {
+            return false;
+        }
+        self.ranges.remove(&lo);
+        if lo < seq {
+            self.ranges.insert(lo, seq);
+        }
+        if seq + 1 < hi {
+            self.ranges.insert(seq + 1, hi);
+        }
+        self.len -= 1;
+        true
+    }
+
+    fn clear(&mut self) {
+        self.ranges.clear();
+        self.len = 0;
+    }
 }
 
 impl<T> ReorderBuffer<T> {
@@ -57,7 +121,7 @@ impl<T> ReorderBuffer<T> {
             max_pending: max_pending.max(1),
             next: None,
             pending: BTreeMap::new(),
-            missing: BTreeSet::new(),
+            missing: MissingSet::default(),
         }
     }
 
@@ -70,7 +134,7 @@ impl<T> ReorderBuffer<T> {
     pub fn push(&mut self, seq: u64, item: T, now_ns: u64, out: &mut Vec<Release<T>>) -> Admission {
         let next = *self.next.get_or_insert(seq);
         if seq < next {
-            if self.missing.remove(&seq) {
+            if self.missing.remove(seq) {
                 out.push(Release::Item(seq, item));
                 return Admission::Late;
             }
@@ -123,12 +187,8 @@ impl<T> ReorderBuffer<T> {
                 count: head - next,
             });
             // Remember (a bounded number of) the missing numbers to tell late from duplicate.
-            for s in next..head.min(next + MISSING_MEMORY as u64) {
-                self.missing.insert(s);
-            }
-            while self.missing.len() > MISSING_MEMORY {
-                self.missing.pop_first();
-            }
+            self.missing
+                .insert(next, head.min(next.saturating_add(MISSING_MEMORY as u64)));
         }
         self.next = Some(head);
         self.release_ready(out);
@@ -142,7 +202,8 @@ impl<T> ReorderBuffer<T> {
             }
             let (_, item) = entry.remove();
             out.push(Release::Item(next, item));
-            next += 1;
+            // A device may send u64::MAX; the number after it is not wrapped to 0.
+            next = next.saturating_add(1);
         }
         self.next = Some(next);
     }
@@ -206,6 +267,54 @@ mod tests {
         assert_eq!(b.push(0, 0, 0, &mut out), Admission::Restart);
         assert_eq!(b.push(1, 1, 0, &mut out), Admission::Accepted);
         assert_eq!(items(&out), vec![0, 1]);
+    }
+
+    #[test]
+    fn sequence_jumps_cost_bounded_bookkeeping() {
+        // Random 64-bit jumps (a hostile or broken sender): every gap is one range, the
+        // memory stays within MISSING_MEMORY numbers, and late arrivals are still told apart.
+        let mut b = ReorderBuffer::new(0, 4);
+        let mut out = Vec::new();
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut seqs = Vec::new();
+        for _ in 0..5000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            seqs.push(x);
+            b.push(x, x, 0, &mut out);
+            b.poll(1, &mut out);
+        }
+        assert!(b.missing.len <= MISSING_MEMORY as u64, "{}", b.missing.len);
+        assert!(b.missing.ranges.len() <= MISSING_MEMORY);
+        let held: u64 = b.missing.ranges.iter().map(|(lo, hi)| hi - lo).sum();
+        assert_eq!(held, b.missing.len);
+
+        // A fresh buffer: gap 1..100_000 declared; its first MISSING_MEMORY numbers are
+        // remembered, so they arrive late (and split the one range they were in).
+        let mut b = ReorderBuffer::new(0, 100);
+        let mut out = Vec::new();
+        b.push(0, 0, 0, &mut out);
+        b.push(100_000, 1, 0, &mut out);
+        b.poll(1, &mut out);
+        assert_eq!(
+            out[1],
+            Release::Gap {
+                first: 1,
+                count: 99_999
+            }
+        );
+        assert_eq!(b.push(5, 5, 2, &mut out), Admission::Late);
+        assert_eq!(b.push(6, 6, 2, &mut out), Admission::Late);
+        assert_eq!(b.push(1000, 7, 2, &mut out), Admission::Late);
+        assert_eq!(b.missing.len, MISSING_MEMORY as u64 - 3);
+        assert_eq!(b.missing.ranges.len(), 3, "{:?}", b.missing.ranges);
+        // The end of the sequence space does not wrap.
+        let mut b = ReorderBuffer::new(0, 100);
+        let mut out = Vec::new();
+        b.push(u64::MAX - 1, 0, 0, &mut out);
+        b.push(u64::MAX, 1, 0, &mut out);
+        assert_eq!(items(&out), vec![u64::MAX - 1, u64::MAX]);
     }
 
     #[test]
