@@ -116,7 +116,7 @@ fn bench_reports_every_figure_consistently() {
         assert!(
             f["wall_s"]["min"].as_f64() <= Some(med) && Some(med) <= f["wall_s"]["max"].as_f64()
         );
-        // No process runs in under 1 MiB; the streaming passes stay far below issue 9's cap.
+        // No process runs in under 1 MiB; the streaming passes stay far below the 150 MiB memory target.
         let rss = positive(&f["max_rss_mib"]["median"], &format!("{name} rss"));
         assert!(rss > 1.0, "{name}: {rss} MiB");
         if [

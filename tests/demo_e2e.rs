@@ -93,7 +93,7 @@ fn demo_fuses_five_subjects_and_the_fused_angle_beats_the_goniometer() {
             assert!(after < before, "{s}: mis_S {before} -> {after}");
         }
     }
-    // Issue 10's targets against the paper's method re-run on the same raw sessions: at most
+    // The kneelog method's targets against the paper's method re-run on the same raw sessions: at most
     // half its mean RMSE, no subject-trial worse, fast flexion under 2 degrees.
     let mut paper_files = Vec::new();
     for s in 1..=5 {

@@ -135,10 +135,11 @@ impl std::fmt::Debug for BackgroundFile {
 }
 
 impl BackgroundFile {
-    /// Creates (truncates) `path` and starts its writing thread; with `O_DIRECT` where the
-    /// system and file system allow it (see the module docs).
-    pub fn create(path: &Path) -> io::Result<Self> {
-        match open_direct(path) {
+    /// Creates (truncates) `path` and starts its writing thread; with `O_DIRECT` when
+    /// `direct_io` is asked for and the system and file system allow it (see the module
+    /// docs), through the page cache otherwise.
+    pub fn create(path: &Path, direct_io: bool) -> io::Result<Self> {
+        match direct_io.then(|| open_direct(path)).flatten() {
             Some(file) => Self::start(Sink::Direct {
                 file,
                 path: path.to_path_buf(),
@@ -222,9 +223,6 @@ impl BackgroundFile {
 #[cfg(target_os = "linux")]
 fn open_direct(path: &Path) -> Option<File> {
     use std::os::unix::fs::OpenOptionsExt;
-    if std::env::var_os("KNEELOG_NO_DIRECT_IO").is_some() {
-        return None;
-    }
     std::fs::OpenOptions::new()
         .write(true)
         .create(true)
@@ -426,7 +424,7 @@ mod tests {
         .enumerate()
         {
             let p = d.join(format!("out{k}.bin"));
-            let mut f = BackgroundFile::create(&p).expect("create");
+            let mut f = BackgroundFile::create(&p, true).expect("create");
             let b = pattern(n, k as u8);
             // Odd write sizes, so blocks fill across writes.
             for part in b.chunks(7777) {
@@ -435,7 +433,7 @@ mod tests {
             f.finish().expect("finish");
             assert_eq!(std::fs::read(&p).expect("read"), b, "{n} bytes");
             // An existing file is truncated, not overwritten in place.
-            let mut f = BackgroundFile::create(&p).expect("create again");
+            let mut f = BackgroundFile::create(&p, true).expect("create again");
             f.write_all(&b[..n / 2]).expect("write");
             f.finish().expect("finish");
             assert_eq!(

@@ -157,9 +157,6 @@ pub enum Error {
     /// A writer option is out of range.
     #[error("invalid writer option: {0}")]
     InvalidOption(String),
-    /// The `mcap` crate reported an error (no longer raised by kneelog's own writers).
-    #[error("MCAP: {0}")]
-    Mcap(#[from] mcap::McapError),
 }
 
 /// Result with the crate's [`Error`].

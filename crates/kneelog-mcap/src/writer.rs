@@ -48,6 +48,9 @@ pub struct WriterOptions {
     /// so a crash can lose about two chunk durations instead of one. Default off: one
     /// thread.
     pub background_compression: bool,
+    /// [`SessionWriter::create_background`] writes with `O_DIRECT` where the file system
+    /// allows it (bypassing the page cache); off, through the page cache. Default on.
+    pub direct_io: bool,
 }
 
 impl Default for WriterOptions {
@@ -59,6 +62,7 @@ impl Default for WriterOptions {
             compression: Compression::Zstd,
             profile: String::new(),
             background_compression: false,
+            direct_io: true,
         }
     }
 }
@@ -112,10 +116,11 @@ impl SessionWriter<crate::BackgroundFile> {
     /// [`finish_into_inner`](Self::finish_into_inner) and then the file's own `finish`, which
     /// waits for every byte and reports a write error.
     pub fn create_background(path: &Path, opts: WriterOptions) -> Result<Self> {
-        let f = crate::BackgroundFile::create(path).map_err(|source| Error::Open {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let f =
+            crate::BackgroundFile::create(path, opts.direct_io).map_err(|source| Error::Open {
+                path: path.to_path_buf(),
+                source,
+            })?;
         Self::new(f, opts)
     }
 }

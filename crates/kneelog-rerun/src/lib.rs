@@ -76,9 +76,6 @@ pub enum ViewError {
     /// The session has no message at all.
     #[error("the session has no messages")]
     Empty,
-    /// Spawning needs a `rerun` viewer on PATH.
-    #[error("no `rerun` viewer found on PATH: {INSTALL_HINT}")]
-    NoViewer,
     /// The Rerun SDK failed (sink, connection, serialization).
     #[error("rerun: {0}")]
     Rerun(String),
@@ -125,10 +122,10 @@ pub struct ViewOptions {
     pub log: LogOptions,
 }
 
-/// The `rerun` executable on PATH, if any.
-pub fn rerun_on_path() -> Option<PathBuf> {
-    let path = std::env::var_os("PATH")?;
-    std::env::split_paths(&path)
+/// The `rerun` executable in `path_var` (a `PATH` value: the caller reads the environment),
+/// if any. [`Sink::Spawn`] needs one; callers check before they ask for it.
+pub fn rerun_on_path(path_var: Option<&std::ffi::OsStr>) -> Option<PathBuf> {
+    std::env::split_paths(path_var?)
         .map(|d| d.join(format!("rerun{}", std::env::consts::EXE_SUFFIX)))
         .find(|p| p.is_file())
 }
@@ -184,12 +181,7 @@ pub fn open_stream(
         .recording_name(recording_name)
         .with_blueprint(bp);
     let rec = match sink {
-        Sink::Spawn => {
-            if rerun_on_path().is_none() {
-                return Err(ViewError::NoViewer);
-            }
-            b.spawn()?
-        }
+        Sink::Spawn => b.spawn()?,
         Sink::Save(p) => b.save(p)?,
         Sink::Connect(url) => b.connect_grpc_opts(url.clone())?,
     };

@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 mod cmd;
 mod exit;
 mod frames;
+mod output;
 mod progress;
 mod topics_derived;
 
@@ -25,7 +26,7 @@ struct Cli {
 enum Command {
     /// Show a session's channels, counts, rates, gaps and metadata.
     Info(cmd::info::Args),
-    /// Record a session (from the simulator, for now).
+    /// Record a session: simulated, from live UDP devices, or imported from CSV / Xsens files.
     #[command(subcommand)]
     Record(cmd::record::RecordCommand),
     /// Fuse goniometer and accelerometers into the knee angle (the paper's Kalman filter).

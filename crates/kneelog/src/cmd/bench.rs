@@ -933,7 +933,7 @@ pub fn markdown(results: &Value) -> String {
             fmt_num(&r["python_over_cat_floor"], 1),
         ));
     }
-    s.push_str("\nIssue 9's targets:\n\n");
+    s.push_str("\nPerformance targets:\n\n");
     for l in lengths {
         let t = &l["targets"];
         let r = &l["ratios"];

@@ -130,6 +130,7 @@ fn row(
 
 /// Runs `kneelog export`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let staged = crate::output::Staged::new(&args.output, &[&args.file])?;
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
     for t in [topics::GONIOMETER, topics::THIGH_ACCEL, topics::SHANK_ACCEL] {
@@ -151,7 +152,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         events: has(topics::EVENTS),
         fused: FUSED.iter().any(|t| has(t)),
     };
-    let file = std::fs::File::create(&args.output)
+    let file = std::fs::File::create(staged.path())
         .with_context(|| format!("cannot create {}", args.output.display()))?;
     let mut out = std::io::BufWriter::with_capacity(1 << 16, file);
 
@@ -285,6 +286,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         writeln!(out, "{}", header(&l))?;
     }
     out.flush()?;
+    drop(out);
+    staged.commit()?;
     let rep = aligner.report();
     eprintln!(
         "wrote {} ({rows} rows{}{})",

@@ -163,7 +163,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             ),
         ));
     }
-    let s = fuse_file(input, output, &opts)?;
+    let staged = crate::output::Staged::new(output, &[input])?;
+    let s = fuse_file(input, staged.path(), &opts)?;
+    staged.commit()?;
     eprintln!(
         "wrote {}: {} frames fused, {} messages copied, {} derived messages replaced, {} updates gated, {} re-alignments",
         output.display(),
@@ -262,10 +264,7 @@ fn frames_in(reader: &SessionReader, start: u64, end: u64) -> anyhow::Result<Vec
 
 /// Fuses `input` into `output`. The fusion itself is in kneelog-fusion; this is the I/O.
 pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Result<FuseSummary> {
-    anyhow::ensure!(
-        input.canonicalize().ok() != output.canonicalize().ok(),
-        "the output must not be the input file"
-    );
+    crate::output::refuse_input(output, &[input])?;
     let reader =
         SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
     // Hashing reads the whole input: it runs beside the fusion and is written at the end.
@@ -455,6 +454,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
             // fast level -4 makes a fused hour 3 % larger than level 1 (213.4 vs 207.5 MB) for
             // ~45 % fewer compression instructions (docs/performance.md).
             zstd_level: DERIVED_ZSTD_LEVEL,
+            // The one switch for file systems where direct writes are slow or refused
+            // (read here, in the binary: the libraries read no environment).
+            direct_io: std::env::var_os("KNEELOG_NO_DIRECT_IO").is_none(),
             ..WriterOptions::default()
         },
     )

@@ -206,33 +206,19 @@ pub fn up_to_date(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Re
     Ok(field("input_sha256") == Some(sha256_file(input)?.as_str()))
 }
 
-/// The temporary name an output is written under before the rename.
-fn partial_path(output: &Path) -> PathBuf {
-    let name = output
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    output.with_file_name(format!(".{name}.{}.partial", std::process::id()))
-}
-
 /// Fuses one file of a batch (or skips it), never panicking out: any error or panic becomes
 /// [`Outcome::Failed`].
 pub fn fuse_one(input: &Path, output: &Path, opts: &FuseOptions) -> Outcome {
     let job = || -> anyhow::Result<Outcome> {
+        // Staging first also removes the temporaries of killed earlier runs, even when the
+        // output turns out to be up to date.
+        let staged = crate::output::Staged::new(output, &[input])?;
         if up_to_date(input, output, opts)? {
             return Ok(Outcome::Skipped);
         }
-        let tmp = partial_path(output);
-        let result = fuse_file(input, &tmp, opts).and_then(|s| {
-            std::fs::rename(&tmp, output)
-                .with_context(|| format!("renaming {} to {}", tmp.display(), output.display()))?;
-            Ok(s)
-        });
-        if result.is_err() {
-            // A failed job leaves nothing behind; the file may never have been created.
-            let _ = std::fs::remove_file(&tmp);
-        }
-        Ok(Outcome::Fused(result?))
+        let s = fuse_file(input, staged.path(), opts)?;
+        staged.commit()?;
+        Ok(Outcome::Fused(s))
     };
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(job)) {
         Ok(Ok(o)) => o,
@@ -243,7 +229,7 @@ pub fn fuse_one(input: &Path, output: &Path, opts: &FuseOptions) -> Outcome {
                 .map(|s| s.to_string())
                 .or_else(|| p.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
-            let _ = std::fs::remove_file(partial_path(output));
+            // The unwound `Staged` has removed its temporary.
             Outcome::Failed(format!("internal error (panic): {what}"))
         }
     }

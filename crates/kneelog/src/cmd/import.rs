@@ -86,24 +86,20 @@ fn synth(c: &Common) -> anyhow::Result<Option<GonioSynth>> {
     })
 }
 
-/// Writes into `out` through `f`; removes the half-written file when `f` fails.
+/// Writes into `out` through `f` (the output policy of `crate::output`: never over one of
+/// `inputs`, renamed into place only when `f` and the writer succeeded).
 fn write_session<T>(
     out: &Path,
+    inputs: &[&Path],
     f: impl FnOnce(&mut SessionWriter<std::io::BufWriter<std::fs::File>>) -> anyhow::Result<T>,
 ) -> anyhow::Result<T> {
-    let mut w = SessionWriter::create(out, WriterOptions::default())
+    let staged = crate::output::Staged::new(out, inputs)?;
+    let mut w = SessionWriter::create(staged.path(), WriterOptions::default())
         .with_context(|| format!("creating {}", out.display()))?;
-    match f(&mut w) {
-        Ok(v) => {
-            w.finish().context("finishing the MCAP file")?;
-            Ok(v)
-        }
-        Err(e) => {
-            drop(w);
-            let _ = std::fs::remove_file(out);
-            Err(e)
-        }
-    }
+    let v = f(&mut w)?;
+    w.finish().context("finishing the MCAP file")?;
+    staged.commit()?;
+    Ok(v)
 }
 
 /// Runs `kneelog record import ...`.
@@ -117,7 +113,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
                 synth: synth(&a.common)?,
             };
             let label = a.file.display().to_string();
-            let r = write_session(&a.common.output, |w| {
+            let r = write_session(&a.common.output, &[&a.file], |w| {
                 Ok(csv::import(BufReader::new(file), &label, w, opts)?)
             })?;
             eprintln!(
@@ -128,6 +124,9 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             );
         }
         ImportCommand::Xsens(a) => {
+            let mut inputs = vec![a.thigh.as_path(), a.shank.as_path()];
+            inputs.extend(a.goniometer.as_deref());
+            crate::output::refuse_input(&a.common.output, &inputs)?;
             let thigh = xsens::read(&a.thigh)?;
             let shank = xsens::read(&a.shank)?;
             let mut session = BTreeMap::new();
@@ -157,7 +156,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
                 goniometer,
                 synth: synth(&a.common)?,
             };
-            let r = write_session(&a.common.output, |w| {
+            let r = write_session(&a.common.output, &inputs, |w| {
                 Ok(xsens::import(&thigh, &shank, w, opts)?)
             })?;
             for l in r.lines() {

@@ -62,6 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ));
     }
     let by_ns = (args.shift_b * 1e9).round() as i128;
+    let staged = crate::output::Staged::new(&args.output, &[&args.a, &args.b])?;
     let ra = SessionReader::open(&args.a)
         .with_context(|| format!("cannot read {}", args.a.display()))?;
     let rb = SessionReader::open(&args.b)
@@ -94,7 +95,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
     }
-    let mut w = CopyWriter::create(&args.output)?;
+    let mut w = CopyWriter::create(staged.path())?;
     let meta_a = ra.metadata()?;
     let mut dropped = Vec::new();
     for (name, fields) in &meta_a {
@@ -178,6 +179,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
     }
     let (_, stats) = w.finish()?;
+    staged.commit()?;
     let overlap_s = match (range_a, range_b) {
         (Some((a0, a1)), Some((b0, b1))) => {
             let lo = a0.max(b0);

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use kneelog_mcap::{EventKind, Sample, Segment, SessionWriter, WriterOptions, topics};
-use kneelog_rerun::{LiveOptions, LiveSummary, LiveViewer, Sink, ViewError};
+use kneelog_rerun::{LiveOptions, LiveSummary, LiveViewer, Sink};
 use kneelog_schema as schema;
 use kneelog_sim::{Protocol, Record, SimConfig, Simulator};
 
@@ -133,7 +133,7 @@ impl LiveViewArgs {
         if !self.view {
             return Ok(None);
         }
-        if kneelog_rerun::rerun_on_path().is_none() {
+        if kneelog_rerun::rerun_on_path(std::env::var_os("PATH").as_deref()).is_none() {
             return Err(exit::coded(
                 exit::MISSING_INPUT,
                 format!(
@@ -159,7 +159,6 @@ impl LiveViewArgs {
             .map_or_else(|| "live".to_owned(), |n| n.to_string_lossy().into_owned());
         match LiveViewer::open(&sink, &name, metadata, LiveOptions::default()) {
             Ok(v) => Ok(Some(v)),
-            Err(e @ ViewError::NoViewer) => Err(exit::coded(exit::MISSING_INPUT, e.to_string())),
             Err(e) => Err(anyhow::Error::new(e).context("opening the live view")),
         }
     }
@@ -262,7 +261,8 @@ fn simulate(
         Some(l) => l.open(&a.output, &sim.metadata())?,
         None => None,
     };
-    let mut w = SessionWriter::create(&a.output, WriterOptions::default())
+    let staged = crate::output::Staged::new(&a.output, &[])?;
+    let mut w = SessionWriter::create(staged.path(), WriterOptions::default())
         .with_context(|| format!("creating {}", a.output.display()))?;
     for (name, fields) in sim.metadata() {
         w.write_metadata(&name, &fields)?;
@@ -306,6 +306,7 @@ fn simulate(
     }
     bar.finish_and_clear();
     w.finish().context("finishing the MCAP file")?;
+    staged.commit()?;
     if let Some(v) = live {
         live_report(&v.finish());
     }

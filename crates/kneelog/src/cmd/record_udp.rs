@@ -57,6 +57,10 @@ pub struct Args {
     /// No status line.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Replace an existing output file (by default an existing recording is never
+    /// overwritten: it may be the one a crash left, which `kneelog recover` can save).
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 /// Runs `kneelog record udp`.
@@ -64,6 +68,13 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     if !(a.rate_hz.is_finite() && a.rate_hz > 0.0) {
         anyhow::bail!("--rate-hz must be a positive number");
     }
+    // The recorder writes straight into its output (a crash leaves a recoverable file),
+    // so the one thing it must not do is start over an earlier recording.
+    crate::output::refuse_existing(
+        &a.output,
+        a.overwrite,
+        "it may be a recording a crash left (`kneelog recover` saves what it holds)",
+    )?;
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = Arc::clone(&stop);

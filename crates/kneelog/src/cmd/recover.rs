@@ -27,16 +27,8 @@ pub struct Args {
 
 /// Runs `kneelog recover`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let same = match (args.input.canonicalize(), args.output.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
-    };
-    if same {
-        return Err(crate::exit::coded(
-            crate::exit::USAGE,
-            "the output must not be the input (recover never writes over the damaged file)",
-        ));
-    }
+    // Recover never writes over the damaged file.
+    let staged = crate::output::Staged::new(&args.output, &[&args.input])?;
     if !args.input.exists() {
         return Err(crate::exit::coded(
             crate::exit::MISSING_INPUT,
@@ -47,8 +39,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         max_record_bytes: args.max_chunk_mib.max(1) << 20,
         verify_crc: true,
     };
-    let r = recover(&args.input, &args.output, &opts)
+    let r = recover(&args.input, staged.path(), &opts)
         .with_context(|| format!("cannot recover {}", args.input.display()))?;
+    staged.commit()?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {

@@ -575,9 +575,11 @@ fn plot_svg(p: &Plot<'_>) -> anyhow::Result<String> {
 
 /// Runs `kneelog report`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let staged = crate::output::Staged::new(&args.output, &[&args.file])?;
     let html = render(&args.file, &args)?;
-    std::fs::write(&args.output, html.as_bytes())
+    std::fs::write(staged.path(), html.as_bytes())
         .with_context(|| format!("writing {}", args.output.display()))?;
+    staged.commit()?;
     eprintln!("wrote {} ({} bytes)", args.output.display(), html.len());
     Ok(ExitCode::SUCCESS)
 }

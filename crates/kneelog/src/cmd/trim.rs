@@ -35,6 +35,7 @@ pub struct Args {
 
 /// Runs `kneelog trim`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let staged = crate::output::Staged::new(&args.output, &[&args.file])?;
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
     if let Some(ts) = &args.topics {
@@ -52,7 +53,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .into_iter()
         .map(|(id, sid, _)| (id, sid))
         .collect();
-    let mut w = CopyWriter::create(&args.output)?;
+    let mut w = CopyWriter::create(staged.path())?;
     for (name, fields) in reader.metadata()? {
         w.write_metadata(&name, &fields)?;
     }
@@ -83,6 +84,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         )?;
     }
     let (_, stats) = w.finish()?;
+    staged.commit()?;
     if args.json {
         println!("{}", serde_json::to_string(&stats)?);
     } else {

@@ -1,7 +1,7 @@
 //! `kneelog view`: show a session in the Rerun viewer (spawned, saved as .rrd, or streamed
 //! to a running viewer). See docs/viewer.md.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use kneelog_rerun::{INSTALL_HINT, Layout, Sink, ViewError, ViewOptions};
@@ -43,11 +43,15 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .layout
         .parse()
         .map_err(|e: String| exit::coded(exit::USAGE, e))?;
-    let sink = if let Some(p) = args.save {
-        Sink::Save(p)
+    let mut staged = None;
+    let sink = if let Some(p) = &args.save {
+        let s = crate::output::Staged::new(p, &[&args.file])?;
+        let sink = Sink::Save(s.path().to_path_buf());
+        staged = Some(s);
+        sink
     } else if let Some(url) = args.connect {
         Sink::Connect(url)
-    } else if kneelog_rerun::rerun_on_path().is_some() {
+    } else if kneelog_rerun::rerun_on_path(std::env::var_os("PATH").as_deref()).is_some() {
         Sink::Spawn
     } else {
         return Err(exit::coded(
@@ -64,8 +68,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     match kneelog_rerun::view_file(&args.file, &sink, &opts) {
         Ok(summary) => {
+            if let Some(s) = staged {
+                s.commit()?;
+            }
             let what = match &sink {
-                Sink::Save(p) => format!("wrote {}", p.display()),
+                Sink::Save(_) => format!(
+                    "wrote {}",
+                    args.save.as_deref().unwrap_or(Path::new("")).display()
+                ),
                 Sink::Spawn => "sent to the Rerun viewer".to_owned(),
                 Sink::Connect(u) => format!("sent to {u}"),
             };
@@ -94,7 +104,6 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         Err(e @ (ViewError::NoSuchTrial { .. } | ViewError::BadWindow(_))) => {
             Err(exit::coded(exit::USAGE, e.to_string()))
         }
-        Err(e @ ViewError::NoViewer) => Err(exit::coded(exit::MISSING_INPUT, e.to_string())),
         Err(e) => Err(e.into()),
     }
 }
