@@ -131,7 +131,7 @@ fn the_papers_method_runs_and_is_recorded_in_the_metadata() {
 }
 
 #[test]
-fn alignment_failure_names_the_check_and_exits_3() {
+fn alignment_failure_degrades_to_the_goniometer_or_exits_3_with_strict() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("s1.raw.mcap");
     let out = dir.path().join("s1.fused.mcap");
@@ -140,7 +140,48 @@ fn alignment_failure_names_the_check_and_exits_3() {
     let info: serde_json::Value =
         serde_json::from_str(&kneelog_ok(&["info", "--json", p(&raw)])).expect("json");
     assert!(info["message_count"].as_u64().unwrap_or(0) > 0);
+
+    // By default: a result, flagged, with the accelerometers left out.
     let r = kneelog(&["fuse", p(&raw), "-o", p(&out), "--static-window", "60..200"]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    assert!(
+        err.contains("warning") && err.contains("not static"),
+        "{err}"
+    );
+    let reader = kneelog_mcap::SessionReader::open(&out).expect("open");
+    let m = reader
+        .metadata_record("kneelog.fusion")
+        .expect("metadata")
+        .expect("kneelog.fusion");
+    assert_eq!(m["quality"], "goniometer_only");
+    assert!(m["warnings"].contains("not static"), "{}", m["warnings"]);
+    let events: Vec<_> = fusion_events(&out)
+        .into_iter()
+        .filter(|(_, e)| e.label == "fusion_warning")
+        .collect();
+    assert_eq!(events.len(), 1, "{events:?}");
+    // Never worse than the goniometer it is left with.
+    let v: serde_json::Value =
+        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+    for t in v["trials"].as_array().expect("trials") {
+        let (hy, g) = (
+            t["rmse"]["hy"].as_f64().expect("hy"),
+            t["rmse"]["g"].as_f64().expect("g"),
+        );
+        assert!(hy <= g + 0.1, "{}: hy {hy} vs g {g}", t["name"]);
+    }
+
+    // --strict: today's refusal.
+    let r = kneelog(&[
+        "fuse",
+        p(&raw),
+        "-o",
+        p(&out),
+        "--static-window",
+        "60..200",
+        "--strict",
+    ]);
     assert_eq!(
         r.status.code(),
         Some(3),
@@ -383,4 +424,66 @@ fn a_slipped_sensor_is_realigned_and_the_event_logged() {
         stuck > after + 3.0,
         "without re-alignment {stuck:.2} vs {after:.2}"
     );
+}
+
+/// Real Xsens walking (no calibration windows, no event marks) with default `fuse`: no
+/// windows or parameters given, it fuses unattended, says what is weak, and the fused angle
+/// is well below the goniometer's error on both legs (the left leg's files are read from
+/// ../shared/data when present: they are not in tests/data).
+#[test]
+fn real_xsens_walking_fuses_unattended_with_defaults() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = kneelog_tests::repo_root();
+    let shared = root.join("../shared/data/xsens-mtw-walking");
+    let right = root.join("tests/data/xsens");
+    let mut legs = vec![(
+        "right",
+        right.join("MT_012005D6_009-001_00B4227C.txt"),
+        right.join("MT_012005D6_009-001_00B4227D.txt"),
+    )];
+    if shared.is_dir() {
+        legs.push((
+            "left",
+            shared.join("MT_012005D6_009-001_00B421EE.txt"),
+            shared.join("MT_012005D6_009-001_00B421ED.txt"),
+        ));
+    } else {
+        println!("left leg skipped: {} is absent", shared.display());
+    }
+    for (side, thigh, shank) in legs {
+        let raw = dir.path().join(format!("{side}.raw.mcap"));
+        let out = dir.path().join(format!("{side}.fused.mcap"));
+        kneelog_ok(&[
+            "record",
+            "import",
+            "xsens",
+            "--thigh",
+            p(&thigh),
+            "--shank",
+            p(&shank),
+            "--synth-goniometer",
+            "--side",
+            side,
+            "-o",
+            p(&raw),
+        ]);
+        let r = kneelog(&["fuse", p(&raw), "-o", p(&out)]);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(r.status.success(), "{side}: {err}");
+        assert!(err.contains("no calibration windows"), "{side}: {err}");
+        let m = kneelog_mcap::SessionReader::open(&out)
+            .expect("open")
+            .metadata_record("kneelog.fusion")
+            .expect("metadata")
+            .expect("kneelog.fusion");
+        assert_eq!(m["quality"], "degraded", "{side}");
+        let json: serde_json::Value =
+            serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+        let t = &json["trials"][0];
+        let hy = t["rmse"]["hy"].as_f64().expect("hy");
+        let g = t["rmse"]["g"].as_f64().expect("g");
+        println!("xsens {side}, default fuse: hy {hy:.2}, g {g:.2}");
+        // Measured 1.81 / 3.50 (right) and 1.51 / 3.54 (left).
+        assert!(hy <= 0.6 * g, "{side}: hy {hy:.2} vs g {g:.2}");
+    }
 }

@@ -143,9 +143,10 @@ pub enum AlignmentError {
         /// Threshold.
         min: f64,
     },
-    /// The minimum is too flat in some direction.
+    /// The minimum is too flat in some direction, and that moves theta.
     #[error(
-        "alignment: the minimum of Eq. 6 is poorly defined: sd(alpha1) = {alpha1_sd_deg:.2} deg, sd(alpha2) = {alpha2_sd_deg:.2} deg, max {max_deg} deg; \
+        "alignment: the minimum of Eq. 6 is poorly defined: sd(alpha1) = {alpha1_sd_deg:.2} deg, sd(alpha2) = {alpha2_sd_deg:.2} deg, max {max_deg} deg, \
+         and that uncertainty moves theta_acc by {theta_effect_deg:.2} deg RMS (at most 1 deg is harmless); \
          a segment hardly tilted during the flexions (move the thigh too, e.g. a slight hip flexion or a one-leg squat)"
     )]
     PoorlyDefined {
@@ -155,6 +156,8 @@ pub enum AlignmentError {
         alpha2_sd_deg: f64,
         /// Threshold.
         max_deg: f64,
+        /// RMS change of theta_acc over the flexions that the uncertainty causes, degrees.
+        theta_effect_deg: f64,
     },
 }
 
@@ -238,6 +241,9 @@ pub struct AlignmentResult {
     pub flexion_start_ns: u64,
     /// Last flexion frame time used, ns.
     pub flexion_end_ns: u64,
+    /// When sd(alpha) passed its limit: the RMS change of theta_acc over the flexions that
+    /// the uncertainty causes, degrees (see [`MAX_ALPHA_EFFECT_DEG`]).
+    pub alpha_effect_deg: Option<f64>,
 }
 
 impl AlignmentResult {
@@ -258,6 +264,7 @@ impl AlignmentResult {
             static_end_ns: 0,
             flexion_start_ns: 0,
             flexion_end_ns: 0,
+            alpha_effect_deg: None,
         }
     }
 }
@@ -583,6 +590,35 @@ fn accumulate(
     Ok((sums, tmin, tmax, f0, f1))
 }
 
+/// The largest RMS change of theta_acc, degrees, over the flexion frames that moving
+/// (alpha1, alpha2) by their standard errors may cause before a poorly defined minimum of
+/// Eq. 6 counts as a failure: an angle the data hardly fix is harmless when it hardly moves
+/// theta (a thigh that stayed upright: gravity along its x axis, which Rx leaves alone).
+pub const MAX_ALPHA_EFFECT_DEG: f64 = 1.0;
+
+/// The largest perturbation of an alpha used to judge that effect, degrees (an
+/// unidentifiable alpha has an infinite standard error).
+const MAX_ALPHA_PERTURBATION_DEG: f64 = 30.0;
+
+/// How [`align_with`] treats the quality checks of the alignment (Eq. 6 residual, gravity's
+/// in-plane fraction, conditioning); too little or non-finite data is an error either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Checks {
+    /// A failed quality check is an error (the paper's procedure, `fuse --strict`).
+    Strict,
+    /// A failed quality check is reported with the alignment, which is still computed.
+    Lenient,
+}
+
+/// An alignment and the quality checks it failed (always empty under [`Checks::Strict`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Aligned {
+    /// The alignment.
+    pub result: AlignmentResult,
+    /// Failed quality checks, in the order they were made.
+    pub warnings: Vec<AlignmentError>,
+}
+
 /// The paper's two-step accelerometer alignment from a static window and the calibration
 /// flexions (raw sensor-frame accelerations; frames lacking data are skipped).
 pub fn align(
@@ -591,6 +627,65 @@ pub fn align(
     calib: &TwoPointCalibration,
     params: &Params,
 ) -> Result<AlignmentResult, AlignmentError> {
+    align_with(static_frames, flexion_frames, calib, params, Checks::Strict).map(|a| a.result)
+}
+
+/// RMS change of theta_acc (degrees) over `frames` when the flexion-step angles move from
+/// (`alpha1`, `alpha2`) by (`d1`, `d2`) radians, both signs, the larger of the two.
+pub fn alpha_effect_deg(
+    frames: &[SensorFrame],
+    rs1: &Matrix3<f64>,
+    rs2: &Matrix3<f64>,
+    (alpha1, alpha2): (f64, f64),
+    (d1, d2): (f64, f64),
+) -> f64 {
+    let angle = |a1: f64, a2: f64, e1: &[f64; 3], e2: &[f64; 3]| {
+        let v1 = rx(a1) * rs1 * Vector3::from(*e1);
+        let v2 = rx(a2) * rs2 * Vector3::from(*e2);
+        crate::baselines::theta_acc_deg(&v1, &v2)
+    };
+    let mut worst: f64 = 0.0;
+    for sign in [1.0, -1.0] {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for f in frames {
+            let (Some(e1), Some(e2)) = (f.acc_thigh, f.acc_shank) else {
+                continue;
+            };
+            if let (Some(t0), Some(t1)) = (
+                angle(alpha1, alpha2, &e1, &e2),
+                angle(alpha1 + sign * d1, alpha2 + sign * d2, &e1, &e2),
+            ) {
+                let d = (t1 - t0 + 180.0).rem_euclid(360.0) - 180.0;
+                sum += d * d;
+                n += 1;
+            }
+        }
+        if n > 0 {
+            worst = worst.max((sum / n as f64).sqrt());
+        }
+    }
+    worst
+}
+
+/// [`align`] with the quality checks strict or lenient (see [`Checks`]).
+pub fn align_with(
+    static_frames: &[SensorFrame],
+    flexion_frames: &[SensorFrame],
+    calib: &TwoPointCalibration,
+    params: &Params,
+    checks: Checks,
+) -> Result<Aligned, AlignmentError> {
+    let mut warnings = Vec::new();
+    // Under Strict the first failed quality check is the error; under Lenient it is kept.
+    let mut check = |e: AlignmentError| -> Result<(), AlignmentError> {
+        match checks {
+            Checks::Strict => Err(e),
+            Checks::Lenient => {
+                warnings.push(e);
+                Ok(())
+            }
+        }
+    };
     let a = &params.alignment;
     let coeffs = calib.coefficients()?;
     let st1 = static_stats(static_frames, Segment::Thigh, params)?;
@@ -619,12 +714,12 @@ pub fn align(
     let nf = sums.n as f64;
     let rms = (fit.f_min / nf).sqrt();
     if rms > a.max_residual_rms_mps2 {
-        return Err(AlignmentError::ResidualTooLarge {
+        check(AlignmentError::ResidualTooLarge {
             rms_mps2: rms,
             max_mps2: a.max_residual_rms_mps2,
             alpha1_deg: fit.alpha1.to_degrees(),
             alpha2_deg: fit.alpha2.to_degrees(),
-        });
+        })?;
     }
     let r1 = rx(fit.alpha1) * rs1;
     let r2 = rx(fit.alpha2) * rs2;
@@ -646,10 +741,10 @@ pub fn align(
     }
     let xy_fraction = if nfrac > 0 { frac / nfrac as f64 } else { 0.0 };
     if xy_fraction < a.min_xy_fraction {
-        return Err(AlignmentError::GravityAlongKneeAxis {
+        check(AlignmentError::GravityAlongKneeAxis {
             xy_fraction,
             min: a.min_xy_fraction,
-        });
+        })?;
     }
     // Covariance of (a1, a2) ~ 2 sigma^2 H^-1 for a least-squares objective (H ~ 2 J^T J).
     let dof = (3.0 * nf - 2.0).max(1.0);
@@ -663,12 +758,26 @@ pub fn align(
     } else {
         (f64::INFINITY, f64::INFINITY)
     };
+    // A spread beyond the limit fails only if it moves theta: judged by its effect on the
+    // accelerometer angle over the same frames.
+    let mut alpha_effect = 0.0;
     if !(sd1 <= a.max_alpha_sd_deg && sd2 <= a.max_alpha_sd_deg) {
-        return Err(AlignmentError::PoorlyDefined {
-            alpha1_sd_deg: sd1,
-            alpha2_sd_deg: sd2,
-            max_deg: a.max_alpha_sd_deg,
-        });
+        let d = |sd: f64| sd.min(MAX_ALPHA_PERTURBATION_DEG).to_radians();
+        alpha_effect = alpha_effect_deg(
+            flexion_frames,
+            &rs1,
+            &rs2,
+            (fit.alpha1, fit.alpha2),
+            (d(sd1), d(sd2)),
+        );
+        if alpha_effect.is_nan() || alpha_effect > MAX_ALPHA_EFFECT_DEG {
+            check(AlignmentError::PoorlyDefined {
+                alpha1_sd_deg: sd1,
+                alpha2_sd_deg: sd2,
+                max_deg: a.max_alpha_sd_deg,
+                theta_effect_deg: alpha_effect,
+            })?;
+        }
     }
     // How far the alphas would move if the nominal goniometer were off by 1% in scale or
     // 1 deg in offset (refits from the minimum): large values mean Eq. 6 trades goniometer
@@ -705,7 +814,7 @@ pub fn align(
         static_std_mps2: st.std_norm,
         static_frames: st.n,
     };
-    Ok(AlignmentResult {
+    let result = AlignmentResult {
         thigh: seg(fit.alpha1, beta1, gamma1, &st1),
         shank: seg(fit.alpha2, beta2, gamma2, &st2),
         residual_rms_mps2: rms,
@@ -720,7 +829,9 @@ pub fn align(
         static_end_ns: st1.t1.max(st2.t1),
         flexion_start_ns: f0,
         flexion_end_ns: f1,
-    })
+        alpha_effect_deg: (alpha_effect > 0.0).then_some(alpha_effect),
+    };
+    Ok(Aligned { result, warnings })
 }
 
 #[cfg(test)]

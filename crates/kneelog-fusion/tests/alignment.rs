@@ -4,7 +4,7 @@ use crate::common;
 
 use common::*;
 use kneelog_fusion::metrics::{mis_s, mis_s_to_deg};
-use kneelog_fusion::{AlignmentError, Params, align};
+use kneelog_fusion::{AlignmentError, Params, SensorFrame, align};
 use nalgebra::Vector3;
 
 fn gonio() -> Gonio {
@@ -264,7 +264,10 @@ fn kneelog_fusion_motion_still() -> Motion {
 }
 
 #[test]
-fn poorly_defined_when_the_thigh_never_tilts() {
+fn a_poorly_defined_angle_that_does_not_move_theta_is_harmless() {
+    // The thigh never tilts: gravity stays along its x axis, so alpha1 (a rotation about x)
+    // is unidentifiable, but it cannot move theta either. Judged by that effect, the
+    // alignment passes and says how little the spread matters.
     let mut rng = Rng::new(8);
     let rig = Rig::new(&mut rng, 20.0);
     let st = generate(
@@ -285,18 +288,37 @@ fn poorly_defined_when_the_thigh_never_tilts() {
         100.0,
         &mut rng,
     );
-    let e = align(&st.frames, &fl.frames, &calib(), &Params::default()).expect_err("must fail");
-    match e {
-        AlignmentError::PoorlyDefined {
-            alpha1_sd_deg,
-            alpha2_sd_deg,
-            ..
-        } => {
-            assert!(alpha1_sd_deg > 3.0, "{alpha1_sd_deg}");
-            assert!(alpha2_sd_deg < 1.0, "{alpha2_sd_deg}");
-        }
-        other => panic!("{other}"),
-    }
+    let a = align(&st.frames, &fl.frames, &calib(), &Params::default()).expect("harmless");
+    assert!(a.alpha1_sd_deg > 3.0, "{}", a.alpha1_sd_deg);
+    assert!(a.alpha2_sd_deg < 1.0, "{}", a.alpha2_sd_deg);
+    let effect = a.alpha_effect_deg.expect("the effect was judged");
+    assert!(
+        effect <= kneelog_fusion::alignment::MAX_ALPHA_EFFECT_DEG,
+        "{effect}"
+    );
+}
+
+#[test]
+fn the_effect_of_an_alpha_on_theta_depends_on_where_gravity_lies() {
+    use kneelog_fusion::alignment::alpha_effect_deg;
+    // Shank upright in both; thigh reading gravity along x (upright) or 60 deg towards the
+    // sensor z (a mounting still to be turned by Rx(alpha1)): a 10 deg change of alpha1
+    // barely moves theta_acc in the first case and moves it by degrees in the second.
+    let frame = |thigh: [f64; 3]| SensorFrame {
+        acc_thigh: Some(thigh),
+        acc_shank: Some([9.81, 0.0, 0.0]),
+        delta_r: 0.0,
+        ..SensorFrame::default()
+    };
+    let i = nalgebra::Matrix3::identity();
+    let d = 10f64.to_radians();
+    let c = 60f64.to_radians();
+    let upright = vec![frame([9.81, 0.05, 0.0]); 10];
+    let tilted = vec![frame([9.81 * c.cos(), 0.0, 9.81 * c.sin()]); 10];
+    let small = alpha_effect_deg(&upright, &i, &i, (0.0, 0.0), (d, 0.0));
+    let large = alpha_effect_deg(&tilted, &i, &i, (0.0, 0.0), (d, 0.0));
+    assert!(small < 0.1, "{small}");
+    assert!(large > 1.0, "{large}");
 }
 
 #[test]

@@ -8,12 +8,13 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
+use kneelog_fusion::alignment::{Checks, align_with};
 use kneelog_fusion::detect::{DetectedWindow, Detector, WindowKind, choice_frames, choose};
 use kneelog_fusion::goniometer::TwoPointCalibration;
 use kneelog_fusion::health::HealthReport;
 use kneelog_fusion::method::{Method, MethodFuser};
 use kneelog_fusion::params::Params;
-use kneelog_fusion::pipeline::{self, AlignmentResult, FusedFrame, SensorFrame};
+use kneelog_fusion::pipeline::{AlignmentResult, FusedFrame, SensorFrame};
 use kneelog_fusion::realign::{RealignReason, Realigner, RealignmentEvent};
 use kneelog_fusion::{hinge, metrics};
 use kneelog_mcap::{
@@ -59,9 +60,14 @@ pub struct Args {
     /// `calibration_flexions` event window).
     #[arg(long, value_parser = parse_window)]
     pub flexion_window: Option<(f64, f64)>,
-    /// Continue when an alignment check fails (the result is flagged in the output).
+    /// Continue when an alignment check fails, trusting the accelerometers with the
+    /// static-only alignment (the result is flagged in the output).
     #[arg(long)]
     pub force: bool,
+    /// Refuse (exit 3) when no calibration windows are found or an alignment check fails,
+    /// instead of fusing with what the session holds and flagging what is weak.
+    #[arg(long)]
+    pub strict: bool,
     /// Fusion method: `kneelog` (default: robust updates, hysteresis-aware goniometer,
     /// offline smoothing) or `tognetti2015` (the paper's filter, unchanged).
     #[arg(long, default_value = "kneelog")]
@@ -79,6 +85,8 @@ pub struct FuseOptions {
     pub flexion_window: Option<(f64, f64)>,
     /// Continue past a failed alignment check.
     pub force: bool,
+    /// Refuse instead of degrading (no windows, failed alignment checks).
+    pub strict: bool,
     /// Which fusion method runs after the alignment.
     pub method: Method,
 }
@@ -132,6 +140,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         static_window: args.static_window,
         flexion_window: args.flexion_window,
         force: args.force,
+        strict: args.strict,
         method: args.method,
     };
     if let Some(out_dir) = &args.out {
@@ -329,6 +338,8 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         .or_else(|| window_of("calibration_flexions"));
     // Without an operator's windows, find them in the data (docs/fusion.md, "detect").
     let mut auto_event: Option<schema::SessionEvent> = None;
+    // What is weak about this fusion (empty: nothing): stderr, /fusion/events, metadata.
+    let mut warnings: Vec<String> = Vec::new();
     let (static_w, flex_w, static_frames, flex_frames) = match (static_w, flex_w) {
         (Some(sw), Some(fw)) => (
             sw,
@@ -338,6 +349,13 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         ),
         (sw, fw) => {
             let found = detect_windows(&reader, &calib, &opts.params)?;
+            let found = match found {
+                Some(f) => Some(f),
+                None if !opts.strict => {
+                    fallback_windows(&reader, &calib, &opts.params, t0, &mut warnings)?
+                }
+                None => None,
+            };
             let Some(found) = found else {
                 return Err(exit::coded(
                     exit::ALIGNMENT,
@@ -383,13 +401,42 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     };
 
     let mut forced = false;
-    let alignment: AlignmentResult = match pipeline::align(
+    // Without --strict a failed quality check is a warning, and an alignment that cannot be
+    // computed at all leaves the goniometer alone (accelerometers and gyros unused).
+    let mut gonio_only = false;
+    let checks = if opts.strict {
+        Checks::Strict
+    } else {
+        Checks::Lenient
+    };
+    let alignment: AlignmentResult = match align_with(
         &static_frames,
         &flex_frames,
         &calib,
         &opts.params,
+        checks,
     ) {
-        Ok(a) => a,
+        Ok(a) => {
+            warnings.extend(a.warnings.iter().map(|w| w.to_string()));
+            if let Some(effect) = a.result.alpha_effect_deg
+                && a.warnings.is_empty()
+            {
+                eprintln!(
+                    "kneelog: note: sd(alpha) {:.1} / {:.1} deg is above {} deg, but moves theta_acc by only {effect:.2} deg RMS: harmless",
+                    a.result.alpha1_sd_deg,
+                    a.result.alpha2_sd_deg,
+                    opts.params.alignment.max_alpha_sd_deg
+                );
+            }
+            a.result
+        }
+        Err(e) if !opts.strict && !opts.force => {
+            warnings.push(format!(
+                "{e}; the accelerometers are left out and the fused angle is the goniometer's alone"
+            ));
+            gonio_only = true;
+            static_only_alignment(&static_frames)
+        }
         Err(e) if opts.force => {
             eprintln!("warning: {e}\n  continuing because of --force");
             forced = true;
@@ -433,9 +480,11 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     } else {
         None
     };
+    let watch = if gonio_only { None } else { watch };
     let mut fuser = Step {
         fuser,
         watch,
+        gonio_only,
         events: Vec::new(),
         realignments: 0,
     };
@@ -516,6 +565,19 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         format_matrix(&alignment.shank.rotation),
     );
     fusion_meta.insert("forced".into(), forced.to_string());
+    // Written only when something is weak, so a clean fusion's metadata is as it was.
+    if gonio_only || !warnings.is_empty() {
+        fusion_meta.insert(
+            "quality".into(),
+            if gonio_only {
+                "goniometer_only"
+            } else {
+                "degraded"
+            }
+            .into(),
+        );
+        fusion_meta.insert("warnings".into(), warnings.join("\n"));
+    }
     fusion_meta.insert(
         "windows_source".into(),
         if auto_event.is_some() {
@@ -545,6 +607,16 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     )?;
     if let Some(e) = &auto_event {
         w.write(derived::EVENTS, flex_w.1, e)?;
+    }
+    for text in &warnings {
+        eprintln!("kneelog: warning: {text}");
+        let e = schema::SessionEvent {
+            timestamp: Some(schema::timestamp_from_ns(flex_w.1)),
+            kind: schema::session_event::Kind::Mark as i32,
+            label: FUSION_WARNING_LABEL.into(),
+            detail: text.clone(),
+        };
+        w.write(derived::EVENTS, flex_w.1, &e)?;
     }
 
     let mut summary = FuseSummary::default();
@@ -770,6 +842,132 @@ impl<'r> PreparedChunk<'r> {
 /// How far into a session the window detector looks for a stand and flexions, s.
 const AUTO_SEARCH_S: f64 = 1800.0;
 
+/// Label of the `/fusion/events` marks that say what is weak about a fusion.
+pub const FUSION_WARNING_LABEL: &str = "fusion_warning";
+
+/// Length of the quiet stretch [`fallback_windows`] takes as the static pose, s.
+const FALLBACK_STATIC_S: f64 = 1.0;
+
+/// At most this many frames go into Eq. 6 over a session's movement (evenly thinned), so
+/// the alignment's cost does not grow with the session.
+const FALLBACK_MAX_DYNAMIC_FRAMES: usize = 60_000;
+
+/// Windows for a session with neither recorded nor detectable calibration windows: the
+/// static pose from its quietest [`FALLBACK_STATIC_S`] (preferring a straight knee, since
+/// Eq. 5 assumes upright segments), and Eq. 6 over all of its movement in the first
+/// [`AUTO_SEARCH_S`]. Says so in `warnings`. None when the session has too few frames with
+/// a goniometer reading and both accelerations.
+fn fallback_windows(
+    reader: &SessionReader,
+    calib: &TwoPointCalibration,
+    params: &Params,
+    t0: u64,
+    warnings: &mut Vec<String>,
+) -> anyhow::Result<Option<FoundWindows>> {
+    let nominal = calib
+        .coefficients()
+        .context("nominal goniometer calibration")?;
+    let end = t0.saturating_add((AUTO_SEARCH_S * 1e9).round() as u64);
+    let frames: Vec<SensorFrame> = frames_in(reader, t0, end)?
+        .into_iter()
+        .filter(|f| {
+            let fin = |v: Option<[f64; 3]>| v.is_some_and(|v| v.iter().all(|x| x.is_finite()));
+            f.delta_r.is_finite() && fin(f.acc_thigh) && fin(f.acc_shank)
+        })
+        .collect();
+    let a = &params.alignment;
+    if frames.len() < a.min_static_frames.max(2) {
+        return Ok(None);
+    }
+    // Prefix sums of each accelerometer axis and its square: every window's mean and
+    // spread in O(1).
+    let n = frames.len();
+    let mut pre = vec![[0.0f64; 13]; n + 1];
+    for (k, f) in frames.iter().enumerate() {
+        let (Some(a1), Some(a2)) = (f.acc_thigh, f.acc_shank) else {
+            continue;
+        };
+        let mut row = pre[k];
+        for i in 0..3 {
+            row[i] += a1[i];
+            row[3 + i] += a1[i] * a1[i];
+            row[6 + i] += a2[i];
+            row[9 + i] += a2[i] * a2[i];
+        }
+        row[12] += nominal.theta_deg(f.delta_r).abs();
+        pre[k + 1] = row;
+    }
+    let win_ns = (FALLBACK_STATIC_S * 1e9).round() as u64;
+    let g = params.gravity_mps2;
+    // (prefers a straight knee, score, start index, end index)
+    let mut best: Option<(bool, f64, usize, usize)> = None;
+    let mut j = 0usize;
+    for i in 0..n {
+        while j < n && frames[j].t_ns < frames[i].t_ns.saturating_add(win_ns) {
+            j += 1;
+        }
+        let m = j - i;
+        if m < a.min_static_frames {
+            continue;
+        }
+        let mf = m as f64;
+        let seg = |o: usize| {
+            let mean: [f64; 3] = std::array::from_fn(|q| (pre[j][o + q] - pre[i][o + q]) / mf);
+            let var: f64 = (0..3)
+                .map(|q| {
+                    ((pre[j][o + 3 + q] - pre[i][o + 3 + q]) / mf - mean[q] * mean[q]).max(0.0)
+                })
+                .sum();
+            let norm = (mean[0] * mean[0] + mean[1] * mean[1] + mean[2] * mean[2]).sqrt();
+            (var.sqrt(), (norm - g).abs())
+        };
+        let (s1, d1) = seg(0);
+        let (s2, d2) = seg(6);
+        let knee = (pre[j][12] - pre[i][12]) / mf;
+        let upright = knee < 20.0
+            && d1 <= a.max_static_gravity_deviation_mps2
+            && d2 <= a.max_static_gravity_deviation_mps2;
+        let cand = (upright, s1 + s2, i, j);
+        let better = match best {
+            None => true,
+            Some((bu, bs, ..)) => (upright && !bu) || (upright == bu && cand.1 < bs),
+        };
+        if better {
+            best = Some(cand);
+        }
+    }
+    let Some((upright, score, i, j)) = best else {
+        return Ok(None);
+    };
+    let static_frames = frames[i..j].to_vec();
+    let static_w = (frames[i].t_ns, frames[j - 1].t_ns);
+    let step = frames.len().div_ceil(FALLBACK_MAX_DYNAMIC_FRAMES);
+    let flex_frames: Vec<SensorFrame> = frames.iter().step_by(step).copied().collect();
+    let flex_w = (frames[0].t_ns, frames[n - 1].t_ns);
+    let s = |t: u64| t.saturating_sub(t0) as f64 / 1e9;
+    warnings.push(format!(
+        "no calibration windows recorded or found (static stand then slow flexions): static pose from the quietest {FALLBACK_STATIC_S} s at {:.2}..{:.2} s (accelerometer spread {score:.3} m/s^2{}), Eq. 6 over the session's movement {:.2}..{:.2} s",
+        s(static_w.0),
+        s(static_w.1),
+        if upright {
+            ""
+        } else {
+            "; no quiet stretch with a straight knee and gravity-sized readings"
+        },
+        s(flex_w.0),
+        s(flex_w.1)
+    ));
+    Ok(Some(FoundWindows {
+        static_w,
+        flex_w,
+        static_frames,
+        flex_frames,
+        static_score: score,
+        flex_score: f64::NAN,
+        episodes: 0,
+    }))
+}
+
 /// Windows found in the data by [`detect_windows`].
 struct FoundWindows {
     static_w: (u64, u64),
@@ -881,6 +1079,8 @@ struct SlipWatch {
 struct Step {
     fuser: MethodFuser,
     watch: Option<SlipWatch>,
+    /// The accelerometers and gyros are not fed to the filter (no usable alignment).
+    gonio_only: bool,
     /// Re-alignment events not yet written.
     events: Vec<(u64, schema::SessionEvent)>,
     realignments: u64,
@@ -889,7 +1089,18 @@ struct Step {
 impl Step {
     fn push(&mut self, input: &SensorFrame, outputs: &mut Vec<FusedFrame>) -> anyhow::Result<()> {
         let before = outputs.len();
-        self.fuser.push(input, outputs);
+        if self.gonio_only {
+            let bare = SensorFrame {
+                acc_thigh: None,
+                acc_shank: None,
+                gyro_thigh: None,
+                gyro_shank: None,
+                ..*input
+            };
+            self.fuser.push(&bare, outputs);
+        } else {
+            self.fuser.push(input, outputs);
+        }
         let Some(wt) = self.watch.as_mut() else {
             return Ok(());
         };

@@ -182,6 +182,8 @@ pub fn up_to_date(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Re
         || field("method") != Some(opts.method.as_str())
         || field("params") != Some(params.as_str())
         || (field("forced") != Some("false") && !opts.force)
+        // A degraded result is not what a --strict run would give (it would refuse).
+        || (field("quality").is_some() && opts.strict)
     {
         return Ok(false);
     }
