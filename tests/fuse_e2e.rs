@@ -487,3 +487,45 @@ fn real_xsens_walking_fuses_unattended_with_defaults() {
         assert!(hy <= 0.6 * g, "{side}: hy {hy:.2} vs g {g:.2}");
     }
 }
+
+/// Sensors strapped mid-segment (15-25 cm from the joint line) and no calibration at all:
+/// default `fuse` runs unattended and beats the goniometer in every trial, with the pocket
+/// gyros and without them (`gyro_rate = false`, the paper's hardware).
+#[test]
+fn mid_segment_sensors_without_calibration_fuse_with_defaults() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("s4.raw.mcap");
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--subject",
+        "4",
+        "--placement",
+        "mid-segment",
+        "--no-calibration",
+        "-o",
+        p(&raw),
+    ]);
+    let no_gyro = dir.path().join("nogyro.toml");
+    std::fs::write(&no_gyro, "[kneelog]\ngyro_rate = false\n").expect("params");
+    for extra in [vec![], vec!["--params", p(&no_gyro)]] {
+        let out = dir.path().join("s4.fused.mcap");
+        let mut args = vec!["fuse", p(&raw), "-o", p(&out)];
+        args.extend(extra.iter().copied());
+        kneelog_ok(&args);
+        let v: serde_json::Value =
+            serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+        let trials = v["trials"].as_array().expect("trials");
+        assert_eq!(trials.len(), 6);
+        let (mut shy, mut sg) = (0.0, 0.0);
+        for t in trials {
+            let hy = t["rmse"]["hy"].as_f64().expect("hy");
+            let g = t["rmse"]["g"].as_f64().expect("g");
+            assert!(hy < g, "{extra:?} {}: hy {hy:.2} vs g {g:.2}", t["name"]);
+            shy += hy;
+            sg += g;
+        }
+        // Measured 1.04 / 4.92 with the gyros, 2.01 / 4.92 without.
+        assert!(shy <= 0.6 * sg, "{extra:?}: mean hy {shy} vs g {sg}");
+    }
+}

@@ -10,7 +10,7 @@
 //! ```
 //! use kneelog_sim::{Protocol, Record, SimConfig, Simulator};
 //! let sim = Simulator::new(SimConfig { protocol: Protocol::Tognetti2015, subject: 1,
-//!     seed: None, duration_s: Some(2.0), rate_hz: 100.0 })?;
+//!     seed: None, duration_s: Some(2.0), ..SimConfig::default() })?;
 //! assert_eq!(sim.metadata()[0].0, "kneelog.session");
 //! let expected = sim.record_count();
 //! let goniometer = sim.clone().filter(|r| matches!(r, Record::Goniometer { .. })).count();
@@ -56,6 +56,9 @@ pub enum SimError {
     /// The protocol name is not known.
     #[error("unknown protocol {0:?}: expected \"tognetti2015\" or \"daily\"")]
     UnknownProtocol(String),
+    /// The placement name is not known.
+    #[error("unknown placement {0:?}: expected \"band\" or \"mid-segment\"")]
+    UnknownPlacement(String),
     /// The sample rate is not a finite number in 10..=1000 Hz.
     #[error("invalid sample rate {0} Hz: must be finite and within 10..=1000")]
     InvalidRate(f64),
@@ -118,6 +121,12 @@ pub struct SimConfig {
     pub duration_s: Option<f64>,
     /// IMU (and goniometer) sample rate, Hz.
     pub rate_hz: f64,
+    /// Where the IMUs sit along the segments.
+    pub placement: Placement,
+    /// The protocol opens with the static stand and three slow calibration flexions (with
+    /// their event marks); off, it opens with an unmarked quiet stand only, as an archive
+    /// recorded without an operator does.
+    pub calibration: bool,
 }
 
 impl Default for SimConfig {
@@ -128,6 +137,49 @@ impl Default for SimConfig {
             seed: None,
             duration_s: None,
             rate_hz: 100.0,
+            placement: Placement::Band,
+            calibration: true,
+        }
+    }
+}
+
+/// Where the IMUs sit along their segments (distance of the sensor from the knee's joint
+/// line along the segment).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Placement {
+    /// In the knee band's pockets, 5-8 cm from the joint line.
+    #[default]
+    Band,
+    /// Strapped to the middle of the segment, 15-25 cm from the joint line (where
+    /// rotational accelerations are several times larger).
+    MidSegment,
+}
+
+impl Placement {
+    /// The placement's name as accepted by [`FromStr`].
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Placement::Band => "band",
+            Placement::MidSegment => "mid-segment",
+        }
+    }
+
+    /// Range of the sensor's distance from the joint line, m.
+    pub fn distance_range_m(self) -> (f64, f64) {
+        match self {
+            Placement::Band => (0.05, 0.08),
+            Placement::MidSegment => (0.15, 0.25),
+        }
+    }
+}
+
+impl FromStr for Placement {
+    type Err = SimError;
+    fn from_str(s: &str) -> Result<Self, SimError> {
+        match s {
+            "band" => Ok(Placement::Band),
+            "mid-segment" => Ok(Placement::MidSegment),
+            other => Err(SimError::UnknownPlacement(other.to_owned())),
         }
     }
 }
@@ -329,15 +381,15 @@ impl Simulator {
             return Err(SimError::InvalidDuration(d));
         }
         let seed = cfg.seed.unwrap_or_else(|| default_seed(cfg.subject));
-        let mut subject =
-            Subject::generate(cfg.subject, seed).ok_or(SimError::UnknownSubject(cfg.subject))?;
+        let mut subject = Subject::generate_at(cfg.subject, seed, cfg.placement)
+            .ok_or(SimError::UnknownSubject(cfg.subject))?;
         let mut rng_leg = Rng::new(seed, 2);
         let mut leg = Leg::new(&subject, &mut rng_leg);
         subject.reference_s = npose_reference_s(&subject, &leg);
         let mut rng_protocol = Rng::new(seed, 3);
         let duration_s = match cfg.protocol {
             Protocol::Tognetti2015 => {
-                protocol::tognetti2015(&mut leg, &subject, &mut rng_protocol);
+                protocol::tognetti2015(&mut leg, &subject, &mut rng_protocol, cfg.calibration);
                 let natural = leg.end();
                 let d = cfg.duration_s.unwrap_or(natural);
                 if d > natural {
@@ -347,7 +399,7 @@ impl Simulator {
             }
             Protocol::Daily => {
                 let d = cfg.duration_s.unwrap_or(DAILY_DEFAULT_DURATION_S);
-                protocol::daily(&mut leg, &mut rng_protocol, d);
+                protocol::daily(&mut leg, &mut rng_protocol, d, cfg.calibration);
                 d
             }
         };
@@ -556,6 +608,17 @@ impl Simulator {
             env!("CARGO_PKG_VERSION").to_owned(),
         );
         put(&mut session, "source", "sim".to_owned());
+        // Only when not the defaults, so default sessions keep their bytes.
+        if self.cfg.placement != Placement::Band {
+            put(
+                &mut session,
+                "placement",
+                self.cfg.placement.as_str().to_owned(),
+            );
+        }
+        if !self.cfg.calibration {
+            put(&mut session, "calibration", "none".to_owned());
+        }
         put(&mut session, "height_m", format!("{}", s.height_m));
         put(
             &mut session,

@@ -46,8 +46,15 @@ fn flex_detail(c: &[FlexCycle]) -> String {
     )
 }
 
-/// Static stand and the three slow calibration flexions that open every protocol.
-fn opening(leg: &mut Leg, rng: &mut Rng) {
+/// Static stand and the three slow calibration flexions that open every protocol; without
+/// `calibration`, an unmarked quiet stand of the same length as the marked one.
+fn opening(leg: &mut Leg, rng: &mut Rng, calibration: bool) {
+    if !calibration {
+        // Drawn anyway, so the rest of the session is the calibrated one's, only earlier.
+        let _ = flex_cycles(rng, Some(3), 0.0, (4.5, 5.5));
+        leg.push(12.0, Motion::Stand, None, String::new());
+        return;
+    }
     leg.push(
         10.0,
         Motion::Stand,
@@ -62,8 +69,8 @@ fn opening(leg: &mut Leg, rng: &mut Rng) {
 }
 
 /// Builds the tognetti2015 protocol (paper Section 2: six trials).
-pub(crate) fn tognetti2015(leg: &mut Leg, subject: &Subject, rng: &mut Rng) {
-    opening(leg, rng);
+pub(crate) fn tognetti2015(leg: &mut Leg, subject: &Subject, rng: &mut Rng, calibration: bool) {
+    opening(leg, rng, calibration);
     leg.push(4.0, Motion::Stand, None, String::new());
     let slow = flex_cycles(rng, None, 24.0, (4.0, 6.0));
     let (d, detail) = (flex_duration(&slow), flex_detail(&slow));
@@ -87,8 +94,8 @@ pub(crate) fn tognetti2015(leg: &mut Leg, subject: &Subject, rng: &mut Rng) {
 }
 
 /// Builds the daily protocol: mixed standing, sitting, walking and stairs until `duration`.
-pub(crate) fn daily(leg: &mut Leg, rng: &mut Rng, duration: f64) {
-    opening(leg, rng);
+pub(crate) fn daily(leg: &mut Leg, rng: &mut Rng, duration: f64, calibration: bool) {
+    opening(leg, rng, calibration);
     let sit_theta = rng.range(85.0, 95.0);
     let sit_alpha = rng.range(84.0, 92.0);
     let sit = leg.sit_posture(sit_theta, sit_alpha);

@@ -204,8 +204,16 @@ fn imu_errors(rng: &mut Rng) -> ImuErrors {
 }
 
 impl Subject {
-    /// Builds subject `id` (1..=5) with all random parameters drawn from `seed`.
+    /// Builds subject `id` (1..=5) with all random parameters drawn from `seed`, the IMUs in
+    /// the band's pockets.
     pub(crate) fn generate(id: u32, seed: u64) -> Option<Self> {
+        Self::generate_at(id, seed, crate::Placement::Band)
+    }
+
+    /// [`Subject::generate`] with the IMUs at `placement`: the same draws (every other
+    /// parameter is the same subject's), only the distance from the joint line scaled into
+    /// the placement's range.
+    pub(crate) fn generate_at(id: u32, seed: u64, placement: crate::Placement) -> Option<Self> {
         let (height_m, side, speed_factor) = *SUBJECTS.get((id as usize).checked_sub(1)?)?;
         let mut rng = Rng::new(seed, 1);
         let thigh_length_m = 0.245 * height_m;
@@ -215,9 +223,11 @@ impl Subject {
         let shank_radius_m = 0.045 * scale;
         let lat = side.lateral_sign();
 
-        // Pockets sit on the skin, anterolateral, 5-15 cm from the joint line.
+        // Pockets sit on the skin, anterolateral, 5-8 cm from the joint line (straps at
+        // mid-segment: 15-25 cm).
+        let (d_lo, d_hi) = placement.distance_range_m();
         let mount = |dist_sign: f64, radius: f64, rng: &mut Rng| {
-            let d = rng.range(0.05, 0.08);
+            let d = rng.range(d_lo, d_hi);
             let azimuth = rng.range(45.0, 80.0).to_radians();
             let position_m = [
                 dist_sign * d,

@@ -23,6 +23,7 @@ fn short(protocol: Protocol, seed: Option<u64>, duration: f64) -> Simulator {
         seed,
         duration_s: Some(duration),
         rate_hz: 100.0,
+        ..SimConfig::default()
     })
     .expect("sim")
 }

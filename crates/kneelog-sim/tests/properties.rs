@@ -17,7 +17,7 @@ proptest! {
         daily in any::<bool>(),
     ) {
         let protocol = if daily { Protocol::Daily } else { Protocol::Tognetti2015 };
-        let sim = Simulator::new(SimConfig { protocol, subject, seed: Some(seed), duration_s: Some(duration), rate_hz: rate })
+        let sim = Simulator::new(SimConfig { protocol, subject, seed: Some(seed), duration_s: Some(duration), rate_hz: rate, ..SimConfig::default() })
             .expect("valid configuration");
         let ticks = sim.tick_count();
         prop_assert_eq!(ticks, (duration * rate).round() as u64);

@@ -2,5 +2,6 @@
 //! test binary (each separate binary was another link: CI time).
 
 mod physics;
+mod placement;
 mod properties;
 mod realism;

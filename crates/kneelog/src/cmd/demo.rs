@@ -53,6 +53,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         seed: None,
                         duration: None,
                         slip: None,
+                        placement: "band".into(),
+                        no_calibration: false,
                         output: raw.clone(),
                     },
                     false,

@@ -46,6 +46,14 @@ pub struct SimArgs {
     /// testing the slip watch of `kneelog fuse`, docs/simulator.md).
     #[arg(long, value_parser = parse_slip)]
     pub slip: Option<Slip>,
+    /// Where the IMUs sit: `band` (the knee band's pockets, 5-8 cm from the joint line) or
+    /// `mid-segment` (strapped 15-25 cm from it).
+    #[arg(long, default_value = "band", value_parser = ["band", "mid-segment"])]
+    pub placement: String,
+    /// No calibration: no static-stand or calibration-flexion marks and no flexions (an
+    /// unmarked quiet stand opens the session instead).
+    #[arg(long)]
+    pub no_calibration: bool,
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
@@ -247,6 +255,11 @@ fn simulate(
         subject: a.subject,
         seed: a.seed,
         duration_s: a.duration,
+        placement: a
+            .placement
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--placement: {e}"))?,
+        calibration: !a.no_calibration,
         ..SimConfig::default()
     };
     let mut sim = Simulator::new(cfg).context("configuring the simulator")?;
