@@ -529,3 +529,40 @@ fn mid_segment_sensors_without_calibration_fuse_with_defaults() {
         assert!(shy <= 0.6 * sg, "{extra:?}: mean hy {shy} vs g {sg}");
     }
 }
+
+/// Timed Up and Go starting seated, no calibration, sensors mid-segment: default `fuse`
+/// runs unattended and beats the goniometer in each of the nine parts.
+#[test]
+fn tug_from_seated_without_calibration_fuses_with_defaults() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("tug.raw.mcap");
+    let out = dir.path().join("tug.fused.mcap");
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "tug",
+        "--subject",
+        "2",
+        "--placement",
+        "mid-segment",
+        "--no-calibration",
+        "-o",
+        p(&raw),
+    ]);
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&out)]);
+    let v: serde_json::Value =
+        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+    let trials = v["trials"].as_array().expect("trials");
+    assert_eq!(trials.len(), 9);
+    let (mut shy, mut sg) = (0.0, 0.0);
+    for t in trials {
+        let hy = t["rmse"]["hy"].as_f64().expect("hy");
+        let g = t["rmse"]["g"].as_f64().expect("g");
+        assert!(hy < g, "{}: hy {hy:.2} vs g {g:.2}", t["name"]);
+        shy += hy;
+        sg += g;
+    }
+    // Measured 0.74 / 3.30.
+    assert!(shy <= 0.6 * sg, "mean hy {shy} vs g {sg}");
+}

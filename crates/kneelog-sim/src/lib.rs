@@ -54,7 +54,7 @@ pub enum SimError {
     #[error("unknown subject {0}: subjects are 1..={max}", max = SUBJECT_COUNT)]
     UnknownSubject(u32),
     /// The protocol name is not known.
-    #[error("unknown protocol {0:?}: expected \"tognetti2015\" or \"daily\"")]
+    #[error("unknown protocol {0:?}: expected \"tognetti2015\", \"daily\" or \"tug\"")]
     UnknownProtocol(String),
     /// The placement name is not known.
     #[error("unknown placement {0:?}: expected \"band\" or \"mid-segment\"")]
@@ -78,6 +78,9 @@ pub enum Protocol {
     Tognetti2015,
     /// Hours of mixed standing, sitting, walking and stairs.
     Daily,
+    /// Timed Up and Go: seated, then three trials of standing up, walking 3 m and back,
+    /// and sitting down.
+    Tug,
 }
 
 impl Protocol {
@@ -86,6 +89,7 @@ impl Protocol {
         match self {
             Protocol::Tognetti2015 => "tognetti2015",
             Protocol::Daily => "daily",
+            Protocol::Tug => "tug",
         }
     }
 }
@@ -96,6 +100,7 @@ impl FromStr for Protocol {
         match s {
             "tognetti2015" => Ok(Protocol::Tognetti2015),
             "daily" => Ok(Protocol::Daily),
+            "tug" => Ok(Protocol::Tug),
             other => Err(SimError::UnknownProtocol(other.to_owned())),
         }
     }
@@ -396,6 +401,10 @@ impl Simulator {
                     leg.push(d - natural, motion::Motion::Stand, None, String::new());
                 }
                 d
+            }
+            Protocol::Tug => {
+                protocol::tug(&mut leg, &mut rng_protocol, cfg.calibration, cfg.duration_s);
+                cfg.duration_s.unwrap_or(leg.end())
             }
             Protocol::Daily => {
                 let d = cfg.duration_s.unwrap_or(DAILY_DEFAULT_DURATION_S);

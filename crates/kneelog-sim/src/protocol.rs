@@ -198,3 +198,104 @@ pub(crate) fn daily(leg: &mut Leg, rng: &mut Rng, duration: f64, calibration: bo
         }
     }
 }
+
+/// Small seated fidgets (hip pitch amplitude triples: period s, amplitude rad, phase), drawn.
+fn seated_fidget(rng: &mut Rng) -> [(f64, f64, f64); 3] {
+    [
+        (
+            rng.range(2.0, 6.0),
+            rng.range(0.005, 0.02),
+            rng.range(0.0, TAU),
+        ),
+        (
+            rng.range(1.0, 3.0),
+            rng.range(0.03, 0.08),
+            rng.range(0.0, TAU),
+        ),
+        (
+            rng.range(0.5, 1.5),
+            rng.range(0.1, 0.3),
+            rng.range(0.0, TAU),
+        ),
+    ]
+}
+
+/// Builds the Timed Up and Go protocol: seated, then three trials of stand up, walk 3 m,
+/// turn, walk back, sit down, each part its own `trial:` mark, with seated rests between.
+/// With `calibration` the static stand and calibration flexions come first (the subject then
+/// sits down); without it the session starts seated, as clinical TUG recordings do.
+pub(crate) fn tug(leg: &mut Leg, rng: &mut Rng, calibration: bool, duration: Option<f64>) {
+    if calibration {
+        opening(leg, rng, true);
+    }
+    let sit_theta = rng.range(85.0, 95.0);
+    let sit_alpha = rng.range(84.0, 92.0);
+    let sit = leg.sit_posture(sit_theta, sit_alpha);
+    let stand = leg.stand;
+    if calibration {
+        leg.push(
+            2.5,
+            Motion::Transition {
+                from: stand,
+                to: sit,
+            },
+            None,
+            String::new(),
+        );
+    }
+    leg.push(
+        rng.range(8.0, 12.0),
+        Motion::Sit {
+            posture: sit,
+            fidget: seated_fidget(rng),
+        },
+        None,
+        String::new(),
+    );
+    for k in 1..=3 {
+        leg.push(
+            rng.range(1.8, 2.6),
+            Motion::Transition {
+                from: sit,
+                to: stand,
+            },
+            Some(&format!("trial:tug{k}_stand_up")),
+            String::new(),
+        );
+        let v = rng.range(0.8, 1.2);
+        let g = level_gait(v, rng);
+        // 3 m out and back plus a turn of about 2 s, walked through (no turning model).
+        let d = 2.0 * 3.0 / v + 2.0;
+        leg.push(
+            d,
+            Motion::Gait(Box::new(g)),
+            Some(&format!("trial:tug{k}_walk")),
+            format!("speed_m_s={v:.3} distance_m=6"),
+        );
+        leg.push(
+            rng.range(1.8, 2.6),
+            Motion::Transition {
+                from: stand,
+                to: sit,
+            },
+            Some(&format!("trial:tug{k}_sit_down")),
+            String::new(),
+        );
+        let mut rest = rng.range(8.0, 15.0);
+        // A longer session stays seated at the end (a shorter one is cut).
+        if k == 3
+            && let Some(d) = duration
+        {
+            rest = rest.max(d - leg.end());
+        }
+        leg.push(
+            rest,
+            Motion::Sit {
+                posture: sit,
+                fidget: seated_fidget(rng),
+            },
+            None,
+            String::new(),
+        );
+    }
+}

@@ -89,3 +89,53 @@ fn without_calibration_there_are_no_calibration_flexions_or_marks() {
     assert!(trials(&without) >= 12, "{without:?}");
     assert!(d_without < d_with, "{d_without} vs {d_with}");
 }
+
+#[test]
+fn tug_starts_seated_and_marks_each_part_of_three_trials() {
+    for calibration in [true, false] {
+        let s = Simulator::new(SimConfig {
+            protocol: Protocol::Tug,
+            subject: 3,
+            calibration,
+            ..SimConfig::default()
+        })
+        .expect("sim");
+        let mut first_knee = None;
+        let mut max_knee: f64 = 0.0;
+        let mut begins = Vec::new();
+        for r in s {
+            match r {
+                Record::Truth { degrees, .. } => {
+                    first_knee.get_or_insert(degrees);
+                    max_knee = max_knee.max(degrees);
+                }
+                Record::Event {
+                    kind: kneelog_sim::EventKind::Begin,
+                    label,
+                    ..
+                } => begins.push(label),
+                _ => {}
+            }
+        }
+        let first = first_knee.expect("truth");
+        if calibration {
+            assert!(first.abs() < 10.0, "starts standing: {first}");
+            assert_eq!(begins[..2], ["static_stand", "calibration_flexions"]);
+        } else {
+            assert!((80.0..=100.0).contains(&first), "starts seated: {first}");
+        }
+        let trials: Vec<&String> = begins.iter().filter(|l| l.starts_with("trial:")).collect();
+        assert_eq!(trials.len(), 9, "{trials:?}");
+        for k in 1..=3 {
+            for part in ["stand_up", "walk", "sit_down"] {
+                let want = format!("trial:tug{k}_{part}");
+                assert!(trials.iter().any(|l| **l == want), "{want} in {trials:?}");
+            }
+        }
+        assert!(
+            max_knee > 50.0,
+            "walking and sitting bend the knee: {max_knee}"
+        );
+    }
+    assert_eq!("tug".parse::<Protocol>(), Ok(Protocol::Tug));
+}

@@ -28,7 +28,8 @@ pub enum RecordCommand {
 /// Arguments of `kneelog record sim`.
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
-    /// Protocol to perform: `tognetti2015` (the paper's trials) or `daily` (hours of daily life).
+    /// Protocol to perform: `tognetti2015` (the paper's trials), `daily` (hours of daily
+    /// life) or `tug` (Timed Up and Go, starting seated).
     #[arg(long, default_value = "tognetti2015")]
     pub protocol: String,
     /// Default subject, 1 to 5 (body, mounting and goniometer differ per subject).
