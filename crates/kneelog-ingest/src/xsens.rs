@@ -4,7 +4,8 @@
 //! Time base: `t = PacketCounter / update_rate` (the counter is 16-bit and unwrapped), so
 //! files of the same recording align by counter. Repairs per file: a repeated counter is a
 //! duplicate (first kept), a skipped counter a gap, a counter going back (not a wrap) is
-//! dropped; all counted in [`FileReport`].
+//! dropped, a single row jumping ahead of a sequence that then goes on is a stray (dropped);
+//! all counted in [`FileReport`].
 //!
 //! Sensor-to-segment rotations are not known for Xsens data; they are estimated (documented
 //! in docs/protocol.md, "Xsens import"): segment `x` = the mean accelerometer direction over
@@ -53,6 +54,9 @@ pub struct FileReport {
     pub skipped: u64,
     /// Rows whose counter went back (dropped).
     pub non_monotonic: u64,
+    /// Rows whose counter jumped ahead while the next row continued the sequence before
+    /// them (dropped).
+    pub stray: u64,
     /// 16-bit counter wraps unwrapped.
     pub wraps: u64,
     /// Rows with an orientation that is not a rotation (orientation dropped).
@@ -180,6 +184,14 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
         .filter(|(i, c)| !used.contains(i) && !c.is_empty())
         .map(|(_, c)| c.to_string())
         .collect();
+    let layout = Layout {
+        acc: c_acc,
+        gyr: c_gyr,
+        quat: c_quat,
+        mat: c_mat,
+        eul: c_eul,
+        orientation_source,
+    };
     let mut report = FileReport {
         path: path.to_string(),
         rate_hz,
@@ -188,8 +200,9 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
         ..FileReport::default()
     };
     let mut rows: Vec<Row> = Vec::new();
-    let mut prev_raw: Option<u64> = None;
-    let mut wrap_base = 0u64;
+    let mut last: Option<Last> = None;
+    // A row that jumped ahead, kept back until the next row says whether the jump is real.
+    let mut pending: Option<Candidate> = None;
     for (i, l) in lines {
         let lineno = i + 1;
         let l = l.trim_end_matches('\r');
@@ -198,31 +211,6 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
         }
         let cells: Vec<&str> = l.split(sep).map(str::trim).collect();
         let cell = |c: usize| cells.get(c).copied().unwrap_or("");
-        let num = |c: usize| -> Result<Option<f64>, Error> {
-            let s = cell(c);
-            if s.is_empty() {
-                return Ok(None);
-            }
-            let v: f64 = s
-                .parse()
-                .map_err(|_| xerr(path, lineno, format!("{}: `{s}` is not a number", cols[c])))?;
-            if !v.is_finite() {
-                return Err(xerr(
-                    path,
-                    lineno,
-                    format!("{}: `{s}` is not finite", cols[c]),
-                ));
-            }
-            Ok(Some(v))
-        };
-        let vec3 = |c: Option<[usize; 3]>| -> Result<Option<V3>, Error> {
-            let Some(c) = c else { return Ok(None) };
-            match (num(c[0])?, num(c[1])?, num(c[2])?) {
-                (Some(x), Some(y), Some(z)) => Ok(Some([x, y, z])),
-                (None, None, None) => Ok(None),
-                _ => Err(xerr(path, lineno, "a vector is only partly filled")),
-            }
-        };
         let raw: u64 = cell(c_counter).parse().map_err(|_| {
             xerr(
                 path,
@@ -230,97 +218,61 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
                 format!("PacketCounter `{}` is not a counter", cell(c_counter)),
             )
         })?;
-        let counter = match prev_raw {
-            None => raw,
-            Some(p) => {
-                let mut c = wrap_base + raw;
-                if raw < p && p - raw > 32_768 && p <= 65_535 {
-                    wrap_base += 65_536;
-                    report.wraps += 1;
-                    c = wrap_base + raw;
-                }
-                c
-            }
-        };
-        if let Some(last) = rows.last().map(|r| r.counter) {
-            if counter == last {
+        let values = || row_values(&cells, &cols, &layout, path, lineno);
+        // At most twice: once more after a held-back row has been kept.
+        loop {
+            let Some(prev) = last else {
+                let (row, bad) = values()?;
+                let first = Candidate {
+                    row: Row {
+                        counter: raw,
+                        ..row
+                    },
+                    raw,
+                    base: 0,
+                    wrapped: false,
+                    bad_orientation: bad,
+                };
+                keep(first, &mut last, &mut rows, &mut report);
+                break;
+            };
+            let (counter, base, wrapped) = prev.next(raw);
+            if counter == prev.counter {
                 report.duplicates += 1;
-                continue;
+                break;
             }
-            if counter < last {
+            if counter < prev.counter {
                 report.non_monotonic += 1;
-                continue;
+                break;
             }
-            if counter > last + 1 {
-                report.gaps += 1;
-                report.skipped += counter - last - 1;
-            }
-        }
-        prev_raw = Some(raw);
-        let acc = vec3(c_acc)?;
-        let gyr = vec3(c_gyr)?;
-        let mut orientation = match orientation_source {
-            "Quat" => {
-                let c = c_quat.unwrap_or([0; 4]);
-                match (num(c[0])?, num(c[1])?, num(c[2])?, num(c[3])?) {
-                    (Some(w), Some(x), Some(y), Some(z)) => {
-                        let n = (w * w + x * x + y * y + z * z).sqrt();
-                        (n > 0.5).then(|| matrix_from_quat(&[w / n, x / n, y / n, z / n]))
-                    }
-                    _ => None,
+            if let Some(p) = pending.take() {
+                if counter >= p.row.counter {
+                    // The jump was real: this row continues after the held-back one.
+                    keep(p, &mut last, &mut rows, &mut report);
+                    continue;
                 }
+                // This row continues the old sequence: the held-back row was a stray.
+                report.stray += 1;
             }
-            "Mat" => {
-                let c = c_mat.unwrap_or([[0; 3]; 3]);
-                let mut m = [[0.0; 3]; 3];
-                let mut ok = true;
-                for i in 0..3 {
-                    for j in 0..3 {
-                        match num(c[i][j])? {
-                            Some(v) => m[i][j] = v,
-                            None => ok = false,
-                        }
-                    }
-                }
-                ok.then_some(m)
-            }
-            "Euler" => {
-                let c = c_eul.unwrap_or([0; 3]);
-                match (num(c[0])?, num(c[1])?, num(c[2])?) {
-                    // Xsens Euler angles: R = Rz(yaw) Ry(pitch) Rx(roll), degrees.
-                    (Some(r), Some(p), Some(y)) => Some(mm(
-                        &mm(&rot_z(y.to_radians()), &rot_y(p.to_radians())),
-                        &rot_x(r.to_radians()),
-                    )),
-                    _ => None,
-                }
-            }
-            _ => None,
-        };
-        if let Some(m) = orientation {
-            // Re-normalise through the quaternion; reject what is not near a rotation.
-            let rtr = mm(&tr(&m), &m);
-            let dev = (0..3)
-                .map(|i| {
-                    (0..3)
-                        .map(|j| (rtr[i][j] - if i == j { 1.0 } else { 0.0 }).abs())
-                        .fold(0.0, f64::max)
-                })
-                .fold(0.0, f64::max);
-            let det = dot(&m[0], &cross(&m[1], &m[2]));
-            if dev > 0.02 || det < 0.0 {
-                report.bad_orientation += 1;
-                orientation = None;
+            let (row, bad) = values()?;
+            let c = Candidate {
+                row: Row { counter, ..row },
+                raw,
+                base,
+                wrapped,
+                bad_orientation: bad,
+            };
+            if counter == prev.counter + 1 {
+                keep(c, &mut last, &mut rows, &mut report);
             } else {
-                orientation = Some(matrix_from_quat(&quat_from_matrix(&m)));
+                pending = Some(c);
             }
+            break;
         }
-        rows.push(Row {
-            counter,
-            acc,
-            gyr,
-            orientation,
-        });
+    }
+    // Nothing after it contradicts the last jump.
+    if let Some(p) = pending.take() {
+        keep(p, &mut last, &mut rows, &mut report);
     }
     if rows.is_empty() {
         return Err(xerr(path, 0, "no data rows"));
@@ -328,6 +280,173 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
     report.rows = rows.len() as u64;
     report.counters = (rows[0].counter, rows[rows.len() - 1].counter);
     Ok(XsensFile { rows, report })
+}
+
+/// Counter state after the last kept row.
+#[derive(Debug, Clone, Copy)]
+struct Last {
+    /// Unwrapped counter.
+    counter: u64,
+    /// Counter as written in the file.
+    raw: u64,
+    /// What the 16-bit wraps so far add.
+    base: u64,
+}
+
+impl Last {
+    /// Unwrapped counter of a row with `raw` that follows this one, its wrap base, and
+    /// whether it wrapped.
+    fn next(&self, raw: u64) -> (u64, u64, bool) {
+        if raw < self.raw && self.raw - raw > 32_768 && self.raw <= 65_535 {
+            let base = self.base + 65_536;
+            (base + raw, base, true)
+        } else {
+            (self.base + raw, self.base, false)
+        }
+    }
+}
+
+/// A parsed row not yet kept.
+#[derive(Debug)]
+struct Candidate {
+    row: Row,
+    raw: u64,
+    base: u64,
+    wrapped: bool,
+    bad_orientation: bool,
+}
+
+/// Keeps `c` after `last`, counting the gap before it, its wrap and its bad orientation.
+fn keep(c: Candidate, last: &mut Option<Last>, rows: &mut Vec<Row>, report: &mut FileReport) {
+    if let Some(prev) = last
+        && c.row.counter > prev.counter + 1
+    {
+        report.gaps += 1;
+        report.skipped += c.row.counter - prev.counter - 1;
+    }
+    report.wraps += u64::from(c.wrapped);
+    report.bad_orientation += u64::from(c.bad_orientation);
+    *last = Some(Last {
+        counter: c.row.counter,
+        raw: c.raw,
+        base: c.base,
+    });
+    rows.push(c.row);
+}
+
+/// Where the imported columns are.
+#[derive(Debug)]
+struct Layout {
+    acc: Option<[usize; 3]>,
+    gyr: Option<[usize; 3]>,
+    quat: Option<[usize; 4]>,
+    mat: Option<[[usize; 3]; 3]>,
+    eul: Option<[usize; 3]>,
+    orientation_source: &'static str,
+}
+
+/// The values of one data row (counter 0) and whether its orientation was rejected.
+fn row_values(
+    cells: &[&str],
+    cols: &[&str],
+    layout: &Layout,
+    path: &str,
+    lineno: usize,
+) -> Result<(Row, bool), Error> {
+    let cell = |c: usize| cells.get(c).copied().unwrap_or("");
+    let num = |c: usize| -> Result<Option<f64>, Error> {
+        let s = cell(c);
+        if s.is_empty() {
+            return Ok(None);
+        }
+        let v: f64 = s
+            .parse()
+            .map_err(|_| xerr(path, lineno, format!("{}: `{s}` is not a number", cols[c])))?;
+        if !v.is_finite() {
+            return Err(xerr(
+                path,
+                lineno,
+                format!("{}: `{s}` is not finite", cols[c]),
+            ));
+        }
+        Ok(Some(v))
+    };
+    let vec3 = |c: Option<[usize; 3]>| -> Result<Option<V3>, Error> {
+        let Some(c) = c else { return Ok(None) };
+        match (num(c[0])?, num(c[1])?, num(c[2])?) {
+            (Some(x), Some(y), Some(z)) => Ok(Some([x, y, z])),
+            (None, None, None) => Ok(None),
+            _ => Err(xerr(path, lineno, "a vector is only partly filled")),
+        }
+    };
+    let acc = vec3(layout.acc)?;
+    let gyr = vec3(layout.gyr)?;
+    let mut orientation = match layout.orientation_source {
+        "Quat" => {
+            let c = layout.quat.unwrap_or([0; 4]);
+            match (num(c[0])?, num(c[1])?, num(c[2])?, num(c[3])?) {
+                (Some(w), Some(x), Some(y), Some(z)) => {
+                    let n = (w * w + x * x + y * y + z * z).sqrt();
+                    (n > 0.5).then(|| matrix_from_quat(&[w / n, x / n, y / n, z / n]))
+                }
+                _ => None,
+            }
+        }
+        "Mat" => {
+            let c = layout.mat.unwrap_or([[0; 3]; 3]);
+            let mut m = [[0.0; 3]; 3];
+            let mut ok = true;
+            for i in 0..3 {
+                for j in 0..3 {
+                    match num(c[i][j])? {
+                        Some(v) => m[i][j] = v,
+                        None => ok = false,
+                    }
+                }
+            }
+            ok.then_some(m)
+        }
+        "Euler" => {
+            let c = layout.eul.unwrap_or([0; 3]);
+            match (num(c[0])?, num(c[1])?, num(c[2])?) {
+                // Xsens Euler angles: R = Rz(yaw) Ry(pitch) Rx(roll), degrees.
+                (Some(r), Some(p), Some(y)) => Some(mm(
+                    &mm(&rot_z(y.to_radians()), &rot_y(p.to_radians())),
+                    &rot_x(r.to_radians()),
+                )),
+                _ => None,
+            }
+        }
+        _ => None,
+    };
+    let mut bad = false;
+    if let Some(m) = orientation {
+        // Re-normalise through the quaternion; reject what is not near a rotation.
+        let rtr = mm(&tr(&m), &m);
+        let dev = (0..3)
+            .map(|i| {
+                (0..3)
+                    .map(|j| (rtr[i][j] - if i == j { 1.0 } else { 0.0 }).abs())
+                    .fold(0.0, f64::max)
+            })
+            .fold(0.0, f64::max);
+        let det = dot(&m[0], &cross(&m[1], &m[2]));
+        if dev > 0.02 || det < 0.0 {
+            bad = true;
+            orientation = None;
+        } else {
+            orientation = Some(matrix_from_quat(&quat_from_matrix(&m)));
+        }
+    }
+    Ok((
+        Row {
+            counter: 0,
+            acc,
+            gyr,
+            orientation,
+        },
+        bad,
+    ))
 }
 
 /// Reads and parses an export file.
@@ -536,8 +655,8 @@ impl XsensReport {
         let mut v = Vec::new();
         for (name, r) in [("thigh", &self.thigh), ("shank", &self.shank)] {
             v.push(format!(
-                "{name}: {} rows, counters {}..{}, {} duplicate(s) dropped, {} gap(s) ({} counter(s) missing), {} out-of-order dropped, {} wrap(s), {} bad orientation(s), orientation from {}",
-                r.rows, r.counters.0, r.counters.1, r.duplicates, r.gaps, r.skipped, r.non_monotonic, r.wraps, r.bad_orientation, r.orientation_source
+                "{name}: {} rows, counters {}..{}, {} duplicate(s) dropped, {} gap(s) ({} counter(s) missing), {} out-of-order dropped, {} stray row(s) dropped, {} wrap(s), {} bad orientation(s), orientation from {}",
+                r.rows, r.counters.0, r.counters.1, r.duplicates, r.gaps, r.skipped, r.non_monotonic, r.stray, r.wraps, r.bad_orientation, r.orientation_source
             ));
         }
         v.push(format!(
@@ -566,6 +685,7 @@ impl XsensReport {
             m.insert(format!("{name}.gaps"), r.gaps.to_string());
             m.insert(format!("{name}.skipped_counters"), r.skipped.to_string());
             m.insert(format!("{name}.non_monotonic"), r.non_monotonic.to_string());
+            m.insert(format!("{name}.stray"), r.stray.to_string());
             m.insert(format!("{name}.wraps"), r.wraps.to_string());
             m.insert(
                 format!("{name}.bad_orientation"),
@@ -851,6 +971,68 @@ mod tests {
         assert_eq!(f.report.orientation_source, "Quat");
         assert!(f.report.ignored_columns.contains(&"Mag_X".to_string()));
         assert_eq!(f.rows[0].acc, Some([9.81, 0.0, 0.0]));
+    }
+
+    const THIGH: &str = include_str!("../../../tests/data/xsens/MT_012005D6_009-001_00B4227C.txt");
+
+    /// The thigh export with the counter of data row `k` (0-based) replaced by `counter`.
+    fn with_counter(k: usize, counter: &str) -> String {
+        let mut lines: Vec<String> = THIGH.lines().map(str::to_string).collect();
+        let row = &mut lines[6 + k];
+        let tab = row.find('\t').unwrap();
+        row.replace_range(..tab, counter);
+        lines.join("\n")
+    }
+
+    #[test]
+    fn one_stray_counter_drops_that_row_only() {
+        let clean = parse(THIGH, "t.txt").unwrap();
+        assert_eq!(clean.report.rows, 2474);
+        assert_eq!(clean.rows[94].counter, 566);
+        // 526 counters ahead, then the file goes on with 567: one stray row.
+        let f = parse(&with_counter(94, "01092"), "t.txt").unwrap();
+        assert_eq!(f.report.stray, 1);
+        // Counter 566 itself is now missing: a gap of one.
+        assert_eq!(f.report.non_monotonic, 0);
+        assert_eq!((f.report.gaps, f.report.skipped), (1, 1));
+        assert_eq!(f.report.rows, 2473);
+        assert_eq!(f.rows[94].counter, 567);
+        assert_eq!(f.rows[94], clean.rows[95]);
+        assert!(f.rows.iter().all(|r| r.counter != 566));
+        // A stray that would read as a 16-bit wrap does not shift the rest by 65536.
+        let f = parse(&with_counter(94, "65000"), "t.txt").unwrap();
+        assert_eq!(
+            (f.report.stray, f.report.wraps, f.report.rows),
+            (1, 0, 2473)
+        );
+        assert_eq!(f.report.counters, (472, 2945));
+        // A stray as the last row is a gap: nothing after it says otherwise.
+        let f = parse(&with_counter(2473, "09000"), "t.txt").unwrap();
+        assert_eq!((f.report.stray, f.report.gaps, f.report.rows), (0, 1, 2474));
+        assert_eq!(f.report.counters.1, 9000);
+    }
+
+    #[test]
+    fn a_real_jump_is_a_gap_not_a_stray() {
+        let mut t = HEAD.to_string();
+        for c in [1u64, 2, 500, 501, 502, 503] {
+            t.push_str(&format!("{c:05}\t\t9.81\t0\t0\t1\t0\t0\t0\t0.5\r\n"));
+        }
+        let f = parse(&t, "x.txt").unwrap();
+        assert_eq!(
+            (f.report.stray, f.report.gaps, f.report.skipped),
+            (0, 1, 497)
+        );
+        assert_eq!(f.report.rows, 6);
+        // A stray, a duplicate of the row before it and the old sequence again.
+        let mut t = HEAD.to_string();
+        for c in [1u64, 2, 900, 2, 3, 4] {
+            t.push_str(&format!("{c:05}\t\t9.81\t0\t0\t1\t0\t0\t0\t0.5\r\n"));
+        }
+        let f = parse(&t, "x.txt").unwrap();
+        let c: Vec<u64> = f.rows.iter().map(|r| r.counter).collect();
+        assert_eq!(c, vec![1, 2, 3, 4]);
+        assert_eq!((f.report.stray, f.report.duplicates), (1, 1));
     }
 
     #[test]
