@@ -1,12 +1,12 @@
 //! CSV v1 import (docs/format.md, "CSV v1"), streamed row by row into a session writer.
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, Seek, Write};
+use std::io::{BufRead, Read, Seek, Write};
 
 use kneelog_mcap::{EventKind, Sample, Segment, SessionWriter, meta};
 
-use crate::Error;
 use crate::gonio_synth::GonioSynth;
+use crate::{Error, quote};
 
 /// The fused-angle columns `kneelog export` appends; accepted and ignored.
 pub const IGNORED_COLUMNS: &[&str] = &[
@@ -56,16 +56,74 @@ pub struct CsvReport {
     pub time_range_ns: Option<(u64, u64)>,
 }
 
-/// At most ~100 bytes of an input cell, for error messages (a cell can be megabytes).
-fn quote(cell: &str) -> String {
-    if cell.len() <= 100 {
-        return cell.to_string();
+/// Longest line the importers read, bytes: no row of CSV v1 or an Xsens export comes near
+/// it, and a file that is one huge line is rejected without holding it all.
+pub(crate) const MAX_LINE: usize = 1 << 20;
+
+/// Lines of a text file read one at a time (bounded memory), with the checks both importers
+/// need: UTF-8 (naming line and column of the first bad byte), a UTF-8 byte order mark at
+/// the start (stripped: spreadsheet programs write one), [`MAX_LINE`].
+pub(crate) struct TextLines<R> {
+    input: R,
+    buf: Vec<u8>,
+    line: usize,
+}
+
+impl<R: BufRead> TextLines<R> {
+    /// Lines of `input`.
+    pub(crate) fn new(input: R) -> Self {
+        Self {
+            input,
+            buf: Vec::new(),
+            line: 0,
+        }
     }
-    let mut end = 100;
-    while !cell.is_char_boundary(end) {
-        end -= 1;
+
+    /// The next line (1-based number, text without its `\n` or `\r\n`), or `Err` with the
+    /// number of the line that could not be read and why.
+    pub(crate) fn next_line(&mut self) -> Result<Option<(usize, &str)>, (usize, String)> {
+        self.buf.clear();
+        self.line += 1;
+        let line = self.line;
+        let n = (&mut self.input)
+            .take(MAX_LINE as u64 + 1)
+            .read_until(b'\n', &mut self.buf)
+            .map_err(|e| (line, format!("cannot be read: {e}")))?;
+        if n == 0 {
+            return Ok(None);
+        }
+        if self.buf.last() == Some(&b'\n') {
+            self.buf.pop();
+            if self.buf.last() == Some(&b'\r') {
+                self.buf.pop();
+            }
+        } else if self.buf.len() > MAX_LINE {
+            return Err((
+                line,
+                format!("longer than {MAX_LINE} bytes: not a line of text of this format"),
+            ));
+        }
+        let skip = if line == 1 && self.buf.starts_with(b"\xEF\xBB\xBF") {
+            3
+        } else {
+            0
+        };
+        match std::str::from_utf8(&self.buf[skip..]) {
+            Ok(text) => Ok(Some((line, text))),
+            Err(e) => {
+                let at = skip + e.valid_up_to();
+                Err((
+                    line,
+                    format!(
+                        "column {}: byte 0x{:02X} is not UTF-8 text (the file must be UTF-8; \
+                         Latin-1 or binary input is not read)",
+                        at + 1,
+                        self.buf[at]
+                    ),
+                ))
+            }
+        }
     }
-    format!("{}... ({} bytes)", &cell[..end], cell.len())
 }
 
 fn err(path: &str, line: usize, message: impl Into<String>) -> Error {
@@ -84,16 +142,19 @@ pub fn import<R: BufRead, W: Write + Seek>(
     w: &mut SessionWriter<W>,
     mut opts: CsvOptions,
 ) -> Result<CsvReport, Error> {
-    let mut lines = input.lines().enumerate();
+    let mut lines = TextLines::new(input);
+    let read_err = |(line, m): (usize, String)| err(path, line, m);
     let mut session = BTreeMap::new();
     let mut file_cal = None;
     // Metadata comments, then the header row.
     let header = loop {
-        let Some((i, line)) = lines.next() else {
-            return Err(err(path, 0, "no header row"));
+        let Some((i, line)) = lines.next_line().map_err(read_err)? else {
+            return Err(err(
+                path,
+                0,
+                "the file has no header row (it is empty or holds only `#` lines)",
+            ));
         };
-        let line = line?;
-        let line = line.trim_end_matches('\r');
         if line.trim().is_empty() {
             continue;
         }
@@ -103,7 +164,7 @@ pub fn import<R: BufRead, W: Write + Seek>(
                 if k == "gonio_cal" {
                     file_cal = Some(
                         crate::parse_gonio_cal(v)
-                            .map_err(|m| err(path, i + 1, format!("gonio_cal: {m}")))?,
+                            .map_err(|m| err(path, i, format!("gonio_cal: {m}")))?,
                     );
                 } else if !k.is_empty() {
                     session.insert(k.to_string(), v.to_string());
@@ -111,7 +172,7 @@ pub fn import<R: BufRead, W: Write + Seek>(
             }
             continue;
         }
-        break (i + 1, line.to_string());
+        break (i, line.to_string());
     };
     let (hline, header) = header;
     let cols: Vec<String> = header.split(',').map(|c| c.trim().to_string()).collect();
@@ -123,14 +184,18 @@ pub fn import<R: BufRead, W: Write + Seek>(
         if !known {
             unknown.push(c.clone());
         } else if index.insert(c.as_str(), i).is_some() {
-            return Err(err(path, hline, format!("column `{c}` appears twice")));
+            return Err(err(
+                path,
+                hline,
+                format!("column `{}` appears twice", quote(c)),
+            ));
         }
     }
     if !unknown.is_empty() {
         return Err(err(
             path,
             hline,
-            format!("unknown columns: {}", unknown.join(", ")),
+            format!("unknown columns: {}", quote(&unknown.join(", "))),
         ));
     }
     // Which groups are present; partial groups are an error.
@@ -192,10 +257,7 @@ pub fn import<R: BufRead, W: Write + Seek>(
     };
     let mut prev_t: Option<(f64, u64)> = None;
     let mut seq = 0u64;
-    for (i, line) in lines {
-        let lineno = i + 1;
-        let line = line?;
-        let line = line.trim_end_matches('\r');
+    while let Some((lineno, line)) = lines.next_line().map_err(read_err)? {
         if line.trim().is_empty() {
             continue;
         }
@@ -335,7 +397,7 @@ pub fn import<R: BufRead, W: Write + Seek>(
                     return Err(err(
                         path,
                         lineno,
-                        format!("event `{e}` is not begin:<label> or end:<label>"),
+                        format!("event `{}` is not begin:<label> or end:<label>", quote(e)),
                     ));
                 };
                 let ok = matches!(label, "static_stand" | "calibration_flexions")
@@ -345,7 +407,8 @@ pub fn import<R: BufRead, W: Write + Seek>(
                         path,
                         lineno,
                         format!(
-                            "event label `{label}` is not static_stand, calibration_flexions or trial:<name>"
+                            "event label `{}` is not static_stand, calibration_flexions or trial:<name>",
+                            quote(label)
                         ),
                     ));
                 }
@@ -478,6 +541,99 @@ mod tests {
             assert!(msg.contains(needle), "{row}: {msg}");
             assert!(msg.len() < 300, "the message quotes a bounded part: {msg}");
         }
+    }
+
+    fn run_bytes(bytes: &[u8]) -> Result<CsvReport, Error> {
+        let mut w = SessionWriter::new(Cursor::new(Vec::new()), Default::default())?;
+        import(bytes, "t.csv", &mut w, CsvOptions::default())
+    }
+
+    const GOOD: &str = "# gonio_cal: 0:1,90:2\nt_s,gonio_delta_r,thigh_ax,thigh_ay,thigh_az,shank_ax,shank_ay,shank_az\n0,1,1,1,1,1,1,1\n0.01,1,1,1,1,1,1,1\n";
+
+    #[test]
+    fn a_byte_order_mark_is_stripped() {
+        let with_bom = format!("\u{feff}{GOOD}");
+        assert_eq!(run_bytes(with_bom.as_bytes()).unwrap().rows, 2);
+        // Before a header row without `#` lines too.
+        let no_cal = GOOD.split_once('\n').unwrap().1;
+        let mut w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
+        let opts = CsvOptions {
+            gonio_cal: Some((0.0, 1.0, 90.0, 2.0)),
+            ..CsvOptions::default()
+        };
+        let with_bom = format!("\u{feff}{no_cal}");
+        assert_eq!(
+            import(with_bom.as_bytes(), "t.csv", &mut w, opts)
+                .unwrap()
+                .rows,
+            2
+        );
+        // Only at the start of the file.
+        let inner = GOOD.replace("0.01,", "\u{feff}0.01,");
+        let msg = run_bytes(inner.as_bytes()).unwrap_err().to_string();
+        assert!(msg.contains("t.csv: line 4: column 1 (t_s)"), "{msg}");
+    }
+
+    #[test]
+    fn text_that_is_not_utf8_is_named_by_file_line_and_column() {
+        // Latin-1 "é" (0xE9) in a data row.
+        let mut b = GOOD.as_bytes().to_vec();
+        b.extend_from_slice(b"0.02,1,1,1,1,1,1,1 caf\xE9\n");
+        let msg = run_bytes(&b).unwrap_err().to_string();
+        assert!(
+            msg.starts_with("t.csv: line 5: column 23: byte 0xE9 is not UTF-8 text"),
+            "{msg}"
+        );
+        // Binary input: the first line already.
+        let msg = run_bytes(b"\x89PNG\r\n\x1a\n\0\0").unwrap_err().to_string();
+        assert!(
+            msg.starts_with("t.csv: line 1: column 1: byte 0x89"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn whole_file_errors_name_the_file_without_a_line_zero() {
+        for text in ["", "\n\n", "# subject: s1\n"] {
+            let msg = run_bytes(text.as_bytes()).unwrap_err().to_string();
+            assert_eq!(
+                msg,
+                "t.csv: the file has no header row (it is empty or holds only `#` lines)"
+            );
+        }
+        let header_only = GOOD.lines().take(2).collect::<Vec<_>>().join("\n");
+        let msg = run_bytes(header_only.as_bytes()).unwrap_err().to_string();
+        assert_eq!(msg, "t.csv: no data rows");
+    }
+
+    #[test]
+    fn messages_quote_at_most_about_100_bytes_of_a_huge_line() {
+        // One 600 kB line (a header of junk): the unknown columns are quoted, cut.
+        let junk = "x".repeat(600_000);
+        let msg = run_bytes(junk.as_bytes()).unwrap_err().to_string();
+        assert!(msg.contains("unknown columns: xxx"), "{msg}");
+        assert!(msg.len() < 300, "{} bytes", msg.len());
+        // Past MAX_LINE the line is not even held whole.
+        let junk = "y,".repeat(MAX_LINE);
+        let msg = run_bytes(junk.as_bytes()).unwrap_err().to_string();
+        assert!(
+            msg.starts_with("t.csv: line 1: longer than 1048576 bytes"),
+            "{msg}"
+        );
+        assert!(msg.len() < 300, "{} bytes", msg.len());
+        // Cells echoed elsewhere are cut too: events, gonio_cal.
+        let h = GOOD
+            .replace("shank_az\n", "shank_az,event\n")
+            .replace(",1\n", ",1,\n");
+        let long_event = format!("{h}0.02,1,1,1,1,1,1,1,{}\n", "e".repeat(5000));
+        let msg = run_bytes(long_event.as_bytes()).unwrap_err().to_string();
+        assert!(msg.contains("line 5") && msg.len() < 300, "{msg}");
+        let long_cal = GOOD.replace("0:1,90:2", &"9".repeat(5000));
+        let msg = run_bytes(long_cal.as_bytes()).unwrap_err().to_string();
+        assert!(
+            msg.contains("line 1: gonio_cal") && msg.len() < 300,
+            "{msg}"
+        );
     }
 
     #[test]

@@ -33,7 +33,7 @@ pub enum Error {
     #[error(transparent)]
     Mcap(#[from] kneelog_mcap::Error),
     /// A CSV v1 file that does not follow docs/format.md.
-    #[error("{path}: line {line}: {message}")]
+    #[error("{path}: {}{message}", at_line(*.line))]
     Csv {
         /// File.
         path: String,
@@ -43,7 +43,7 @@ pub enum Error {
         message: String,
     },
     /// An Xsens export that cannot be read.
-    #[error("{path}: line {line}: {message}")]
+    #[error("{path}: {}{message}", at_line(*.line))]
     Xsens {
         /// File.
         path: String,
@@ -58,6 +58,27 @@ pub enum Error {
     /// Should not happen.
     #[error("internal error: {0}")]
     Internal(String),
+}
+
+/// `line N: ` for a line, nothing for the file as a whole (line 0).
+fn at_line(line: usize) -> String {
+    if line == 0 {
+        String::new()
+    } else {
+        format!("line {line}: ")
+    }
+}
+
+/// At most ~100 bytes of an input text, for error messages (a cell or line can be megabytes).
+pub(crate) fn quote(text: &str) -> String {
+    if text.len() <= 100 {
+        return text.to_string();
+    }
+    let mut end = 100;
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}... ({} bytes)", &text[..end], text.len())
 }
 
 /// A two-point goniometer calibration `(theta1_deg, delta_r1, theta2_deg, delta_r2)`.
@@ -77,7 +98,12 @@ pub fn calibration_fields(t1: f64, r1: f64, t2: f64, r2: f64) -> BTreeMap<String
 /// Parses a two-point calibration `theta1:dR1,theta2:dR2` (e.g. `0:12.5,90:-40.1`) into
 /// `(theta1_deg, delta_r1, theta2_deg, delta_r2)`; both points finite and distinct.
 pub fn parse_gonio_cal(s: &str) -> Result<(f64, f64, f64, f64), String> {
-    let bad = || format!("`{s}` is not `theta1:dR1,theta2:dR2` (e.g. `0:12.5,90:-40.1`)");
+    let bad = || {
+        format!(
+            "`{}` is not `theta1:dR1,theta2:dR2` (e.g. `0:12.5,90:-40.1`)",
+            quote(s)
+        )
+    };
     let pts: Vec<(f64, f64)> = s
         .split(',')
         .map(|p| {
@@ -96,7 +122,8 @@ pub fn parse_gonio_cal(s: &str) -> Result<(f64, f64, f64, f64), String> {
     }
     if pts[0].0 == pts[1].0 || pts[0].1 == pts[1].1 {
         return Err(format!(
-            "`{s}`: the two calibration points must differ in angle and dR"
+            "`{}`: the two calibration points must differ in angle and dR",
+            quote(s)
         ));
     }
     Ok((pts[0].0, pts[0].1, pts[1].0, pts[1].1))

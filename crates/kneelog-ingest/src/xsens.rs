@@ -14,13 +14,14 @@
 //! trial, orthogonalised against `x`, its sign chosen so that flexion is mostly positive.
 
 use std::collections::BTreeMap;
-use std::io::{Seek, Write};
+use std::io::{BufRead, Seek, Write};
 
 use kneelog_mcap::{Sample, Segment, SessionWriter, meta};
 use kneelog_sim::math::{M3, V3, cross, dot, matrix_from_quat, mm, mv, norm, quat_from_matrix, tr};
 
-use crate::Error;
+use crate::csv::TextLines;
 use crate::gonio_synth::GonioSynth;
+use crate::{Error, quote};
 
 /// One row of an export (after repairs).
 #[derive(Debug, Clone, PartialEq)]
@@ -99,13 +100,23 @@ fn rot_z(a: f64) -> M3 {
 
 /// Parses the text of an export (`path` names it in errors and the report).
 pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
+    parse_from(text.as_bytes(), path)
+}
+
+/// Reads an export line by line from `input` (`path` names it in errors and the report):
+/// only the rows are held, and reading stops at the first line that is not valid.
+pub fn parse_from<R: BufRead>(input: R, path: &str) -> Result<XsensFile, Error> {
     let mut rate_hz = None;
-    let mut lines = text.lines().enumerate();
+    let mut lines = TextLines::new(input);
+    let read_err = |(line, m): (usize, String)| xerr(path, line, m);
     let (hline, header) = loop {
-        let Some((i, l)) = lines.next() else {
-            return Err(xerr(path, 0, "no header row"));
+        let Some((i, l)) = lines.next_line().map_err(read_err)? else {
+            return Err(xerr(
+                path,
+                0,
+                "the file has no header row (it is empty or holds only `//` lines)",
+            ));
         };
-        let l = l.trim_end_matches('\r');
         if let Some(c) = l.strip_prefix("//") {
             if let Some(v) = c.trim().strip_prefix("Update Rate:") {
                 let v = v.trim().trim_end_matches("Hz").trim();
@@ -116,7 +127,7 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
         if l.trim().is_empty() {
             continue;
         }
-        break (i + 1, l.to_string());
+        break (i, l.to_string());
     };
     let sep = if header.contains('\t') {
         '\t'
@@ -203,9 +214,7 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
     let mut last: Option<Last> = None;
     // A row that jumped ahead, kept back until the next row says whether the jump is real.
     let mut pending: Option<Candidate> = None;
-    for (i, l) in lines {
-        let lineno = i + 1;
-        let l = l.trim_end_matches('\r');
+    while let Some((lineno, l)) = lines.next_line().map_err(read_err)? {
         if l.trim().is_empty() {
             continue;
         }
@@ -215,7 +224,10 @@ pub fn parse(text: &str, path: &str) -> Result<XsensFile, Error> {
             xerr(
                 path,
                 lineno,
-                format!("PacketCounter `{}` is not a counter", cell(c_counter)),
+                format!(
+                    "PacketCounter `{}` is not a counter",
+                    quote(cell(c_counter))
+                ),
             )
         })?;
         let values = || row_values(&cells, &cols, &layout, path, lineno);
@@ -359,14 +371,18 @@ fn row_values(
         if s.is_empty() {
             return Ok(None);
         }
-        let v: f64 = s
-            .parse()
-            .map_err(|_| xerr(path, lineno, format!("{}: `{s}` is not a number", cols[c])))?;
+        let v: f64 = s.parse().map_err(|_| {
+            xerr(
+                path,
+                lineno,
+                format!("{}: `{}` is not a number", cols[c], quote(s)),
+            )
+        })?;
         if !v.is_finite() {
             return Err(xerr(
                 path,
                 lineno,
-                format!("{}: `{s}` is not finite", cols[c]),
+                format!("{}: `{}` is not finite", cols[c], quote(s)),
             ));
         }
         Ok(Some(v))
@@ -449,10 +465,12 @@ fn row_values(
     ))
 }
 
-/// Reads and parses an export file.
+/// Reads and parses an export file, streamed (see [`parse_from`]).
 pub fn read(path: &std::path::Path) -> Result<XsensFile, Error> {
-    let text = std::fs::read_to_string(path)?;
-    parse(&text, &path.display().to_string())
+    let name = path.display().to_string();
+    let f =
+        std::fs::File::open(path).map_err(|e| xerr(&name, 0, format!("cannot be opened: {e}")))?;
+    parse_from(std::io::BufReader::new(f), &name)
 }
 
 fn normalize(v: V3) -> Option<V3> {
@@ -886,6 +904,16 @@ pub fn read_goniometer_csv(
     rate_hz: f64,
     cal: Option<(f64, f64, f64, f64)>,
 ) -> Result<(GonioSeries, crate::TwoPointCal), Error> {
+    read_goniometer_from(text.as_bytes(), path, rate_hz, cal)
+}
+
+/// [`read_goniometer_csv`] line by line from `input`.
+pub fn read_goniometer_from<R: BufRead>(
+    input: R,
+    path: &str,
+    rate_hz: f64,
+    cal: Option<(f64, f64, f64, f64)>,
+) -> Result<(GonioSeries, crate::TwoPointCal), Error> {
     let e = |line: usize, m: String| Error::Csv {
         path: path.to_string(),
         line,
@@ -894,8 +922,9 @@ pub fn read_goniometer_csv(
     let mut file_cal = None;
     let mut header: Option<(Vec<String>, usize)> = None;
     let mut out = Vec::new();
-    for (i, l) in text.lines().enumerate() {
-        let l = l.trim_end_matches('\r');
+    let mut lines = TextLines::new(input);
+    while let Some((lineno, l)) = lines.next_line().map_err(|(n, m)| e(n, m))? {
+        let i = lineno - 1;
         if l.trim().is_empty() {
             continue;
         }
@@ -920,17 +949,20 @@ pub fn read_goniometer_csv(
         let dr: f64 = get(cd).parse().map_err(|_| {
             e(
                 i + 1,
-                format!("gonio_delta_r `{}` is not a number", get(cd)),
+                format!("gonio_delta_r `{}` is not a number", quote(get(cd))),
             )
         })?;
         let counter = if let Some(cc) = pos("PacketCounter") {
-            get(cc)
-                .parse::<u64>()
-                .map_err(|_| e(i + 1, format!("PacketCounter `{}`", get(cc))))?
+            get(cc).parse::<u64>().map_err(|_| {
+                e(
+                    i + 1,
+                    format!("PacketCounter `{}` is not a counter", quote(get(cc))),
+                )
+            })?
         } else if let Some(ct) = pos("t_s") {
             let t: f64 = get(ct)
                 .parse()
-                .map_err(|_| e(i + 1, format!("t_s `{}`", get(ct))))?;
+                .map_err(|_| e(i + 1, format!("t_s `{}` is not a number", quote(get(ct)))))?;
             if !(t.is_finite() && t >= 0.0) {
                 return Err(e(i + 1, format!("t_s `{t}`")));
             }
@@ -1033,6 +1065,48 @@ mod tests {
         let c: Vec<u64> = f.rows.iter().map(|r| r.counter).collect();
         assert_eq!(c, vec![1, 2, 3, 4]);
         assert_eq!((f.report.stray, f.report.duplicates), (1, 1));
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_stripped() {
+        let clean = parse(THIGH, "t.txt").unwrap();
+        let f = parse(&format!("\u{feff}{THIGH}"), "t.txt").unwrap();
+        assert_eq!(f.rows, clean.rows);
+        assert_eq!(f.report, clean.report);
+    }
+
+    #[test]
+    fn bad_text_is_named_by_file_and_line_and_stops_the_reading() {
+        let mut b = THIGH.as_bytes()[..THIGH.find("00475").unwrap()].to_vec();
+        b.extend_from_slice(b"00475\t\xFF\n");
+        let msg = parse_from(&b[..], "t.txt").unwrap_err().to_string();
+        assert_eq!(
+            msg,
+            "t.txt: line 10: column 7: byte 0xFF is not UTF-8 text (the file must be UTF-8; Latin-1 or binary input is not read)"
+        );
+        // Garbage at line 7, then endless input: the error comes without reading on.
+        let mut head = THIGH.as_bytes()[..THIGH.find("00472").unwrap()].to_vec();
+        head.extend_from_slice(b"garbage\tgarbage\n");
+        let endless =
+            std::io::BufReader::new(std::io::Read::chain(&head[..], std::io::repeat(b'7')));
+        let msg = parse_from(endless, "t.txt").unwrap_err().to_string();
+        assert!(
+            msg.starts_with("t.txt: line 7: PacketCounter `garbage`"),
+            "{msg}"
+        );
+        for text in ["", "// Update Rate: 100Hz\n"] {
+            let msg = parse(text, "t.txt").unwrap_err().to_string();
+            assert!(
+                msg.starts_with("t.txt: the file has no header row"),
+                "{msg}"
+            );
+        }
+        let long = format!("{HEAD}{}\t\t1\n", "9".repeat(5000));
+        let msg = parse(&long, "t.txt").unwrap_err().to_string();
+        assert!(
+            msg.contains("line 4: PacketCounter `999") && msg.len() < 300,
+            "{msg}"
+        );
     }
 
     #[test]
