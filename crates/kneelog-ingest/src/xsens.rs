@@ -504,11 +504,25 @@ pub struct Alignment {
 
 /// Frames where both sensors have a row: (counter, thigh row, shank row).
 fn common<'a>(a: &'a XsensFile, b: &'a XsensFile) -> Vec<(u64, &'a Row, &'a Row)> {
-    let bm: BTreeMap<u64, &Row> = b.rows.iter().map(|r| (r.counter, r)).collect();
     a.rows
         .iter()
-        .filter_map(|r| bm.get(&r.counter).map(|s| (r.counter, r, *s)))
+        .filter_map(|r| b.row(r.counter).map(|s| (r.counter, r, s)))
         .collect()
+}
+
+impl XsensFile {
+    /// The row with counter `c`; rows are in increasing counter order (checked by
+    /// [`import`]), so no map of them is needed beside the rows themselves.
+    fn row(&self, c: u64) -> Option<&Row> {
+        self.rows
+            .binary_search_by_key(&c, |r| r.counter)
+            .ok()
+            .map(|i| &self.rows[i])
+    }
+
+    fn in_order(&self) -> bool {
+        self.rows.windows(2).all(|w| w[0].counter < w[1].counter)
+    }
 }
 
 /// Knee flexion (degrees) of docs/fusion.md from the two orientations and alignments:
@@ -736,6 +750,14 @@ pub fn import<W: Write + Seek>(
     mut opts: XsensOptions,
 ) -> Result<XsensReport, Error> {
     let rate = thigh.report.rate_hz;
+    for f in [thigh, shank] {
+        if !f.in_order() {
+            return Err(Error::Invalid(format!(
+                "{}: rows are not in increasing counter order",
+                f.report.path
+            )));
+        }
+    }
     if (rate - shank.report.rate_hz).abs() > 1e-9 {
         return Err(Error::Invalid(format!(
             "update rates differ: thigh {} Hz, shank {} Hz",
@@ -793,13 +815,12 @@ pub fn import<W: Write + Seek>(
         calibration = Some(cal);
     }
     // Samples in time order: walk the union of counters.
-    let tm: BTreeMap<u64, &Row> = thigh.rows.iter().map(|r| (r.counter, r)).collect();
-    let sm: BTreeMap<u64, &Row> = shank.rows.iter().map(|r| (r.counter, r)).collect();
-    let mut all: Vec<u64> = tm
-        .keys()
-        .chain(sm.keys())
-        .chain(gonio.keys())
-        .copied()
+    let mut all: Vec<u64> = thigh
+        .rows
+        .iter()
+        .chain(&shank.rows)
+        .map(|r| r.counter)
+        .chain(gonio.keys().copied())
         .collect();
     all.sort_unstable();
     all.dedup();
@@ -815,8 +836,8 @@ pub fn import<W: Write + Seek>(
             report.goniometer_samples += 1;
             report.samples += 1;
         }
-        for (seg, m) in [(Segment::Thigh, &tm), (Segment::Shank, &sm)] {
-            let Some(r) = m.get(&c) else { continue };
+        for (seg, f) in [(Segment::Thigh, thigh), (Segment::Shank, shank)] {
+            let Some(r) = f.row(c) else { continue };
             if let Some(v) = r.acc {
                 Sample::Accel {
                     segment: seg,
@@ -1107,6 +1128,22 @@ mod tests {
             msg.contains("line 4: PacketCounter `999") && msg.len() < 300,
             "{msg}"
         );
+    }
+
+    #[test]
+    fn import_refuses_rows_out_of_counter_order() {
+        let f = parse(THIGH, "t.txt").unwrap();
+        let mut shuffled = f.clone();
+        shuffled.rows.swap(10, 11);
+        let mut w =
+            SessionWriter::new(std::io::Cursor::new(Vec::new()), Default::default()).unwrap();
+        let e = import(&f, &shuffled, &mut w, XsensOptions::default()).unwrap_err();
+        assert!(
+            e.to_string().contains("t.txt: rows are not in increasing"),
+            "{e}"
+        );
+        let rep = import(&f, &f, &mut w, XsensOptions::default()).unwrap();
+        assert_eq!(rep.common_frames, 2474);
     }
 
     #[test]
