@@ -640,6 +640,40 @@ fn xsens_files_with_offset_start_repeats_and_skips_are_aligned_by_counter() {
 }
 
 #[test]
+fn xsens_stray_counter_and_byte_order_mark_cost_one_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let thigh = std::fs::read_to_string(xsens_file("MT_012005D6_009-001_00B4227C.txt")).unwrap();
+    // A byte order mark, and one counter 526 ahead of its neighbours (data row 95: 00566).
+    let edited = format!("\u{feff}{}", thigh.replacen("\n00566\t", "\n01092\t", 1));
+    assert!(edited.contains("\n01092\t"));
+    let tp = dir.path().join("t.txt");
+    std::fs::write(&tp, edited).unwrap();
+    let shank = xsens_file("MT_012005D6_009-001_00B4227D.txt");
+    let out = dir.path().join("x.mcap");
+    let so = Command::new(kneelog_bin())
+        .args(["record", "import", "xsens", "--thigh", tp.to_str().unwrap()])
+        .args([
+            "--shank",
+            shank.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let msg = String::from_utf8_lossy(&so.stderr);
+    assert!(so.status.success(), "{msg}");
+    assert!(
+        msg.contains("thigh: 2473 rows, counters 472..2945, 0 duplicate(s) dropped, 1 gap(s) (1 counter(s) missing), 0 out-of-order dropped, 1 stray row(s) dropped"),
+        "{msg}"
+    );
+    let r = SessionReader::open(&out).unwrap();
+    let imp = r.metadata_record("kneelog.import").unwrap().unwrap();
+    assert_eq!(imp["thigh.stray"], "1");
+    assert_eq!(imp["thigh.non_monotonic"], "0");
+    assert_eq!(imp["thigh.rows"], "2473");
+}
+
+#[test]
 fn csv_v1_import_round_trips_values_and_names_bad_lines() {
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("s.csv");
