@@ -21,6 +21,8 @@ pub const GAP_LABEL: &str = "gap";
 pub const RESTART_LABEL: &str = "device_restart";
 /// `/events` label of the end-of-recording counters (kind MARK).
 pub const SUMMARY_LABEL: &str = "ingest_summary";
+/// `/events` label written once when a datagram of one device id too many came (kind MARK).
+pub const DEVICE_LIMIT_LABEL: &str = "device_limit";
 
 /// Recorder settings.
 #[derive(Debug, Clone)]
@@ -29,6 +31,11 @@ pub struct RecorderOptions {
     pub reorder_window_ns: u64,
     /// Packets a device may have waiting before the oldest is forced out.
     pub max_pending: usize,
+    /// Packets all devices together may have waiting (reorder buffers and clock wait);
+    /// beyond it the oldest is forced out.
+    pub max_pending_total: usize,
+    /// Device ids recorded; datagrams of further ids are counted and dropped.
+    pub max_devices: usize,
     /// How long (host time) to wait for a goniometer to choose the master clock, ns.
     pub master_wait_ns: u64,
     /// `kneelog.session` fields (source, software_version, ... are filled in if absent).
@@ -42,6 +49,8 @@ impl Default for RecorderOptions {
         Self {
             reorder_window_ns: 200_000_000,
             max_pending: 4096,
+            max_pending_total: 16_384,
+            max_devices: 64,
             master_wait_ns: 2_000_000_000,
             session: BTreeMap::new(),
             gonio_calibration: None,
@@ -87,6 +96,14 @@ pub struct IngestCounts {
     pub malformed: u64,
     /// Samples written (one IMU packet may give up to three).
     pub samples_written: u64,
+    /// Valid packets of device ids beyond `max_devices` (dropped).
+    pub device_limit_dropped: u64,
+    /// Datagrams the receive loop dropped because the recorder fell behind (its queue was
+    /// full, or they were still queued when a stop was due).
+    pub receive_overflow: u64,
+    /// Packets written before their reorder window or clock fit was done, because the
+    /// waiting packets of all devices reached `max_pending_total`.
+    pub forced_early: u64,
     /// Per device id.
     pub devices: BTreeMap<u32, DeviceCounts>,
 }
@@ -114,6 +131,12 @@ impl IngestCounts {
         m.insert("foreign".into(), self.foreign.to_string());
         m.insert("malformed".into(), self.malformed.to_string());
         m.insert("samples_written".into(), self.samples_written.to_string());
+        m.insert(
+            "device_limit_dropped".into(),
+            self.device_limit_dropped.to_string(),
+        );
+        m.insert("receive_overflow".into(), self.receive_overflow.to_string());
+        m.insert("forced_early".into(), self.forced_early.to_string());
         for (id, d) in &self.devices {
             let mut put = |k: &str, v: String| {
                 m.insert(format!("device.{id}.{k}"), v);
@@ -135,7 +158,7 @@ impl IngestCounts {
 
     /// One line for the summary event and the status display.
     pub fn summary_line(&self) -> String {
-        format!(
+        let mut line = format!(
             "datagrams={} samples={} missing={} duplicates={} late={} malformed={} foreign={}",
             self.datagrams,
             self.samples_written,
@@ -144,7 +167,18 @@ impl IngestCounts {
             self.late(),
             self.malformed,
             self.foreign
-        )
+        );
+        // Only when they happened: they mean the recorder was overrun.
+        for (k, v) in [
+            ("device_limit_dropped", self.device_limit_dropped),
+            ("receive_overflow", self.receive_overflow),
+            ("forced_early", self.forced_early),
+        ] {
+            if v > 0 {
+                line.push_str(&format!(" {k}={v}"));
+            }
+        }
+        line
     }
 }
 
@@ -180,6 +214,15 @@ enum Held {
         domain: u32,
         t_dev_ns: u64,
     },
+}
+
+impl Held {
+    fn domain(&self) -> u32 {
+        match self {
+            Held::Packet(p) => p.clock_domain,
+            Held::Gap { domain, .. } => *domain,
+        }
+    }
 }
 
 /// Turns datagrams into a session file.
@@ -286,9 +329,32 @@ impl<W: Write + Seek> Recorder<W> {
         self.packet(packet, host_ns)
     }
 
+    /// Sets the count of datagrams the transport dropped because this recorder fell behind.
+    pub fn set_receive_overflow(&mut self, n: u64) {
+        self.counts.receive_overflow = n;
+    }
+
     /// Handles one decoded packet received at host time `host_ns`.
     pub fn packet(&mut self, p: Packet, host_ns: u64) -> Result<(), Error> {
         self.first_host_ns.get_or_insert(host_ns);
+        // Every device id costs a buffer and counters: a sender cycling through ids must
+        // not grow memory without bound.
+        if !self.devices.contains_key(&p.device_id) && self.devices.len() >= self.opts.max_devices {
+            self.counts.device_limit_dropped += 1;
+            if self.counts.device_limit_dropped == 1 {
+                let ev = Sample::Event {
+                    t_ns: self.last_t_ns,
+                    kind: EventKind::Mark,
+                    label: DEVICE_LIMIT_LABEL.into(),
+                    detail: format!(
+                        "device={}: more than {} device ids; packets of further ids are dropped (counted as device_limit_dropped)",
+                        p.device_id, self.opts.max_devices
+                    ),
+                };
+                self.put(&ev)?;
+            }
+            return self.poll(host_ns);
+        }
         let (kind, segment) = match &p.payload {
             Payload::Goniometer { .. } => (crate::protocol::KIND_GONIOMETER, None),
             Payload::Imu { segment, .. } => (crate::protocol::KIND_IMU, Some(*segment)),
@@ -337,7 +403,45 @@ impl<W: Write + Seek> Recorder<W> {
         }
         self.route(device, &mut out)?;
         self.scratch = out;
+        self.bound_pending()?;
         self.poll(host_ns)
+    }
+
+    /// Forces out the oldest waiting packets until all devices together hold at most
+    /// `max_pending_total` (each buffer alone is bounded by `max_pending`).
+    fn bound_pending(&mut self) -> Result<(), Error> {
+        let cap = self.opts.max_pending_total.max(1);
+        while self.buffered() > cap {
+            if !self.held.is_empty() {
+                // Waiting for a clock fit: the oldest are written with the best estimate
+                // there is, an eighth of the cap at a time (not one memmove per packet).
+                let n = self.held.len().min(self.buffered() - cap + cap / 8);
+                let forced: Vec<Held> = self.held.drain(..n).collect();
+                self.counts.forced_early += n as u64;
+                for h in forced {
+                    self.write_held(h, true)?;
+                }
+                self.held_domains = self.held.iter().map(Held::domain).collect();
+                continue;
+            }
+            let oldest = self
+                .devices
+                .iter()
+                .filter_map(|(id, d)| d.buffer.head_arrival().map(|t| (t, *id)))
+                .min();
+            let Some((_, id)) = oldest else { break };
+            let mut out = std::mem::take(&mut self.scratch);
+            if let Some(d) = self.devices.get_mut(&id) {
+                d.buffer.release_head(&mut out);
+            }
+            self.counts.forced_early += out
+                .iter()
+                .filter(|r| matches!(r, Release::Item(..)))
+                .count() as u64;
+            self.route(id, &mut out)?;
+            self.scratch = out;
+        }
+        Ok(())
     }
 
     /// Releases what has waited long enough; call it regularly even when nothing arrives.
@@ -726,6 +830,50 @@ mod tests {
         assert!((e.offset_ns - 3e9).abs() < 1e3, "{e:?}");
         assert!(e.drift_ppm.abs() < 1e-3, "{e:?}");
         assert_eq!(rep.master_domain, Some(0));
+    }
+
+    #[test]
+    fn device_ids_and_waiting_packets_are_capped() {
+        let w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
+        let opts = RecorderOptions {
+            max_devices: 4,
+            max_pending_total: 100,
+            ..RecorderOptions::default()
+        };
+        let mut r = Recorder::new(w, opts).unwrap();
+        let labels = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let seen = std::sync::Arc::clone(&labels);
+        r.set_tap(Box::new(move |s| {
+            if let Sample::Event { label, .. } = s {
+                seen.lock().unwrap().push(label.clone());
+            }
+        }));
+        let with_id = |id: u32, seq: u64| Packet {
+            device_id: id,
+            ..gonio(seq, 1_000 + seq * 10)
+        };
+        // A sender cycling through ids: four are recorded, the rest counted once each.
+        for id in 0..1000u32 {
+            r.packet(with_id(id, 0), 1).unwrap();
+        }
+        assert_eq!((r.devices.len(), r.counts().devices.len()), (4, 4));
+        assert_eq!(r.counts().device_limit_dropped, 996);
+        // Each of the four then has a hole at 1 and 199 packets behind it: no more than 100
+        // wait in all, and every one is written.
+        for seq in 2..201u64 {
+            for id in 0..4u32 {
+                r.packet(with_id(id, seq), 2).unwrap();
+                assert!(r.buffered() <= 100, "{}", r.buffered());
+            }
+        }
+        let rep = r.finish().unwrap();
+        for id in 0..4u32 {
+            assert_eq!(rep.counts.devices[&id].written, 200, "device {id}");
+        }
+        assert!(rep.counts.forced_early > 0);
+        let labels = labels.lock().unwrap();
+        let limit = labels.iter().filter(|l| *l == DEVICE_LIMIT_LABEL).count();
+        assert_eq!(limit, 1, "{labels:?}");
     }
 
     #[test]

@@ -130,6 +130,17 @@ impl<T> ReorderBuffer<T> {
         self.pending.len()
     }
 
+    /// Arrival time of the packet that would be released next, if any waits.
+    pub fn head_arrival(&self) -> Option<u64> {
+        self.pending.first_key_value().map(|(_, (t, _))| *t)
+    }
+
+    /// Releases the lowest waiting packet now (declaring the hole before it a gap) and what
+    /// follows it in order: for a memory bound across buffers.
+    pub fn release_head(&mut self, out: &mut Vec<Release<T>>) {
+        self.force_head(out);
+    }
+
     /// Offers a packet that arrived at host time `now_ns`; releases what became ready.
     pub fn push(&mut self, seq: u64, item: T, now_ns: u64, out: &mut Vec<Release<T>>) -> Admission {
         let next = *self.next.get_or_insert(seq);

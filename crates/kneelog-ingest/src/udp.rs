@@ -6,7 +6,7 @@ use std::io::{Seek, Write};
 use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -27,6 +27,17 @@ pub fn bind(addr: SocketAddr, recv_buffer_bytes: usize) -> Result<(UdpSocket, us
     let granted = s.recv_buffer_size().unwrap_or(0);
     Ok((s.into(), granted))
 }
+
+/// Bytes of received datagrams that may wait for the recorder; beyond it datagrams are
+/// dropped and counted (`receive_overflow`) instead of growing memory without bound.
+pub const MAX_QUEUED_BYTES: usize = 64 << 20;
+/// Bookkeeping bytes charged per queued datagram (a 0-byte datagram is not free).
+const QUEUE_OVERHEAD: usize = 64;
+/// Longest stretch of datagram work between two looks at the stop flag.
+const MAX_BATCH: Duration = Duration::from_millis(50);
+/// How long what is still queued at a stop is written before the rest is counted as
+/// `receive_overflow`: a stop is obeyed within a second even behind a large backlog.
+const STOP_DRAIN: Duration = Duration::from_millis(300);
 
 /// Settings of the receive loop.
 #[derive(Debug, Clone)]
@@ -83,6 +94,9 @@ pub fn record<W: Write + Seek>(
     let rx_stop = Arc::new(AtomicBool::new(false));
     let (tx, rx) = mpsc::channel::<(Vec<u8>, u64)>();
     let thread_stop = Arc::clone(&rx_stop);
+    let queued = Arc::new(AtomicUsize::new(0));
+    let overflow = Arc::new(AtomicU64::new(0));
+    let (rx_queued, rx_overflow) = (Arc::clone(&queued), Arc::clone(&overflow));
     let receiver = std::thread::Builder::new()
         .name("kneelog-udp-rx".into())
         .spawn(move || -> std::io::Result<()> {
@@ -90,6 +104,12 @@ pub fn record<W: Write + Seek>(
             while !thread_stop.load(Ordering::Relaxed) {
                 match socket.recv_from(&mut buf) {
                     Ok((n, _)) => {
+                        let cost = n + QUEUE_OVERHEAD;
+                        if rx_queued.load(Ordering::Relaxed) + cost > MAX_QUEUED_BYTES {
+                            rx_overflow.fetch_add(1, Ordering::Relaxed);
+                            continue;
+                        }
+                        rx_queued.fetch_add(cost, Ordering::Relaxed);
                         if tx.send((buf[..n].to_vec(), host_ns())).is_err() {
                             return Ok(());
                         }
@@ -112,16 +132,25 @@ pub fn record<W: Write + Seek>(
     let mut last_samples = 0u64;
     let mut last_arrival: Option<Duration> = None;
     let mut result = Ok(());
+    let take = |bytes: &[u8]| {
+        queued.fetch_sub(bytes.len() + QUEUE_OVERHEAD, Ordering::Relaxed);
+    };
     loop {
         match rx.recv_timeout(opts.poll_interval) {
             Ok((bytes, t)) => {
+                take(&bytes);
                 last_arrival = Some(start.elapsed());
                 if let Err(e) = recorder.datagram(&bytes, t) {
                     result = Err(e);
                     break;
                 }
-                // Take what is already queued before polling again.
-                while let Ok((bytes, t)) = rx.try_recv() {
+                // Take what is already queued before polling again, but not for so long
+                // that a backlog (the sender outruns the recorder) hides the stop flag.
+                let batch = Instant::now();
+                while batch.elapsed() < MAX_BATCH
+                    && let Ok((bytes, t)) = rx.try_recv()
+                {
+                    take(&bytes);
                     if let Err(e) = recorder.datagram(&bytes, t) {
                         result = Err(e);
                         break;
@@ -134,6 +163,7 @@ pub fn record<W: Write + Seek>(
             Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
+        recorder.set_receive_overflow(overflow.load(Ordering::Relaxed));
         let now = start.elapsed();
         if let Err(e) = recorder.poll(now.as_nanos() as u64) {
             result = Err(e);
@@ -165,12 +195,18 @@ pub fn record<W: Write + Seek>(
     }
     rx_stop.store(true, Ordering::Relaxed);
     let joined = receiver.join();
-    // Whatever the receiver queued before it stopped still goes into the file.
+    // What the receiver queued before it stopped still goes into the file, as much as fits
+    // in STOP_DRAIN; the rest is counted, never silently lost.
+    let drain = Instant::now();
+    let mut left = 0u64;
     while let Ok((bytes, t)) = rx.try_recv() {
-        if result.is_ok() {
+        if result.is_ok() && drain.elapsed() < STOP_DRAIN {
             result = recorder.datagram(&bytes, t);
+        } else {
+            left += 1;
         }
     }
+    recorder.set_receive_overflow(overflow.load(Ordering::Relaxed) + left);
     result?;
     match joined {
         Ok(Ok(())) => {}
@@ -652,4 +688,61 @@ fn send_retrying(socket: &UdpSocket, b: &[u8], to: SocketAddr) -> Result<(), Err
     Err(Error::Internal(
         "the network stayed saturated for 100 ms".into(),
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recorder::RecorderOptions;
+    use kneelog_mcap::SessionWriter;
+    use std::io::Cursor;
+
+    #[test]
+    fn a_stop_is_obeyed_within_a_second_behind_a_backlog() {
+        let (socket, _) = bind(([127, 0, 0, 1], 0).into(), 8 << 20).unwrap();
+        let to = socket.local_addr().unwrap();
+        let w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
+        let mut rec = Recorder::new(w, RecorderOptions::default()).unwrap();
+        // A slow consumer: the sender below outruns the recorder and a backlog builds.
+        rec.set_tap(Box::new(|_| std::thread::sleep(Duration::from_micros(50))));
+        let sender = std::thread::spawn(move || {
+            let s = UdpSocket::bind("127.0.0.1:0").unwrap();
+            let mut buf = Vec::new();
+            for seq in 0..100_000u64 {
+                Packet {
+                    device_id: 1,
+                    clock_domain: 0,
+                    sequence: seq,
+                    device_time_ns: seq * 1_000_000,
+                    payload: Payload::Goniometer { delta_r: 1.0 },
+                }
+                .encode(&mut buf);
+                let _ = s.send_to(&buf, to);
+            }
+        });
+        let stop = Arc::new(AtomicBool::new(false));
+        let stopper = {
+            let stop = Arc::clone(&stop);
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(1000));
+                stop.store(true, Ordering::Relaxed);
+                Instant::now()
+            })
+        };
+        let report = record(socket, rec, &stop, &LoopOptions::default(), |_| {}).unwrap();
+        let done = Instant::now();
+        let stopped = stopper.join().unwrap();
+        sender.join().unwrap();
+        let took = done - stopped;
+        let c = &report.counts;
+        assert!(took < Duration::from_secs(1), "{took:?} {c:?}");
+        // What was not written is counted: received = written + left over at the stop.
+        assert!(c.receive_overflow > 0, "{c:?}");
+        assert_eq!(c.devices[&1].received, c.datagrams);
+        assert!(
+            c.summary_line().contains(" receive_overflow="),
+            "{}",
+            c.summary_line()
+        );
+    }
 }

@@ -153,8 +153,18 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             return;
         }
         let size = std::fs::metadata(&out_path).map(|m| m.len()).unwrap_or(0);
+        // Overrun counters only when the recorder was overrun.
+        let overrun = [
+            ("device-limit", s.counts.device_limit_dropped),
+            ("overflow", s.counts.receive_overflow),
+            ("forced", s.counts.forced_early),
+        ]
+        .iter()
+        .filter(|(_, n)| *n > 0)
+        .map(|(k, n)| format!("  {k} {n}"))
+        .collect::<String>();
         let line = format!(
-            "{:>7.1} s  {:>7.0} pkt/s  {:>7.0} samples/s  missing {}  dup {}  late {}  malformed {}  foreign {}  buffered {}  file {:.2} MB",
+            "{:>7.1} s  {:>7.0} pkt/s  {:>7.0} samples/s  missing {}  dup {}  late {}  malformed {}  foreign {}  buffered {}{overrun}  file {:.2} MB",
             s.elapsed.as_secs_f64(),
             s.datagram_rate,
             s.sample_rate,
