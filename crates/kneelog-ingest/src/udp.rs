@@ -35,8 +35,9 @@ pub const MAX_QUEUED_BYTES: usize = 64 << 20;
 const QUEUE_OVERHEAD: usize = 64;
 /// Longest stretch of datagram work between two looks at the stop flag.
 const MAX_BATCH: Duration = Duration::from_millis(50);
-/// How long what is still queued at a stop is written before the rest is counted as
-/// `receive_overflow`: a stop is obeyed within a second even behind a large backlog.
+/// After Ctrl-C or SIGTERM, how long what is still queued is written before the rest is
+/// counted as `receive_overflow`: the signal is obeyed within a second even behind a large
+/// backlog. (At the end of `duration` or `idle_stop` everything queued is written.)
 const STOP_DRAIN: Duration = Duration::from_millis(300);
 
 /// Settings of the receive loop.
@@ -195,12 +196,13 @@ pub fn record<W: Write + Seek>(
     }
     rx_stop.store(true, Ordering::Relaxed);
     let joined = receiver.join();
-    // What the receiver queued before it stopped still goes into the file, as much as fits
-    // in STOP_DRAIN; the rest is counted, never silently lost.
+    // What the receiver queued before it stopped still goes into the file; after a signal
+    // only as much as fits in STOP_DRAIN, the rest is counted, never silently lost.
     let drain = Instant::now();
     let mut left = 0u64;
     while let Ok((bytes, t)) = rx.try_recv() {
-        if result.is_ok() && drain.elapsed() < STOP_DRAIN {
+        let hurry = stop.load(Ordering::Relaxed) && drain.elapsed() >= STOP_DRAIN;
+        if result.is_ok() && !hurry {
             result = recorder.datagram(&bytes, t);
         } else {
             left += 1;
@@ -697,18 +699,12 @@ mod tests {
     use kneelog_mcap::SessionWriter;
     use std::io::Cursor;
 
-    #[test]
-    fn a_stop_is_obeyed_within_a_second_behind_a_backlog() {
-        let (socket, _) = bind(([127, 0, 0, 1], 0).into(), 8 << 20).unwrap();
-        let to = socket.local_addr().unwrap();
-        let w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
-        let mut rec = Recorder::new(w, RecorderOptions::default()).unwrap();
-        // A slow consumer: the sender below outruns the recorder and a backlog builds.
-        rec.set_tap(Box::new(|_| std::thread::sleep(Duration::from_micros(50))));
-        let sender = std::thread::spawn(move || {
+    /// Sends `n` goniometer packets to `to` as fast as the socket goes.
+    fn flood(to: SocketAddr, n: u64) -> std::thread::JoinHandle<()> {
+        std::thread::spawn(move || {
             let s = UdpSocket::bind("127.0.0.1:0").unwrap();
             let mut buf = Vec::new();
-            for seq in 0..100_000u64 {
+            for seq in 0..n {
                 Packet {
                     device_id: 1,
                     clock_domain: 0,
@@ -719,7 +715,38 @@ mod tests {
                 .encode(&mut buf);
                 let _ = s.send_to(&buf, to);
             }
-        });
+        })
+    }
+
+    #[test]
+    fn the_end_of_a_duration_writes_the_whole_backlog() {
+        let (socket, _) = bind(([127, 0, 0, 1], 0).into(), 8 << 20).unwrap();
+        let to = socket.local_addr().unwrap();
+        let w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
+        let mut rec = Recorder::new(w, RecorderOptions::default()).unwrap();
+        rec.set_tap(Box::new(|_| std::thread::sleep(Duration::from_micros(50))));
+        let sender = flood(to, 20_000);
+        let opts = LoopOptions {
+            duration: Some(Duration::from_millis(300)),
+            ..LoopOptions::default()
+        };
+        let stop = AtomicBool::new(false);
+        let report = record(socket, rec, &stop, &opts, |_| {}).unwrap();
+        sender.join().unwrap();
+        let c = &report.counts;
+        assert_eq!(c.receive_overflow, 0, "{c:?}");
+        assert_eq!(c.devices[&1].written, c.datagrams, "{c:?}");
+    }
+
+    #[test]
+    fn a_stop_is_obeyed_within_a_second_behind_a_backlog() {
+        let (socket, _) = bind(([127, 0, 0, 1], 0).into(), 8 << 20).unwrap();
+        let to = socket.local_addr().unwrap();
+        let w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
+        let mut rec = Recorder::new(w, RecorderOptions::default()).unwrap();
+        // A slow consumer: the sender below outruns the recorder and a backlog builds.
+        rec.set_tap(Box::new(|_| std::thread::sleep(Duration::from_micros(50))));
+        let sender = flood(to, 100_000);
         let stop = Arc::new(AtomicBool::new(false));
         let stopper = {
             let stop = Arc::clone(&stop);
