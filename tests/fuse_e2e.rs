@@ -161,9 +161,25 @@ fn alignment_failure_degrades_to_the_goniometer_or_exits_3_with_strict() {
         .filter(|(_, e)| e.label == "fusion_warning")
         .collect();
     assert_eq!(events.len(), 1, "{events:?}");
-    // Never worse than the goniometer it is left with.
+    // Never worse than the goniometer it is left with; eval and report say what is weak.
     let v: serde_json::Value =
         serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+    assert_eq!(v["sessions"][0]["quality"], "goniometer_only");
+    assert!(
+        v["sessions"][0]["warnings"][0]
+            .as_str()
+            .is_some_and(|w| w.contains("not static")),
+        "{}",
+        v["sessions"][0]
+    );
+    assert!(kneelog_ok(&["eval", p(&out)]).contains("fused with quality goniometer_only"));
+    let html = dir.path().join("r.html");
+    kneelog_ok(&["report", p(&out), "-o", p(&html)]);
+    let page = std::fs::read_to_string(&html).expect("report");
+    assert!(
+        page.contains("flagged this fusion <b>goniometer_only</b>"),
+        "report has no warning"
+    );
     for t in v["trials"].as_array().expect("trials") {
         let (hy, g) = (
             t["rmse"]["hy"].as_f64().expect("hy"),

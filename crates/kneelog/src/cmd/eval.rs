@@ -157,6 +157,13 @@ pub struct SessionEval {
     pub alignment: Vec<SegmentResult>,
     /// RMS residual of Eq. 6, m/s^2.
     pub alignment_residual_rms: Option<f64>,
+    /// `quality` of `kneelog.fusion` when the fusion was degraded (`degraded`,
+    /// `goniometer_only`); absent for a clean fusion.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub quality: Option<String>,
+    /// What was weak about the fusion (`warnings` of `kneelog.fusion`, one per line).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 /// The trial name `kneelog eval` gives a session without `trial:` events (all of it).
@@ -396,9 +403,15 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
             .collect();
     }
 
-    let method = reader
+    let fusion = reader
         .metadata_record(kneelog_mcap::meta::FUSION)?
-        .and_then(|m| m.get("method").cloned());
+        .unwrap_or_default();
+    let method = fusion.get("method").cloned();
+    let quality = fusion.get("quality").cloned();
+    let warnings = fusion
+        .get("warnings")
+        .map(|w| w.lines().map(str::to_owned).collect())
+        .unwrap_or_default();
     Ok(SessionEval {
         file: path.display().to_string(),
         subject,
@@ -406,6 +419,8 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
         trials,
         alignment,
         alignment_residual_rms: residual,
+        quality,
+        warnings,
     })
 }
 
@@ -639,6 +654,18 @@ pub fn render_table(r: &Report) -> String {
         s,
         "\n  (floor: best constant c1, c2 per trial against the reference, the limit of Eq. 3)"
     );
+    // What fuse flagged comes first: the figures above rest on it.
+    for sess in r.sessions.iter().filter(|x| x.quality.is_some()) {
+        let _ = writeln!(
+            s,
+            "\nWarning: {} was fused with quality {}:",
+            sess.subject,
+            sess.quality.as_deref().unwrap_or_default()
+        );
+        for w in &sess.warnings {
+            let _ = writeln!(s, "  - {w}");
+        }
+    }
     let _ = writeln!(
         s,
         "\nAlignment per session (deg; mis_S before -> after, Eq. 10-11):"

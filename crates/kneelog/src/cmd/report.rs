@@ -884,6 +884,24 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
             }
         }
     }
+    if let Some(q) = fusion_meta.get("quality") {
+        let what = if q == "goniometer_only" {
+            "the accelerometers were left out: the fused angle is the goniometer's alone"
+        } else {
+            "the fused angle rests on a weaker calibration than the protocol's"
+        };
+        warn.add(format!(
+            "kneelog fuse flagged this fusion <b>{}</b> ({what}):<ul>{}</ul>",
+            esc(q),
+            fusion_meta
+                .get("warnings")
+                .map(|w| w
+                    .lines()
+                    .map(|l| format!("<li>{}</li>", esc(l)))
+                    .collect::<String>())
+                .unwrap_or_default()
+        ));
+    }
     if fusion_meta.get("forced").map(String::as_str) == Some("true") {
         warn.add("The alignment checks failed and <code>kneelog fuse --force</code> was used: the fused angle may be wrong.".to_string());
     }
