@@ -360,3 +360,54 @@ fn fuzz_findings_stay_fixed() {
         "the doctor_recover finding is kept in fuzz/artifacts"
     );
 }
+
+/// Cuts through every chunk of a real fused session. Resynchronising inside a cut zstd chunk
+/// finds byte runs that pass for message records (wild log times, undecodable payloads); none
+/// may reach the recovered file, and every message of the chunks before the cut must.
+#[test]
+fn cut_chunks_leave_no_junk_in_the_recovered_file() {
+    let data = std::fs::read(kneelog_tests::repo_root().join("samples/S1-45s.fused.mcap"))
+        .expect("sample");
+    let (chunks, _) = chunks(&data);
+    assert!(chunks.len() >= 20, "{} chunks", chunks.len());
+    let original: BTreeSet<&Msg> = chunks.iter().flat_map(|c| c.2.iter()).collect();
+    let len = data.len() as u64;
+    let mut points: Vec<u64> = chunks
+        .iter()
+        .flat_map(|(o, l, _)| [o + l / 3, o + l * 2 / 3])
+        .collect();
+    points.extend((90..100).map(|pct| len * pct / 100));
+    let mut rejected = 0;
+    for cut in points {
+        let d = &data[..cut as usize];
+        let (out, rr) =
+            recover_bytes(d, Cursor::new(Vec::new()), &ScanOptions::default()).expect("recover");
+        rejected += rr.records_rejected;
+        let out = out.into_inner();
+        let saved = messages_of(&out);
+        for m in &saved {
+            assert!(
+                original.contains(m),
+                "cut at {cut}: recovered a message the file never held: {} seq {} at {} ns ({:?})",
+                m.0,
+                m.1,
+                m.2,
+                rr.damaged_regions
+            );
+        }
+        for (i, (o, l, msgs)) in chunks.iter().enumerate() {
+            if o + l <= cut {
+                assert!(
+                    msgs.iter().all(|m| saved.contains(m)),
+                    "cut at {cut}: intact chunk {i} lost messages"
+                );
+            }
+        }
+        let rep = doctor_bytes(&out, &DoctorOptions::default()).expect("doctor of output");
+        assert_eq!(rep.errors, 0, "cut at {cut}: {:?}", rep.issues);
+    }
+    assert!(
+        rejected > 0,
+        "no cut exercised the validation of suspect records"
+    );
+}

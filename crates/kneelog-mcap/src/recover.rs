@@ -15,6 +15,7 @@ use std::sync::Arc;
 use serde::Serialize;
 
 use crate::copy::{CopyStats, CopyWriter};
+use crate::dynamic::DynamicDecoder;
 use crate::error::Result;
 use crate::parse::{self, op};
 use crate::reader::ChannelSpec;
@@ -69,6 +70,11 @@ pub struct RecoverReport {
     pub summary_message_count: Option<u64>,
     /// Messages read intact whose channel is defined nowhere in the file (not saved).
     pub messages_orphaned: u64,
+    /// Message records found in or after damaged bytes that failed validation (not saved):
+    /// resynchronising inside compressed or cut data finds byte runs that look like records.
+    pub records_rejected: u64,
+    /// See `records_rejected`: how many failed which check.
+    pub records_rejected_by_reason: BTreeMap<String, u64>,
     /// Channels saved; `channels_from_summary` of them were only defined in the summary.
     pub channels: u64,
     /// See `channels`.
@@ -155,6 +161,107 @@ impl Defs {
     }
 }
 
+/// Where the walk stands relative to damage: records found after damaged bytes (until the
+/// next intact chunk proves the walk is back on real records) are suspect and validated.
+#[derive(Default)]
+struct Damage {
+    /// True from a damaged region or a lost chunk until the next intact chunk.
+    active: bool,
+    /// The cut or damaged chunk the damage started at: its declared extent `[start, end)`,
+    /// log-time range and compression.
+    enclosing: Option<Enclosing>,
+}
+
+struct Enclosing {
+    start: u64,
+    end: u64,
+    start_ns: u64,
+    end_ns: u64,
+    compressed: bool,
+}
+
+impl Damage {
+    fn intact_chunk(&mut self) {
+        self.active = false;
+        self.enclosing = None;
+    }
+
+    /// A damaged region at `start`; a chunk header there gives the enclosing chunk (whose
+    /// time range the summary's chunk index states more reliably, when it survived).
+    fn region<R: ReadAt>(
+        &mut self,
+        sc: &mut Scanner<R>,
+        start: u64,
+        index_times: &BTreeMap<u64, (u64, u64, u64, Vec<u16>)>,
+    ) {
+        self.active = true;
+        // A later region inside the same cut chunk: that chunk still encloses it.
+        if self.enclosing_at(start).is_some() {
+            return;
+        }
+        self.enclosing = sc.chunk_head_at(start).map(|(h, len)| {
+            let (start_ns, end_ns) = index_times
+                .get(&start)
+                .map_or((h.message_start_time, h.message_end_time), |t| (t.0, t.1));
+            Enclosing {
+                start,
+                end: start.saturating_add(len),
+                start_ns,
+                end_ns,
+                compressed: !h.compression.is_empty(),
+            }
+        });
+    }
+
+    fn enclosing_at(&self, offset: u64) -> Option<&Enclosing> {
+        self.enclosing
+            .as_ref()
+            .filter(|e| offset >= e.start && offset < e.end)
+    }
+
+    /// True for a record that cannot be real: a top-level record inside the declared
+    /// extent of a compressed chunk is compressed bytes that happen to look like one.
+    fn inside_compressed(&self, offset: u64) -> bool {
+        self.active && self.enclosing_at(offset).is_some_and(|e| e.compressed)
+    }
+}
+
+/// Why a suspect message record is not saved, or `None` when it passes every check.
+fn reject_reason(
+    b: &[u8],
+    offset: u64,
+    damage: &Damage,
+    intact_ns: Option<(u64, u64)>,
+    specs: &BTreeMap<u16, (u16, Arc<ChannelSpec>, bool)>,
+    decoder: &mut DynamicDecoder,
+) -> Option<&'static str> {
+    let Ok(h) = parse::message_header(b, offset) else {
+        return Some("malformed message header");
+    };
+    if damage.inside_compressed(offset) {
+        return Some("inside the extent of a cut compressed chunk");
+    }
+    let Some((_, spec, _)) = specs.get(&h.channel_id) else {
+        return Some("unknown channel id");
+    };
+    if let Some(e) = damage.enclosing_at(offset) {
+        if h.log_time < e.start_ns || h.log_time > e.end_ns {
+            return Some("log time outside the enclosing chunk's time range");
+        }
+    } else if let Some((lo, hi)) = intact_ns
+        && (h.log_time < lo || h.log_time > hi)
+    {
+        return Some("log time outside the intact chunks' time range");
+    }
+    if decoder
+        .decode(spec, &b[parse::MESSAGE_HEADER_LEN..])
+        .is_err()
+    {
+        return Some("payload does not decode with the channel's schema");
+    }
+    None
+}
+
 /// Recovers `input` into `output` (created or truncated).
 pub fn recover(input: &Path, output: &Path, opts: &ScanOptions) -> Result<RecoverReport> {
     let w = CopyWriter::create(output)?;
@@ -191,6 +298,8 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
     let mut regions = Vec::new();
     let mut repairs = Vec::new();
     let mut chunks_found = 0u64;
+    // Log-time range of the messages of intact chunks: what a suspect record must fall in.
+    let mut intact_ns: Option<(u64, u64)> = None;
     while let Some(ev) = sc.next_event()? {
         match ev {
             ScanEvent::Chunk {
@@ -212,6 +321,14 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
                             match o {
                                 op::SCHEMA => defs.schema(b, offset),
                                 op::CHANNEL => defs.channel(b, offset, false),
+                                op::MESSAGE => {
+                                    if let Ok(h) = parse::message_header(b, offset) {
+                                        let (lo, hi) =
+                                            intact_ns.get_or_insert((h.log_time, h.log_time));
+                                        *lo = (*lo).min(h.log_time);
+                                        *hi = (*hi).max(h.log_time);
+                                    }
+                                }
                                 _ => {}
                             }
                         }
@@ -273,6 +390,12 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
             ScanEvent::Magic { .. } | ScanEvent::TrailingMagic { .. } => {}
         }
     }
+    // No intact chunk: the summary's chunk indexes still bound the file's log times.
+    if intact_ns.is_none() {
+        intact_ns = chunk_index_times.values().fold(None, |acc, (s, e, _, _)| {
+            Some(acc.map_or((*s, *e), |(lo, hi): (u64, u64)| (lo.min(*s), hi.max(*e))))
+        });
+    }
     let specs = defs.specs();
     for (i, ch, n) in index_channels {
         let topic = specs
@@ -331,6 +454,9 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
     let mut attachments_lost = 0u64;
     let mut in_summary = false;
     let mut unknown_records = Vec::new();
+    let mut damage = Damage::default();
+    let mut decoder = DynamicDecoder::new();
+    let mut records_rejected_by_reason: BTreeMap<String, u64> = BTreeMap::new();
     let copy_msg = |w: &mut CopyWriter<W>, b: &[u8], off: u64, orphaned: &mut u64| {
         let Ok(h) = parse::message_header(b, off) else {
             return Ok(());
@@ -351,12 +477,14 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
         }
     };
     while let Some(ev) = sc.next_event()? {
+        let mut region_at = None;
         match ev {
             ScanEvent::Chunk {
                 offset,
                 records: Ok(buf),
                 ..
             } => {
+                damage.intact_chunk();
                 chunks_saved += 1;
                 for rec in chunk_records(buf, offset) {
                     let Ok((o, _, b)) = rec else { break };
@@ -371,6 +499,16 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
                 body,
             } => match opcode {
                 op::DATA_END => in_summary = true,
+                op::MESSAGE if !in_summary && damage.active => {
+                    match reject_reason(body, offset, &damage, intact_ns, &specs, &mut decoder) {
+                        Some(why) => {
+                            *records_rejected_by_reason
+                                .entry(why.to_string())
+                                .or_insert(0) += 1;
+                        }
+                        None => copy_msg(&mut w, body, offset, &mut orphaned)?,
+                    }
+                }
                 op::MESSAGE if !in_summary => copy_msg(&mut w, body, offset, &mut orphaned)?,
                 op::METADATA if !in_summary => {
                     if let Ok(m) = parse::metadata(body, offset) {
@@ -416,7 +554,14 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
             ScanEvent::Oversized { opcode, .. } if opcode == op::ATTACHMENT => {
                 attachments_lost += 1;
             }
+            ScanEvent::Chunk {
+                records: Err(_), ..
+            } => damage.active = true,
+            ScanEvent::Damaged { start, .. } => region_at = Some(start),
             _ => {}
+        }
+        if let Some(start) = region_at {
+            damage.region(&mut sc, start, &chunk_index_times);
         }
     }
     let max_buffer_bytes = sc.stats().max_buffer_bytes;
@@ -432,6 +577,8 @@ fn recover_with<R: ReadAt, W: Write + Seek>(
         messages_saved_by_topic: stats.per_topic.clone(),
         summary_message_count,
         messages_orphaned: orphaned,
+        records_rejected: records_rejected_by_reason.values().sum(),
+        records_rejected_by_reason,
         channels: used.len() as u64,
         channels_from_summary: specs.values().filter(|s| s.2).count() as u64,
         metadata_saved: stats.metadata,

@@ -297,6 +297,26 @@ impl<R: ReadAt> Scanner<R> {
         &self.stats
     }
 
+    /// The chunk header at `offset` and the record length it declares, when a chunk record
+    /// starts there whose header parses (also a cut or damaged one).
+    pub fn chunk_head_at(&mut self, offset: u64) -> Option<(ChunkHead, u64)> {
+        let (o, l) = self.header_at(offset)?;
+        if o != op::CHUNK {
+            return None;
+        }
+        let n = l.min(PROBE).min(self.len - offset - 9);
+        let h = parse::chunk_header(self.peek(offset + 9, n).ok()?, offset).ok()?;
+        let head = ChunkHead {
+            message_start_time: h.message_start_time,
+            message_end_time: h.message_end_time,
+            uncompressed_size: h.uncompressed_size,
+            uncompressed_crc: h.uncompressed_crc,
+            compression: h.compression,
+            compressed_size: h.compressed_size,
+        };
+        Some((head, l.saturating_add(9)))
+    }
+
     fn note_buffers(&mut self) {
         let held = (self.win.capacity() + self.rec.capacity() + self.out.capacity()) as u64;
         self.stats.max_buffer_bytes = self.stats.max_buffer_bytes.max(held);

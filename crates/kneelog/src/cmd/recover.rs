@@ -105,6 +105,19 @@ fn render(r: &RecoverReport) -> String {
     for (o, n) in &r.repairs {
         let _ = writeln!(s, "  repaired chunk @{o}: {n}");
     }
+    if r.records_rejected > 0 {
+        let why: Vec<String> = r
+            .records_rejected_by_reason
+            .iter()
+            .map(|(w, n)| format!("{n} {w}"))
+            .collect();
+        let _ = writeln!(
+            s,
+            "  {} message records in damaged bytes dropped as not genuine: {}",
+            r.records_rejected,
+            why.join("; ")
+        );
+    }
     if r.messages_orphaned > 0 {
         let _ = writeln!(
             s,
