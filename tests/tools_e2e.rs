@@ -555,3 +555,91 @@ fn damaged_file_doctor_fails_recover_saves_the_rest() {
 fn fs_str(p: &Path) -> &str {
     p.to_str().expect("utf8")
 }
+
+/// A valid MCAP (no summary, so readers scan it) whose one chunk is a zstd frame of RLE
+/// blocks: a few kilobytes that inflate to `real` zero bytes. The chunk header claims
+/// `claimed` bytes.
+fn decompression_bomb(claimed: u64, real: u64) -> Vec<u8> {
+    fn string(out: &mut Vec<u8>, s: &str) {
+        out.extend_from_slice(&(s.len() as u32).to_le_bytes());
+        out.extend_from_slice(s.as_bytes());
+    }
+    fn record(out: &mut Vec<u8>, opcode: u8, body: &[u8]) {
+        out.push(opcode);
+        out.extend_from_slice(&(body.len() as u64).to_le_bytes());
+        out.extend_from_slice(body);
+    }
+    // Frame header: no content size, no checksum; a 128 KiB window (log 17).
+    let mut frame = vec![0x28, 0xB5, 0x2F, 0xFD, 0x00, (17 - 10) << 3];
+    let mut left = real;
+    while left > 0 {
+        let n = left.min(128 << 10);
+        left -= n;
+        let last = u32::from(left == 0);
+        // Block header: last flag, type 1 (RLE), size; then the repeated byte.
+        let h = ((n as u32) << 3) | (1 << 1) | last;
+        frame.extend_from_slice(&h.to_le_bytes()[..3]);
+        frame.push(0);
+    }
+    let mut out = b"\x89MCAP0\r\n".to_vec();
+    let mut header = Vec::new();
+    string(&mut header, "");
+    string(&mut header, "bomb");
+    record(&mut out, 0x01, &header);
+    let mut chunk = Vec::new();
+    chunk.extend_from_slice(&0u64.to_le_bytes());
+    chunk.extend_from_slice(&1u64.to_le_bytes());
+    chunk.extend_from_slice(&claimed.to_le_bytes());
+    chunk.extend_from_slice(&0u32.to_le_bytes());
+    string(&mut chunk, "zstd");
+    chunk.extend_from_slice(&(frame.len() as u64).to_le_bytes());
+    chunk.extend_from_slice(&frame);
+    record(&mut out, 0x06, &chunk);
+    record(&mut out, 0x0F, &0u32.to_le_bytes());
+    record(&mut out, 0x02, &[0u8; 20]);
+    out.extend_from_slice(b"\x89MCAP0\r\n");
+    out
+}
+
+/// Every reading command ends a decompression bomb with a clear error naming the chunk,
+/// whether the chunk header admits the huge size or understates it.
+#[test]
+fn decompression_bomb_is_refused_by_every_reader() {
+    let dir = tempfile::tempdir().expect("tmp");
+    for (name, claimed, real) in [
+        ("claims-1e9", 1_000_000_000u64, 1_000_000_000u64),
+        ("understates", 1 << 20, 1_000_000_000),
+    ] {
+        let f = dir.path().join(format!("{name}.mcap"));
+        std::fs::write(&f, decompression_bomb(claimed, real)).expect("write");
+        let fs = fs_str(&f);
+        let fused = dir.path().join(format!("{name}.fused.mcap"));
+        let trimmed = dir.path().join(format!("{name}.trimmed.mcap"));
+        for args in [
+            vec!["info", fs],
+            vec!["cat", fs],
+            vec!["fuse", fs, "-o", fs_str(&fused)],
+            vec!["trim", fs, "-o", fs_str(&trimmed)],
+        ] {
+            let o = kneelog(&args);
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(!o.status.success(), "{name} {args:?} succeeded");
+            assert_ne!(
+                o.status.code(),
+                Some(101),
+                "{name} {args:?} panicked: {err}"
+            );
+            let clear = if claimed > 64 << 20 {
+                err.contains("more than the 67108864-byte limit")
+            } else {
+                err.contains("header says 1048576")
+            };
+            assert!(clear, "{name} {args:?}: {err}");
+            // The chunk follows the magic and the 21-byte header record.
+            assert!(
+                err.contains("offset 29"),
+                "{name} {args:?} names the chunk: {err}"
+            );
+        }
+    }
+}

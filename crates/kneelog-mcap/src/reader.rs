@@ -11,7 +11,6 @@
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BTreeSet, BinaryHeap};
 use std::fs::File;
-use std::io::Read;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -20,7 +19,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::parse::{self, MAGIC, op};
-use crate::scan::MESSAGE_INDEX;
+use crate::scan::{self, MESSAGE_INDEX};
 
 /// Everything needed to recreate a channel: topic, encodings, schema and metadata.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -126,8 +125,12 @@ pub struct OpenOptions {
     pub strict: bool,
     /// Check chunk, attachment and summary CRCs (default true).
     pub verify_crc: bool,
-    /// Largest record or decompressed chunk the reader will allocate (default 1 GiB).
+    /// Largest record the reader will allocate (default 1 GiB).
     pub max_record_bytes: u64,
+    /// Largest decompressed chunk (default 64 MiB, the scanner's cap): a chunk claiming more
+    /// is refused unread, and decompression stops at what the chunk claims, so a lying
+    /// header or a decompression bomb cannot make the reader allocate more.
+    pub max_chunk_bytes: u64,
 }
 
 impl Default for OpenOptions {
@@ -136,6 +139,7 @@ impl Default for OpenOptions {
             strict: false,
             verify_crc: true,
             max_record_bytes: 1 << 30,
+            max_chunk_bytes: scan::DEFAULT_MAX_CHUNK_BYTES,
         }
     }
 }
@@ -554,7 +558,7 @@ impl SessionReader {
         let mut win = Window::default();
         let mut pos = start;
         let mut run: Option<Block> = None;
-        let mut decomp = Decompressors::default();
+        let mut decomp = Decompressors;
         let mut chunk_buf = Vec::new();
         while pos < end {
             if end - pos < 9 {
@@ -935,7 +939,7 @@ impl SessionReader {
             end,
             heap: BinaryHeap::new(),
             loaded: BTreeMap::new(),
-            decomp: Decompressors::default(),
+            decomp: Decompressors,
             comp_buf: Vec::new(),
             pool: Vec::new(),
             failed: false,
@@ -1016,11 +1020,10 @@ impl Window {
     }
 }
 
-/// Reused decompression contexts.
+/// Chunk decompression through the scanner's `inflate`, so every reader shares one memory
+/// policy; kept as a value so iterators can hold reusable state again if it pays.
 #[derive(Default)]
-struct Decompressors {
-    zstd: Option<zstd::bulk::Decompressor<'static>>,
-}
+struct Decompressors;
 
 impl Decompressors {
     fn decompress(
@@ -1044,67 +1047,28 @@ impl Decompressors {
             });
         };
         let src = &body[ch.records_pos..src_end as usize];
-        if ch.uncompressed_size > r.opts.max_record_bytes {
+        let cap = r.opts.max_chunk_bytes.min(r.opts.max_record_bytes);
+        if ch.uncompressed_size > cap {
             return Err(Error::TooLarge {
                 offset,
                 len: ch.uncompressed_size,
-                limit: r.opts.max_record_bytes,
+                limit: cap,
             });
         }
-        let size = ch.uncompressed_size as usize;
-        out.clear();
-        out.try_reserve_exact(size).map_err(|_| Error::TooLarge {
-            offset,
-            len: ch.uncompressed_size,
-            limit: r.opts.max_record_bytes,
-        })?;
-        match ch.compression.as_str() {
-            "" => out.extend_from_slice(src),
-            "zstd" => {
-                if self.zstd.is_none() {
-                    self.zstd =
-                        Some(
-                            zstd::bulk::Decompressor::new().map_err(|e| Error::Decompress {
-                                offset,
-                                detail: e.to_string(),
-                            })?,
-                        );
-                }
-                if let Some(d) = self.zstd.as_mut() {
-                    d.decompress_to_buffer(src, out)
-                        .map_err(|e| Error::Decompress {
-                            offset,
-                            detail: e.to_string(),
-                        })?;
-                }
-            }
-            "lz4" => {
-                let mut dec = lz4::Decoder::new(src).map_err(|e| Error::Decompress {
-                    offset,
-                    detail: e.to_string(),
-                })?;
-                // Bounded by the declared size (+1 to detect a lie).
-                (&mut dec)
-                    .take(ch.uncompressed_size.saturating_add(1))
-                    .read_to_end(out)
-                    .map_err(|e| Error::Decompress {
-                        offset,
-                        detail: e.to_string(),
-                    })?;
-            }
-            other => {
-                return Err(Error::UnsupportedCompression {
-                    offset,
-                    compression: other.to_string(),
-                });
-            }
-        }
+        // One byte past the claim shows a header that understates its data.
+        let limit = ch.uncompressed_size.saturating_add(1);
+        scan::inflate(src, &ch.compression, cap, limit, offset, out)?;
         if out.len() as u64 != ch.uncompressed_size {
             return Err(Error::Decompress {
                 offset,
                 detail: format!(
-                    "decompressed to {} bytes, header says {}",
+                    "decompressed to {}{} bytes, header says {}",
                     out.len(),
+                    if out.len() as u64 == limit {
+                        " or more"
+                    } else {
+                        ""
+                    },
                     ch.uncompressed_size
                 ),
             });
@@ -1635,7 +1599,7 @@ impl SessionReader {
             reader: self,
             order: self.chunk_blocks_in_file_order(),
             next: 0,
-            decomp: Decompressors::default(),
+            decomp: Decompressors,
             failed: false,
         }
     }

@@ -100,10 +100,13 @@ pub struct ScanOptions {
     pub verify_crc: bool,
 }
 
+/// Largest decompressed chunk any reader accepts by default (the scanner's record cap too).
+pub const DEFAULT_MAX_CHUNK_BYTES: u64 = 64 << 20;
+
 impl Default for ScanOptions {
     fn default() -> Self {
         Self {
-            max_record_bytes: 64 << 20,
+            max_record_bytes: DEFAULT_MAX_CHUNK_BYTES,
             verify_crc: true,
         }
     }
@@ -757,36 +760,14 @@ fn decompress(
             }
         }
     }
-    let dec_err = |e: std::io::Error| Error::Decompress {
-        offset,
-        detail: e.to_string(),
-    };
-    match compression {
-        "" => {
-            if src.len() as u64 > cap {
-                return Err(Error::TooLarge {
-                    offset,
-                    len: src.len() as u64,
-                    limit: cap,
-                });
-            }
-            out.extend_from_slice(src);
-        }
-        "zstd" => {
-            let wlog = (64 - cap.max(1 << 10).leading_zeros()).clamp(10, 27);
-            let mut d = zstd::stream::read::Decoder::with_buffer(src).map_err(dec_err)?;
-            d.window_log_max(wlog).map_err(dec_err)?;
-            d.take(cap.saturating_add(1))
-                .read_to_end(out)
-                .map_err(dec_err)?;
-        }
-        _ => {
-            let d = lz4::Decoder::new(src).map_err(dec_err)?;
-            d.take(cap.saturating_add(1))
-                .read_to_end(out)
-                .map_err(dec_err)?;
-        }
+    if compression.is_empty() && src.len() as u64 > cap {
+        return Err(Error::TooLarge {
+            offset,
+            len: src.len() as u64,
+            limit: cap,
+        });
     }
+    inflate(src, compression, cap, cap.saturating_add(1), offset, out)?;
     if out.len() as u64 > cap {
         return Err(Error::TooLarge {
             offset,
@@ -821,6 +802,49 @@ fn decompress(
                     out.len(),
                     head.uncompressed_size
                 ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Decompresses `src` into `out` (cleared first), at most `limit` bytes of it: the one
+/// decompression memory policy of every reader. The buffer grows with the real output only,
+/// never with what a header claims, and zstd's window is capped by `cap` (the largest
+/// decompressed chunk accepted), so a lying size or a decompression bomb costs at most
+/// `limit` bytes. Callers compare the output's length with the claim.
+pub(crate) fn inflate(
+    src: &[u8],
+    compression: &str,
+    cap: u64,
+    limit: u64,
+    offset: u64,
+    out: &mut Vec<u8>,
+) -> Result<()> {
+    out.clear();
+    let dec_err = |e: std::io::Error| Error::Decompress {
+        offset,
+        detail: e.to_string(),
+    };
+    match compression {
+        "" => {
+            let n = usize::try_from(limit).unwrap_or(usize::MAX).min(src.len());
+            out.extend_from_slice(&src[..n]);
+        }
+        "zstd" => {
+            let wlog = (64 - cap.max(1 << 10).leading_zeros()).clamp(10, 27);
+            let mut d = zstd::stream::read::Decoder::with_buffer(src).map_err(dec_err)?;
+            d.window_log_max(wlog).map_err(dec_err)?;
+            d.take(limit).read_to_end(out).map_err(dec_err)?;
+        }
+        "lz4" => {
+            let d = lz4::Decoder::new(src).map_err(dec_err)?;
+            d.take(limit).read_to_end(out).map_err(dec_err)?;
+        }
+        other => {
+            return Err(Error::UnsupportedCompression {
+                offset,
+                compression: other.to_string(),
             });
         }
     }
