@@ -822,6 +822,10 @@ pub(crate) fn inflate(
     out: &mut Vec<u8>,
 ) -> Result<()> {
     out.clear();
+    // A typical ratio's worth up front spares the doubling copies; bounded by bytes already
+    // held, so a claim alone still reserves nothing.
+    let guess = (src.len() as u64).saturating_mul(8).min(limit);
+    out.reserve(usize::try_from(guess).unwrap_or(0));
     let dec_err = |e: std::io::Error| Error::Decompress {
         offset,
         detail: e.to_string(),
