@@ -643,3 +643,65 @@ fn decompression_bomb_is_refused_by_every_reader() {
         }
     }
 }
+
+/// One flipped byte anywhere in the summary or the footer's summary fields: the reader
+/// falls back to a linear scan, says so in `notes()`, and reads every message.
+#[test]
+fn damaged_summary_falls_back_to_a_linear_scan() {
+    let sample = kneelog_tests::repo_root().join("samples/S1-45s.fused.mcap");
+    let data = std::fs::read(&sample).expect("sample");
+    let messages = |p: &Path| -> Vec<(String, u32, u64, Vec<u8>)> {
+        let r = SessionReader::open(p).expect("opens");
+        r.messages(&Filter::default())
+            .expect("iter")
+            .map(|m| {
+                let m = m.expect("message");
+                (m.channel.topic.clone(), m.sequence, m.log_time_ns, m.data)
+            })
+            .collect()
+    };
+    let want = messages(&sample);
+    let footer = data.len() - 8 - 29;
+    let summary_start =
+        u64::from_le_bytes(data[footer + 9..footer + 17].try_into().expect("8")) as usize;
+    let dir = tempfile::tempdir().expect("tmp");
+    let f = dir.path().join("flipped.mcap");
+    let summary_len = footer - summary_start;
+    let mut places: Vec<usize> = (0..12)
+        .map(|i| summary_start + i * summary_len / 12)
+        .collect();
+    // Summary start, summary offset start, summary CRC.
+    places.extend([footer + 9 + 2, footer + 9 + 8 + 1, footer + 9 + 16]);
+    for p in places {
+        let mut d = data.clone();
+        d[p] ^= 0x5A;
+        std::fs::write(&f, &d).expect("write");
+        let r = SessionReader::open(&f).unwrap_or_else(|e| panic!("flip at {p}: {e}"));
+        assert_eq!(r.mode(), kneelog_mcap::ReadMode::Scanned, "flip at {p}");
+        assert!(
+            r.notes().iter().any(|n| n.contains("linear scan")),
+            "flip at {p}: {:?}",
+            r.notes()
+        );
+        assert!(messages(&f) == want, "flip at {p}: messages differ");
+    }
+    // Through the binary: every reading command works and warns.
+    let fs = fs_str(&f);
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).expect("mkdir");
+    for args in [
+        vec!["info", fs],
+        vec!["cat", fs, "--format", "none"],
+        vec!["trim", fs, "-o", fs_str(&out.join("t.mcap"))],
+        vec!["export", fs, "-o", fs_str(&out.join("e.csv"))],
+    ] {
+        let o = kneelog(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{args:?}: {err}");
+        let all = format!("{}{err}", String::from_utf8_lossy(&o.stdout));
+        assert!(
+            all.contains("linear scan of the data section"),
+            "{args:?}: {all}"
+        );
+    }
+}

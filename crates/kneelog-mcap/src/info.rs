@@ -239,7 +239,7 @@ impl SessionReader {
             .into_iter()
             .map(|(name, fields)| MetadataSummary { name, fields })
             .collect();
-        let mut warnings = Vec::new();
+        let mut warnings: Vec<String> = self.notes().to_vec();
         if let Some(off) = self.truncated_at() {
             warnings.push(format!(
                 "file is cut at offset {off} ({} trailing bytes ignored); no summary",

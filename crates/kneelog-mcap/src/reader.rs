@@ -219,6 +219,7 @@ pub struct SessionReader {
     truncated_at: Option<u64>,
     chunk_count: u64,
     summary_message_count: Option<u64>,
+    notes: Vec<String>,
 }
 
 const RAW_RUN_LIMIT: u64 = 1 << 20;
@@ -276,6 +277,7 @@ impl SessionReader {
             truncated_at: None,
             chunk_count: 0,
             summary_message_count: None,
+            notes: Vec::new(),
         };
         r.load()?;
         Ok(r)
@@ -364,31 +366,21 @@ impl SessionReader {
         if let Some((foff, f, tail)) = &footer
             && f.summary_start != 0
         {
-            {
-                if f.summary_start < 8 + 9 + hlen || f.summary_start > *foff {
-                    return Err(Error::Malformed {
-                        offset: *foff,
-                        what: "footer",
-                        detail: format!("summary start {} outside the file", f.summary_start),
-                    });
+            match self.load_summary(*foff, f, tail, 8 + 9 + hlen) {
+                Ok(c) => {
+                    complete = c;
+                    data_end = f.summary_start;
                 }
-                data_end = f.summary_start;
-                let summary = self.read_at(f.summary_start, foff - f.summary_start, "summary")?;
-                if self.opts.verify_crc && f.summary_crc != 0 {
-                    let mut h = crc32fast::Hasher::new();
-                    h.update(&summary);
-                    h.update(&tail[..25]);
-                    let computed = h.finalize();
-                    if computed != f.summary_crc {
-                        return Err(Error::Crc {
-                            offset: f.summary_start,
-                            what: "summary",
-                            stored: f.summary_crc,
-                            computed,
-                        });
-                    }
+                // Every record of the data section is still there: a linear scan reads
+                // them all, so a damaged index does not cost the file.
+                Err(e) if !self.opts.strict => {
+                    self.notes.push(format!(
+                        "the summary or footer is damaged ({e}); read by a linear scan of the data section"
+                    ));
+                    self.summary_message_count = None;
+                    data_end = *foff;
                 }
-                complete = self.read_summary(&summary, f.summary_start)?;
+                Err(e) => return Err(e),
             }
         }
         if complete {
@@ -402,6 +394,56 @@ impl SessionReader {
         self.metadata.sort_by_key(|m| m.offset);
         self.attachments.sort_by_key(|a| a.offset);
         Ok(())
+    }
+
+    /// Reads and checks the summary the footer points to; true when complete. Any error
+    /// leaves the index to be rebuilt by the caller's scan.
+    fn load_summary(
+        &mut self,
+        foff: u64,
+        f: &parse::Footer,
+        tail: &[u8],
+        data_start: u64,
+    ) -> Result<bool> {
+        if f.summary_start < data_start || f.summary_start > foff {
+            return Err(Error::Malformed {
+                offset: foff,
+                what: "footer",
+                detail: format!("summary start {} outside the file", f.summary_start),
+            });
+        }
+        let summary = self.read_at(f.summary_start, foff - f.summary_start, "summary")?;
+        if self.opts.verify_crc && f.summary_crc != 0 {
+            let mut h = crc32fast::Hasher::new();
+            h.update(&summary);
+            h.update(&tail[..25]);
+            let computed = h.finalize();
+            if computed != f.summary_crc {
+                return Err(Error::Crc {
+                    offset: f.summary_start,
+                    what: "summary",
+                    stored: f.summary_crc,
+                    computed,
+                });
+            }
+        }
+        let complete = self.read_summary(&summary, f.summary_start)?;
+        // A chunk index pointing outside the data section is damage a CRC of 0 let through.
+        if let Some(b) = self
+            .blocks
+            .iter()
+            .find(|b| b.offset < data_start || b.offset.saturating_add(b.length) > f.summary_start)
+        {
+            return Err(Error::Malformed {
+                offset: f.summary_start,
+                what: "chunk index",
+                detail: format!(
+                    "chunk at {} of {} bytes lies outside the data section",
+                    b.offset, b.length
+                ),
+            });
+        }
+        Ok(complete)
     }
 
     fn truncate(&mut self, offset: u64, what: &str) -> Result<()> {
@@ -757,6 +799,12 @@ impl SessionReader {
             offset: pos,
             length: rlen + 9,
         })
+    }
+
+    /// Repairs made to open the file (a damaged summary read past by a linear scan), for
+    /// callers to print as warnings; empty for an undamaged file.
+    pub fn notes(&self) -> &[String] {
+        &self.notes
     }
 
     /// How the structure was found (indexed summary or linear scan).

@@ -579,12 +579,21 @@ fn crc_mismatch_is_a_typed_error_with_offset() {
             .all(|m| m.is_ok())
     );
 
-    // A corrupt summary is detected by its CRC.
+    // A corrupt summary is detected by its CRC: a strict reader refuses it, the default one
+    // says so and reads the data section instead.
     let mut bytes = std::fs::read(&p).expect("read");
+    bytes[at] ^= 0x55;
     let ss = footer_summary_start(&bytes);
     bytes[ss + 12] ^= 0x01;
     std::fs::write(&p, &bytes).expect("write");
-    match SessionReader::open(&p) {
+    let r = SessionReader::open(&p).expect("open past the damaged summary");
+    assert_eq!(r.mode(), ReadMode::Scanned);
+    assert!(r.notes()[0].contains("CRC mismatch in summary"), "{:?}", r.notes());
+    let strict = OpenOptions {
+        strict: true,
+        ..OpenOptions::default()
+    };
+    match SessionReader::open_with(&p, strict) {
         Err(Error::Crc {
             what: "summary",
             offset,

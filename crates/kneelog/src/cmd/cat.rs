@@ -231,6 +231,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
 fn cat(args: &Args) -> anyhow::Result<ExitCode> {
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
+    super::warn_reader_notes(&args.file, &reader);
     let filter = make_filter(&reader, &args.topics, args.from, args.to)?;
     let start = session_start_ns(&reader)?.unwrap_or(0);
     let mut dec = DynamicDecoder::new();

@@ -166,6 +166,7 @@ pub const WHOLE_SESSION: &str = "whole_session";
 pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
     let reader =
         SessionReader::open(path).with_context(|| format!("opening {}", path.display()))?;
+    super::warn_reader_notes(path, &reader);
     let subject = reader
         .metadata_record(kneelog_mcap::meta::SESSION)?
         .and_then(|m| m.get("subject").cloned())

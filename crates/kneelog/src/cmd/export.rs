@@ -133,6 +133,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let staged = crate::output::Staged::new(&args.output, &[&args.file])?;
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
+    super::warn_reader_notes(&args.file, &reader);
     for t in [topics::GONIOMETER, topics::THIGH_ACCEL, topics::SHANK_ACCEL] {
         if reader.channel(t).is_none() {
             return Err(crate::exit::coded(

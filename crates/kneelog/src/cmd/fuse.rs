@@ -267,6 +267,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     crate::output::refuse_input(output, &[input])?;
     let reader =
         SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
+    super::warn_reader_notes(input, &reader);
     // Hashing reads the whole input: it runs beside the fusion and is written at the end.
     let sha_input = input.to_path_buf();
     let input_sha = std::thread::spawn(move || sha256_file(&sha_input));

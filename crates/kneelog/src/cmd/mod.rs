@@ -18,3 +18,11 @@ pub mod replay;
 pub mod report;
 pub mod trim;
 pub mod view;
+
+/// Prints the repairs the reader made to open `path` (a damaged summary read past by a
+/// linear scan): the output is complete, but the file wants `kneelog recover`.
+pub fn warn_reader_notes(path: &std::path::Path, reader: &kneelog_mcap::SessionReader) {
+    for n in reader.notes() {
+        eprintln!("kneelog: warning: {}: {n}", path.display());
+    }
+}

@@ -38,6 +38,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let staged = crate::output::Staged::new(&args.output, &[&args.file])?;
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
+    super::warn_reader_notes(&args.file, &reader);
     if let Some(ts) = &args.topics {
         let missing: Vec<&String> = ts.iter().filter(|t| reader.channel(t).is_none()).collect();
         if !missing.is_empty() {
