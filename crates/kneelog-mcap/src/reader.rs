@@ -11,7 +11,6 @@
 use std::cmp::Reverse;
 use std::collections::{BTreeMap, BTreeSet, BinaryHeap};
 use std::fs::File;
-use std::io::Read;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -20,7 +19,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::parse::{self, MAGIC, op};
-use crate::scan::MESSAGE_INDEX;
+use crate::scan::{self, MESSAGE_INDEX};
 
 /// Everything needed to recreate a channel: topic, encodings, schema and metadata.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -126,8 +125,12 @@ pub struct OpenOptions {
     pub strict: bool,
     /// Check chunk, attachment and summary CRCs (default true).
     pub verify_crc: bool,
-    /// Largest record or decompressed chunk the reader will allocate (default 1 GiB).
+    /// Largest record the reader will allocate (default 1 GiB).
     pub max_record_bytes: u64,
+    /// Largest decompressed chunk (default 64 MiB, the scanner's cap): a chunk claiming more
+    /// is refused unread, and decompression stops at what the chunk claims, so a lying
+    /// header or a decompression bomb cannot make the reader allocate more.
+    pub max_chunk_bytes: u64,
 }
 
 impl Default for OpenOptions {
@@ -136,6 +139,7 @@ impl Default for OpenOptions {
             strict: false,
             verify_crc: true,
             max_record_bytes: 1 << 30,
+            max_chunk_bytes: scan::DEFAULT_MAX_CHUNK_BYTES,
         }
     }
 }
@@ -215,6 +219,7 @@ pub struct SessionReader {
     truncated_at: Option<u64>,
     chunk_count: u64,
     summary_message_count: Option<u64>,
+    notes: Vec<String>,
 }
 
 const RAW_RUN_LIMIT: u64 = 1 << 20;
@@ -272,6 +277,7 @@ impl SessionReader {
             truncated_at: None,
             chunk_count: 0,
             summary_message_count: None,
+            notes: Vec::new(),
         };
         r.load()?;
         Ok(r)
@@ -360,31 +366,21 @@ impl SessionReader {
         if let Some((foff, f, tail)) = &footer
             && f.summary_start != 0
         {
-            {
-                if f.summary_start < 8 + 9 + hlen || f.summary_start > *foff {
-                    return Err(Error::Malformed {
-                        offset: *foff,
-                        what: "footer",
-                        detail: format!("summary start {} outside the file", f.summary_start),
-                    });
+            match self.load_summary(*foff, f, tail, 8 + 9 + hlen) {
+                Ok(c) => {
+                    complete = c;
+                    data_end = f.summary_start;
                 }
-                data_end = f.summary_start;
-                let summary = self.read_at(f.summary_start, foff - f.summary_start, "summary")?;
-                if self.opts.verify_crc && f.summary_crc != 0 {
-                    let mut h = crc32fast::Hasher::new();
-                    h.update(&summary);
-                    h.update(&tail[..25]);
-                    let computed = h.finalize();
-                    if computed != f.summary_crc {
-                        return Err(Error::Crc {
-                            offset: f.summary_start,
-                            what: "summary",
-                            stored: f.summary_crc,
-                            computed,
-                        });
-                    }
+                // Every record of the data section is still there: a linear scan reads
+                // them all, so a damaged index does not cost the file.
+                Err(e) if !self.opts.strict => {
+                    self.notes.push(format!(
+                        "the summary or footer is damaged ({e}); read by a linear scan of the data section"
+                    ));
+                    self.summary_message_count = None;
+                    data_end = *foff;
                 }
-                complete = self.read_summary(&summary, f.summary_start)?;
+                Err(e) => return Err(e),
             }
         }
         if complete {
@@ -398,6 +394,56 @@ impl SessionReader {
         self.metadata.sort_by_key(|m| m.offset);
         self.attachments.sort_by_key(|a| a.offset);
         Ok(())
+    }
+
+    /// Reads and checks the summary the footer points to; true when complete. Any error
+    /// leaves the index to be rebuilt by the caller's scan.
+    fn load_summary(
+        &mut self,
+        foff: u64,
+        f: &parse::Footer,
+        tail: &[u8],
+        data_start: u64,
+    ) -> Result<bool> {
+        if f.summary_start < data_start || f.summary_start > foff {
+            return Err(Error::Malformed {
+                offset: foff,
+                what: "footer",
+                detail: format!("summary start {} outside the file", f.summary_start),
+            });
+        }
+        let summary = self.read_at(f.summary_start, foff - f.summary_start, "summary")?;
+        if self.opts.verify_crc && f.summary_crc != 0 {
+            let mut h = crc32fast::Hasher::new();
+            h.update(&summary);
+            h.update(&tail[..25]);
+            let computed = h.finalize();
+            if computed != f.summary_crc {
+                return Err(Error::Crc {
+                    offset: f.summary_start,
+                    what: "summary",
+                    stored: f.summary_crc,
+                    computed,
+                });
+            }
+        }
+        let complete = self.read_summary(&summary, f.summary_start)?;
+        // A chunk index pointing outside the data section is damage a CRC of 0 let through.
+        if let Some(b) = self
+            .blocks
+            .iter()
+            .find(|b| b.offset < data_start || b.offset.saturating_add(b.length) > f.summary_start)
+        {
+            return Err(Error::Malformed {
+                offset: f.summary_start,
+                what: "chunk index",
+                detail: format!(
+                    "chunk at {} of {} bytes lies outside the data section",
+                    b.offset, b.length
+                ),
+            });
+        }
+        Ok(complete)
     }
 
     fn truncate(&mut self, offset: u64, what: &str) -> Result<()> {
@@ -554,7 +600,7 @@ impl SessionReader {
         let mut win = Window::default();
         let mut pos = start;
         let mut run: Option<Block> = None;
-        let mut decomp = Decompressors::default();
+        let mut decomp = Decompressors;
         let mut chunk_buf = Vec::new();
         while pos < end {
             if end - pos < 9 {
@@ -755,6 +801,12 @@ impl SessionReader {
         })
     }
 
+    /// Repairs made to open the file (a damaged summary read past by a linear scan), for
+    /// callers to print as warnings; empty for an undamaged file.
+    pub fn notes(&self) -> &[String] {
+        &self.notes
+    }
+
     /// How the structure was found (indexed summary or linear scan).
     pub fn mode(&self) -> ReadMode {
         self.mode
@@ -935,7 +987,7 @@ impl SessionReader {
             end,
             heap: BinaryHeap::new(),
             loaded: BTreeMap::new(),
-            decomp: Decompressors::default(),
+            decomp: Decompressors,
             comp_buf: Vec::new(),
             pool: Vec::new(),
             failed: false,
@@ -1016,11 +1068,10 @@ impl Window {
     }
 }
 
-/// Reused decompression contexts.
+/// Chunk decompression through the scanner's `inflate`, so every reader shares one memory
+/// policy; kept as a value so iterators can hold reusable state again if it pays.
 #[derive(Default)]
-struct Decompressors {
-    zstd: Option<zstd::bulk::Decompressor<'static>>,
-}
+struct Decompressors;
 
 impl Decompressors {
     fn decompress(
@@ -1044,67 +1095,28 @@ impl Decompressors {
             });
         };
         let src = &body[ch.records_pos..src_end as usize];
-        if ch.uncompressed_size > r.opts.max_record_bytes {
+        let cap = r.opts.max_chunk_bytes.min(r.opts.max_record_bytes);
+        if ch.uncompressed_size > cap {
             return Err(Error::TooLarge {
                 offset,
                 len: ch.uncompressed_size,
-                limit: r.opts.max_record_bytes,
+                limit: cap,
             });
         }
-        let size = ch.uncompressed_size as usize;
-        out.clear();
-        out.try_reserve_exact(size).map_err(|_| Error::TooLarge {
-            offset,
-            len: ch.uncompressed_size,
-            limit: r.opts.max_record_bytes,
-        })?;
-        match ch.compression.as_str() {
-            "" => out.extend_from_slice(src),
-            "zstd" => {
-                if self.zstd.is_none() {
-                    self.zstd =
-                        Some(
-                            zstd::bulk::Decompressor::new().map_err(|e| Error::Decompress {
-                                offset,
-                                detail: e.to_string(),
-                            })?,
-                        );
-                }
-                if let Some(d) = self.zstd.as_mut() {
-                    d.decompress_to_buffer(src, out)
-                        .map_err(|e| Error::Decompress {
-                            offset,
-                            detail: e.to_string(),
-                        })?;
-                }
-            }
-            "lz4" => {
-                let mut dec = lz4::Decoder::new(src).map_err(|e| Error::Decompress {
-                    offset,
-                    detail: e.to_string(),
-                })?;
-                // Bounded by the declared size (+1 to detect a lie).
-                (&mut dec)
-                    .take(ch.uncompressed_size.saturating_add(1))
-                    .read_to_end(out)
-                    .map_err(|e| Error::Decompress {
-                        offset,
-                        detail: e.to_string(),
-                    })?;
-            }
-            other => {
-                return Err(Error::UnsupportedCompression {
-                    offset,
-                    compression: other.to_string(),
-                });
-            }
-        }
+        // One byte past the claim shows a header that understates its data.
+        let limit = ch.uncompressed_size.saturating_add(1);
+        scan::inflate(src, &ch.compression, cap, limit, offset, out)?;
         if out.len() as u64 != ch.uncompressed_size {
             return Err(Error::Decompress {
                 offset,
                 detail: format!(
-                    "decompressed to {} bytes, header says {}",
+                    "decompressed to {}{} bytes, header says {}",
                     out.len(),
+                    if out.len() as u64 == limit {
+                        " or more"
+                    } else {
+                        ""
+                    },
                     ch.uncompressed_size
                 ),
             });
@@ -1635,7 +1647,7 @@ impl SessionReader {
             reader: self,
             order: self.chunk_blocks_in_file_order(),
             next: 0,
-            decomp: Decompressors::default(),
+            decomp: Decompressors,
             failed: false,
         }
     }
