@@ -588,7 +588,11 @@ fn crc_mismatch_is_a_typed_error_with_offset() {
     std::fs::write(&p, &bytes).expect("write");
     let r = SessionReader::open(&p).expect("open past the damaged summary");
     assert_eq!(r.mode(), ReadMode::Scanned);
-    assert!(r.notes()[0].contains("CRC mismatch in summary"), "{:?}", r.notes());
+    assert!(
+        r.notes()[0].contains("CRC mismatch in summary"),
+        "{:?}",
+        r.notes()
+    );
     let strict = OpenOptions {
         strict: true,
         ..OpenOptions::default()
