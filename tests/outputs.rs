@@ -257,3 +257,25 @@ fn record_udp_never_starts_over_an_existing_recording() {
         b"a recording a crash left"
     );
 }
+
+#[test]
+fn fuse_without_a_goniometer_names_it_and_exits_4() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let imu_only = d.join("imu.mcap");
+    kneelog_ok(&[
+        "trim",
+        s(&repo_root().join("samples/S1-45s.raw.mcap")),
+        "-o",
+        s(&imu_only),
+        "--topics",
+        "/thigh/accel,/shank/accel,/events",
+    ]);
+    let o = d.join("o.mcap");
+    let out = kneelog(&["fuse", s(&imu_only), "-o", s(&o)]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(4), "{err}");
+    assert!(err.contains("no /goniometer channel"), "{err}");
+    assert!(!o.exists());
+    assert!(partials(d).is_empty(), "{:?}", partials(d));
+}

@@ -277,6 +277,18 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     let reader =
         SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
     super::warn_reader_notes(input, &reader);
+    // The frames are built on the goniometer's clock: without it nothing can be fused (an
+    // IMU-only angle is not implemented), which is a missing input, not an alignment failure.
+    if reader.channel(kneelog_mcap::topics::GONIOMETER).is_none() {
+        return Err(exit::coded(
+            exit::MISSING_INPUT,
+            format!(
+                "{}: no {} channel: fuse needs the goniometer (the accelerometers are aligned and the filter runs on its readings)",
+                input.display(),
+                kneelog_mcap::topics::GONIOMETER
+            ),
+        ));
+    }
     // Hashing reads the whole input: it runs beside the fusion and is written at the end.
     let sha_input = input.to_path_buf();
     let input_sha = std::thread::spawn(move || sha256_file(&sha_input));
