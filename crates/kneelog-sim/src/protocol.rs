@@ -157,23 +157,7 @@ pub(crate) fn daily(leg: &mut Leg, rng: &mut Rng, duration: f64, calibration: bo
                 }
             }
             State::Sitting => {
-                let fidget = [
-                    (
-                        rng.range(2.0, 6.0),
-                        rng.range(0.005, 0.02),
-                        rng.range(0.0, TAU),
-                    ),
-                    (
-                        rng.range(1.0, 3.0),
-                        rng.range(0.03, 0.08),
-                        rng.range(0.0, TAU),
-                    ),
-                    (
-                        rng.range(0.5, 1.5),
-                        rng.range(0.1, 0.3),
-                        rng.range(0.0, TAU),
-                    ),
-                ];
+                let fidget = seated_fidget(rng);
                 let d = rng.range(120.0, 2400.0);
                 leg.push(
                     d,
@@ -199,7 +183,7 @@ pub(crate) fn daily(leg: &mut Leg, rng: &mut Rng, duration: f64, calibration: bo
     }
 }
 
-/// Small seated fidgets (hip pitch amplitude triples: period s, amplitude rad, phase), drawn.
+/// Seated fidgets, drawn: three (period s, amplitude rad, phase rad) of the hip pitch.
 fn seated_fidget(rng: &mut Rng) -> [(f64, f64, f64); 3] {
     [
         (
