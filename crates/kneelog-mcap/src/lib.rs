@@ -149,6 +149,37 @@ pub mod meta {
         pub const SYNTHETIC_GONIOMETER: &str = "synthetic_goniometer";
     }
 
+    /// Keys of [`FUSION`], written by `kneelog fuse` and read by batch fuse's up-to-date
+    /// check, `eval` and `report`: one spelling for writer and readers.
+    pub mod fusion {
+        /// Version of the software that fused.
+        pub const SOFTWARE_VERSION: &str = "software_version";
+        /// Fusion method (`kneelog`, `tognetti2015`).
+        pub const METHOD: &str = "method";
+        /// The parameters as TOML.
+        pub const PARAMS: &str = "params";
+        /// Static window used, `START..END` ns.
+        pub const STATIC_WINDOW_NS: &str = "static_window_ns";
+        /// Flexion window used, `START..END` ns.
+        pub const FLEXION_WINDOW_NS: &str = "flexion_window_ns";
+        /// Thigh sensor-to-segment rotation, 9 numbers row-major.
+        pub const THIGH_ROTATION: &str = "thigh_rotation";
+        /// Shank sensor-to-segment rotation, 9 numbers row-major.
+        pub const SHANK_ROTATION: &str = "shank_rotation";
+        /// `true` when a failed alignment was passed with `--force`.
+        pub const FORCED: &str = "forced";
+        /// `degraded` or `goniometer_only`; absent when nothing is weak.
+        pub const QUALITY: &str = "quality";
+        /// What is weak, one line each; absent when nothing is.
+        pub const WARNINGS: &str = "warnings";
+        /// Where the windows came from: `flags`, `events`, `detected`.
+        pub const WINDOWS_SOURCE: &str = "windows_source";
+        /// Estimated gyro clock offset, ms (kneelog method with gyros).
+        pub const GYRO_LAG_MS: &str = "gyro_lag_ms";
+        /// SHA-256 of the input file, hex.
+        pub const INPUT_SHA256: &str = "input_sha256";
+    }
+
     /// Keys of [`GONIOMETER_CALIBRATION`].
     pub mod goniometer_calibration {
         /// First calibration angle, degrees.

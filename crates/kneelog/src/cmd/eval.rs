@@ -407,10 +407,10 @@ pub fn evaluate_session(path: &Path) -> anyhow::Result<SessionEval> {
     let fusion = reader
         .metadata_record(kneelog_mcap::meta::FUSION)?
         .unwrap_or_default();
-    let method = fusion.get("method").cloned();
-    let quality = fusion.get("quality").cloned();
+    let method = fusion.get(kneelog_mcap::meta::fusion::METHOD).cloned();
+    let quality = fusion.get(kneelog_mcap::meta::fusion::QUALITY).cloned();
     let warnings = fusion
-        .get("warnings")
+        .get(kneelog_mcap::meta::fusion::WARNINGS)
         .map(|w| w.lines().map(str::to_owned).collect())
         .unwrap_or_default();
     Ok(SessionEval {

@@ -553,35 +553,38 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
         }
     }
     let mut fusion_meta = BTreeMap::new();
-    fusion_meta.insert("software_version".into(), env!("CARGO_PKG_VERSION").into());
-    fusion_meta.insert("method".into(), opts.method.as_str().into());
     fusion_meta.insert(
-        "params".into(),
+        meta::fusion::SOFTWARE_VERSION.into(),
+        env!("CARGO_PKG_VERSION").into(),
+    );
+    fusion_meta.insert(meta::fusion::METHOD.into(), opts.method.as_str().into());
+    fusion_meta.insert(
+        meta::fusion::PARAMS.into(),
         opts.params
             .to_toml_string()
             .context("serialising parameters")?,
     );
     fusion_meta.insert(
-        "static_window_ns".into(),
+        meta::fusion::STATIC_WINDOW_NS.into(),
         format!("{}..{}", static_w.0, static_w.1),
     );
     fusion_meta.insert(
-        "flexion_window_ns".into(),
+        meta::fusion::FLEXION_WINDOW_NS.into(),
         format!("{}..{}", flex_w.0, flex_w.1),
     );
     fusion_meta.insert(
-        "thigh_rotation".into(),
+        meta::fusion::THIGH_ROTATION.into(),
         format_matrix(&alignment.thigh.rotation),
     );
     fusion_meta.insert(
-        "shank_rotation".into(),
+        meta::fusion::SHANK_ROTATION.into(),
         format_matrix(&alignment.shank.rotation),
     );
-    fusion_meta.insert("forced".into(), forced.to_string());
+    fusion_meta.insert(meta::fusion::FORCED.into(), forced.to_string());
     // Written only when something is weak, so a clean fusion's metadata is as it was.
     if gonio_only || !warnings.is_empty() {
         fusion_meta.insert(
-            "quality".into(),
+            meta::fusion::QUALITY.into(),
             if gonio_only {
                 "goniometer_only"
             } else {
@@ -589,10 +592,10 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
             }
             .into(),
         );
-        fusion_meta.insert("warnings".into(), warnings.join("\n"));
+        fusion_meta.insert(meta::fusion::WARNINGS.into(), warnings.join("\n"));
     }
     fusion_meta.insert(
-        "windows_source".into(),
+        meta::fusion::WINDOWS_SOURCE.into(),
         if auto_event.is_some() {
             "detected"
         } else if opts.static_window.is_some() || opts.flexion_window.is_some() {
@@ -775,12 +778,15 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     summary.gated = fuser.fuser.gated();
     if let Some(lag) = fuser.fuser.gyro_lag_s() {
         // Engineers debugging a band read the clock offset between gyros and goniometer here.
-        fusion_meta.insert("gyro_lag_ms".into(), format!("{:.2}", lag * 1e3));
+        fusion_meta.insert(
+            meta::fusion::GYRO_LAG_MS.into(),
+            format!("{:.2}", lag * 1e3),
+        );
     }
     let input_sha = input_sha
         .join()
         .map_err(|_| anyhow::anyhow!("internal: the hashing thread panicked"))??;
-    fusion_meta.insert("input_sha256".into(), input_sha);
+    fusion_meta.insert(meta::fusion::INPUT_SHA256.into(), input_sha);
     w.write_metadata(meta::FUSION, &fusion_meta)?;
     let (file, _) = w.finish_into_inner().context("finishing the output")?;
     file.finish()

@@ -178,12 +178,12 @@ pub fn up_to_date(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Re
         .params
         .to_toml_string()
         .context("serialising parameters")?;
-    if field("software_version") != Some(env!("CARGO_PKG_VERSION"))
-        || field("method") != Some(opts.method.as_str())
-        || field("params") != Some(params.as_str())
-        || (field("forced") != Some("false") && !opts.force)
+    if field(meta::fusion::SOFTWARE_VERSION) != Some(env!("CARGO_PKG_VERSION"))
+        || field(meta::fusion::METHOD) != Some(opts.method.as_str())
+        || field(meta::fusion::PARAMS) != Some(params.as_str())
+        || (field(meta::fusion::FORCED) != Some("false") && !opts.force)
         // A degraded result is not what a --strict run would give (it would refuse).
-        || (field("quality").is_some() && opts.strict)
+        || (field(meta::fusion::QUALITY).is_some() && opts.strict)
     {
         return Ok(false);
     }
@@ -191,8 +191,8 @@ pub fn up_to_date(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Re
         SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
     match expected_windows(&reader, opts)? {
         Some((s, f)) => {
-            if field("static_window_ns") != Some(s.as_str())
-                || field("flexion_window_ns") != Some(f.as_str())
+            if field(meta::fusion::STATIC_WINDOW_NS) != Some(s.as_str())
+                || field(meta::fusion::FLEXION_WINDOW_NS) != Some(f.as_str())
             {
                 return Ok(false);
             }
@@ -200,12 +200,12 @@ pub fn up_to_date(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Re
         // No flags and no events: fuse detected its windows, a pure function of the input
         // and the parameters, both compared here.
         None => {
-            if field("windows_source") != Some("detected") {
+            if field(meta::fusion::WINDOWS_SOURCE) != Some("detected") {
                 return Ok(false);
             }
         }
     }
-    Ok(field("input_sha256") == Some(sha256_file(input)?.as_str()))
+    Ok(field(meta::fusion::INPUT_SHA256) == Some(sha256_file(input)?.as_str()))
 }
 
 /// Fuses one file of a batch (or skips it), never panicking out: any error or panic becomes

@@ -884,7 +884,7 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
             }
         }
     }
-    if let Some(q) = fusion_meta.get("quality") {
+    if let Some(q) = fusion_meta.get(kneelog_mcap::meta::fusion::QUALITY) {
         let what = if q == "goniometer_only" {
             "the accelerometers were left out: the fused angle is the goniometer's alone"
         } else {
@@ -894,7 +894,7 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
             "kneelog fuse flagged this fusion <b>{}</b> ({what}):<ul>{}</ul>",
             esc(q),
             fusion_meta
-                .get("warnings")
+                .get(kneelog_mcap::meta::fusion::WARNINGS)
                 .map(|w| w
                     .lines()
                     .map(|l| format!("<li>{}</li>", esc(l)))
@@ -902,7 +902,11 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
                 .unwrap_or_default()
         ));
     }
-    if fusion_meta.get("forced").map(String::as_str) == Some("true") {
+    if fusion_meta
+        .get(kneelog_mcap::meta::fusion::FORCED)
+        .map(String::as_str)
+        == Some("true")
+    {
         warn.add("The alignment checks failed and <code>kneelog fuse --force</code> was used: the fused angle may be wrong.".to_string());
     }
     if gap_count > 0 {
