@@ -600,7 +600,6 @@ impl SessionReader {
         let mut win = Window::default();
         let mut pos = start;
         let mut run: Option<Block> = None;
-        let mut decomp = Decompressors;
         let mut chunk_buf = Vec::new();
         while pos < end {
             if end - pos < 9 {
@@ -673,7 +672,7 @@ impl SessionReader {
                     flush_run(&mut run, &mut self.blocks);
                     let body = self.read_at(body_off, rlen, "chunk")?;
                     let ch = parse::chunk_header(&body, pos)?;
-                    decomp.decompress(self, &body, &ch, pos, &mut chunk_buf)?;
+                    decompress_chunk(self, &body, &ch, pos, &mut chunk_buf)?;
                     let mut ids = Vec::new();
                     for rec in parse::Records::new(&chunk_buf, pos, "chunk") {
                         let (o, _, b) = rec?;
@@ -987,20 +986,13 @@ impl SessionReader {
             end,
             heap: BinaryHeap::new(),
             loaded: BTreeMap::new(),
-            decomp: Decompressors,
             comp_buf: Vec::new(),
             pool: Vec::new(),
             failed: false,
         })
     }
 
-    fn load_block(
-        &self,
-        b: &Block,
-        it_decomp: &mut Decompressors,
-        comp: &mut Vec<u8>,
-        out: &mut Vec<u8>,
-    ) -> Result<()> {
+    fn load_block(&self, b: &Block, comp: &mut Vec<u8>, out: &mut Vec<u8>) -> Result<()> {
         match b.kind {
             BlockKind::Raw => {
                 *out = self.read_at(b.offset, b.length, "message records")?;
@@ -1023,7 +1015,7 @@ impl SessionReader {
                 }
                 let body = &comp[9..];
                 let ch = parse::chunk_header(body, b.offset)?;
-                it_decomp.decompress(self, body, &ch, b.offset, out)?;
+                decompress_chunk(self, body, &ch, b.offset, out)?;
             }
         }
         Ok(())
@@ -1068,72 +1060,66 @@ impl Window {
     }
 }
 
-/// Chunk decompression through the scanner's `inflate`, so every reader shares one memory
-/// policy; kept as a value so iterators can hold reusable state again if it pays.
-#[derive(Default)]
-struct Decompressors;
-
-impl Decompressors {
-    fn decompress(
-        &mut self,
-        r: &SessionReader,
-        body: &[u8],
-        ch: &parse::ChunkHeader,
-        offset: u64,
-        out: &mut Vec<u8>,
-    ) -> Result<()> {
-        let src_end = (ch.records_pos as u64).checked_add(ch.compressed_size);
-        let Some(src_end) = src_end.filter(|e| *e <= body.len() as u64) else {
-            return Err(Error::Malformed {
+/// Decompresses one chunk through the scanner's `inflate`, so every reader shares one
+/// memory policy, and checks its length and CRC against the header.
+fn decompress_chunk(
+    r: &SessionReader,
+    body: &[u8],
+    ch: &parse::ChunkHeader,
+    offset: u64,
+    out: &mut Vec<u8>,
+) -> Result<()> {
+    let src_end = (ch.records_pos as u64).checked_add(ch.compressed_size);
+    let Some(src_end) = src_end.filter(|e| *e <= body.len() as u64) else {
+        return Err(Error::Malformed {
+            offset,
+            what: "chunk",
+            detail: format!(
+                "compressed size {} exceeds the record ({} bytes)",
+                ch.compressed_size,
+                body.len()
+            ),
+        });
+    };
+    let src = &body[ch.records_pos..src_end as usize];
+    let cap = r.opts.max_chunk_bytes.min(r.opts.max_record_bytes);
+    if ch.uncompressed_size > cap {
+        return Err(Error::TooLarge {
+            offset,
+            len: ch.uncompressed_size,
+            limit: cap,
+        });
+    }
+    // One byte past the claim shows a header that understates its data.
+    let limit = ch.uncompressed_size.saturating_add(1);
+    scan::inflate(src, &ch.compression, cap, limit, offset, out)?;
+    if out.len() as u64 != ch.uncompressed_size {
+        return Err(Error::Decompress {
+            offset,
+            detail: format!(
+                "decompressed to {}{} bytes, header says {}",
+                out.len(),
+                if out.len() as u64 == limit {
+                    " or more"
+                } else {
+                    ""
+                },
+                ch.uncompressed_size
+            ),
+        });
+    }
+    if r.opts.verify_crc && ch.uncompressed_crc != 0 {
+        let computed = crc32fast::hash(out);
+        if computed != ch.uncompressed_crc {
+            return Err(Error::Crc {
                 offset,
                 what: "chunk",
-                detail: format!(
-                    "compressed size {} exceeds the record ({} bytes)",
-                    ch.compressed_size,
-                    body.len()
-                ),
-            });
-        };
-        let src = &body[ch.records_pos..src_end as usize];
-        let cap = r.opts.max_chunk_bytes.min(r.opts.max_record_bytes);
-        if ch.uncompressed_size > cap {
-            return Err(Error::TooLarge {
-                offset,
-                len: ch.uncompressed_size,
-                limit: cap,
+                stored: ch.uncompressed_crc,
+                computed,
             });
         }
-        // One byte past the claim shows a header that understates its data.
-        let limit = ch.uncompressed_size.saturating_add(1);
-        scan::inflate(src, &ch.compression, cap, limit, offset, out)?;
-        if out.len() as u64 != ch.uncompressed_size {
-            return Err(Error::Decompress {
-                offset,
-                detail: format!(
-                    "decompressed to {}{} bytes, header says {}",
-                    out.len(),
-                    if out.len() as u64 == limit {
-                        " or more"
-                    } else {
-                        ""
-                    },
-                    ch.uncompressed_size
-                ),
-            });
-        }
-        if r.opts.verify_crc && ch.uncompressed_crc != 0 {
-            let computed = crc32fast::hash(out);
-            if computed != ch.uncompressed_crc {
-                return Err(Error::Crc {
-                    offset,
-                    what: "chunk",
-                    stored: ch.uncompressed_crc,
-                    computed,
-                });
-            }
-        }
-        Ok(())
     }
+    Ok(())
 }
 
 struct MsgRef {
@@ -1162,7 +1148,6 @@ pub struct MessageIter<'r> {
     end: u64,
     heap: BinaryHeap<Reverse<(u64, usize)>>,
     loaded: BTreeMap<usize, LoadedBlock>,
-    decomp: Decompressors,
     comp_buf: Vec<u8>,
     pool: Vec<Vec<u8>>,
     failed: bool,
@@ -1174,8 +1159,7 @@ impl MessageIter<'_> {
         self.next_block += 1;
         let b = &self.reader.blocks[self.blocks[order]];
         let mut buf = self.pool.pop().unwrap_or_default();
-        self.reader
-            .load_block(b, &mut self.decomp, &mut self.comp_buf, &mut buf)?;
+        self.reader.load_block(b, &mut self.comp_buf, &mut buf)?;
         let mut msgs = Vec::new();
         for rec in parse::Records::new(&buf, b.offset, "block") {
             let (opcode, pos, body) = rec?;
@@ -1510,7 +1494,6 @@ pub struct ChunkIter<'r> {
     reader: &'r SessionReader,
     order: Vec<usize>,
     next: usize,
-    decomp: Decompressors,
     failed: bool,
 }
 
@@ -1540,7 +1523,7 @@ impl<'r> ChunkIter<'r> {
         let body = &record[9..];
         let ch = parse::chunk_header(body, b.offset)?;
         let mut data = Vec::new();
-        self.decomp.decompress(r, body, &ch, b.offset, &mut data)?;
+        decompress_chunk(r, body, &ch, b.offset, &mut data)?;
         // The chunk's message index holds 16 bytes per message (plus a small header per
         // channel): room for that many, so the list is not regrown while filling; never more
         // than the records the data could hold (an index length can be wrong).
@@ -1647,7 +1630,6 @@ impl SessionReader {
             reader: self,
             order: self.chunk_blocks_in_file_order(),
             next: 0,
-            decomp: Decompressors,
             failed: false,
         }
     }

@@ -472,8 +472,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
 
     let fuser = MethodFuser::new(opts.method, &alignment, &calib, &opts.params, reference_s)
         .context("starting the filter")?;
-    // The paper's method stays the paper's: only `kneelog` watches for slips.
-    let watch = if opts.method == Method::Kneelog && opts.params.realign.enabled {
+    // The paper's method stays the paper's: only `kneelog` watches for slips (and not
+    // without the accelerometers).
+    let watch = if opts.method == Method::Kneelog && opts.params.realign.enabled && !gonio_only {
         let nominal = calib
             .coefficients()
             .context("nominal goniometer calibration")?;
@@ -493,7 +494,6 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> anyhow::Res
     } else {
         None
     };
-    let watch = if gonio_only { None } else { watch };
     let mut fuser = Step {
         fuser,
         watch,
@@ -903,9 +903,11 @@ fn fallback_windows(
     let n = frames.len();
     let mut pre = vec![[0.0f64; 13]; n + 1];
     for (k, f) in frames.iter().enumerate() {
-        let (Some(a1), Some(a2)) = (f.acc_thigh, f.acc_shank) else {
-            continue;
-        };
+        // Both are there: the filter above kept only such frames.
+        let (a1, a2) = (
+            f.acc_thigh.unwrap_or_default(),
+            f.acc_shank.unwrap_or_default(),
+        );
         let mut row = pre[k];
         for i in 0..3 {
             row[i] += a1[i];
