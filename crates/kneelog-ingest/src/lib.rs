@@ -100,13 +100,13 @@ pub type TwoPointCal = (f64, f64, f64, f64);
 
 /// `kneelog.goniometer_calibration` fields of a two-point calibration.
 pub fn calibration_fields(t1: f64, r1: f64, t2: f64, r2: f64) -> BTreeMap<String, String> {
-    use meta::goniometer_calibration as k;
-    BTreeMap::from([
-        (k::THETA1_DEG.to_string(), format!("{t1:?}")),
-        (k::DELTA_R1.to_string(), format!("{r1:?}")),
-        (k::THETA2_DEG.to_string(), format!("{t2:?}")),
-        (k::DELTA_R2.to_string(), format!("{r2:?}")),
-    ])
+    meta::GoniometerCalibration {
+        theta1_deg: t1,
+        delta_r1: r1,
+        theta2_deg: t2,
+        delta_r2: r2,
+    }
+    .to_fields()
 }
 
 /// Parses a two-point calibration `theta1:dR1,theta2:dR2` (e.g. `0:12.5,90:-40.1`) into

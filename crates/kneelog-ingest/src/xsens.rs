@@ -1081,15 +1081,11 @@ fn write_alignment_record<W: Write + Seek>(
     w: &mut SessionWriter<W>,
     a: &Alignment,
 ) -> Result<(), Error> {
-    let mut f = BTreeMap::new();
-    f.insert(
-        meta::reference_alignment::THIGH_S.to_string(),
-        meta::format_matrix(&a.thigh_s),
-    );
-    f.insert(
-        meta::reference_alignment::SHANK_S.to_string(),
-        meta::format_matrix(&a.shank_s),
-    );
+    let mut f = meta::ReferenceAlignment {
+        thigh_s: a.thigh_s,
+        shank_s: a.shank_s,
+    }
+    .to_fields();
     f.insert(
         "method".to_string(),
         "estimated: N-pose (first second) + hinge axis (kneelog-ingest xsens)".to_string(),

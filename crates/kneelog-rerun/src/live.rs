@@ -199,18 +199,12 @@ impl std::fmt::Debug for LiveViewer {
 /// Nominal goniometer coefficients from a `kneelog.goniometer_calibration` record (paper
 /// Eq. 4, computed by kneelog-fusion); `None` when absent, non-finite or degenerate.
 pub fn nominal_coefficients(fields: &BTreeMap<String, String>) -> Option<Coefficients> {
-    use meta::goniometer_calibration as k;
-    let num = |key: &str| {
-        fields
-            .get(key)
-            .and_then(|v| v.trim().parse::<f64>().ok())
-            .filter(|v| v.is_finite())
-    };
+    let c = meta::GoniometerCalibration::from_fields(fields).ok()?;
     TwoPointCalibration {
-        theta1_deg: num(k::THETA1_DEG)?,
-        delta_r1: num(k::DELTA_R1)?,
-        theta2_deg: num(k::THETA2_DEG)?,
-        delta_r2: num(k::DELTA_R2)?,
+        theta1_deg: c.theta1_deg,
+        delta_r1: c.delta_r1,
+        theta2_deg: c.theta2_deg,
+        delta_r2: c.delta_r2,
     }
     .coefficients()
     .ok()
@@ -272,10 +266,8 @@ impl LiveViewer {
             .as_ref()
             .and_then(nominal_coefficients);
         let s_thigh = record(meta::REFERENCE_ALIGNMENT)
-            .and_then(|f| {
-                f.get(meta::reference_alignment::THIGH_S)
-                    .and_then(|v| meta::parse_matrix(v))
-            })
+            .and_then(|f| meta::ReferenceAlignment::from_fields(&f).ok())
+            .map(|r| r.thigh_s)
             .map(|m| {
                 model::mat_from_row_major(&[
                     m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],

@@ -63,20 +63,11 @@ pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<SessionData, View
     let reference = reader
         .metadata_record(meta::REFERENCE_ALIGNMENT)
         .map_err(read_err)?
-        .unwrap_or_default();
-    let s_of = |key: &str| {
-        reference
-            .get(key)
-            .and_then(|v| meta::parse_matrix(v))
-            .map(|m| {
-                [
-                    m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
-                ]
-            })
-    };
+        .and_then(|f| meta::ReferenceAlignment::from_fields(&f).ok());
+    let flat = |m: [[f64; 3]; 3]| -> [f64; 9] { *m.as_flattened().as_array().expect("9 numbers") };
     let (s_thigh, s_shank) = (
-        s_of(meta::reference_alignment::THIGH_S),
-        s_of(meta::reference_alignment::SHANK_S),
+        reference.map(|r| flat(r.thigh_s)),
+        reference.map(|r| flat(r.shank_s)),
     );
 
     let filter = Filter::topics(TOPICS.iter().copied());

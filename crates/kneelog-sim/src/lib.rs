@@ -541,18 +541,24 @@ impl Simulator {
     /// Session metadata records: `kneelog.session`, `kneelog.goniometer_calibration`,
     /// `kneelog.reference_alignment`, `kneelog.truth`.
     pub fn metadata(&self) -> Vec<(String, BTreeMap<String, String>)> {
+        use kneelog_types::meta::{
+            self, goniometer_calibration as gc, reference_alignment, session,
+        };
         let s = &self.subject;
         let g = &s.gonio;
         let mut session = kv_map([
-            ("subject", format!("S{}", s.id)),
-            ("side", s.side.as_str().to_owned()),
-            ("protocol", self.cfg.protocol.as_str().to_owned()),
-            ("nominal_rate_hz", self.cfg.rate_hz.to_string()),
-            ("software_version", env!("CARGO_PKG_VERSION").to_owned()),
-            ("source", "sim".to_owned()),
-            ("height_m", s.height_m.to_string()),
-            ("thigh_length_m", s.thigh_length_m.to_string()),
-            ("shank_length_m", s.shank_length_m.to_string()),
+            (session::SUBJECT, format!("S{}", s.id)),
+            (session::SIDE, s.side.as_str().to_owned()),
+            (session::PROTOCOL, self.cfg.protocol.as_str().to_owned()),
+            (session::NOMINAL_RATE_HZ, self.cfg.rate_hz.to_string()),
+            (
+                session::SOFTWARE_VERSION,
+                env!("CARGO_PKG_VERSION").to_owned(),
+            ),
+            (session::SOURCE, "sim".to_owned()),
+            (session::HEIGHT_M, s.height_m.to_string()),
+            (session::THIGH_LENGTH_M, s.thigh_length_m.to_string()),
+            (session::SHANK_LENGTH_M, s.shank_length_m.to_string()),
             (
                 "thigh_sensor_offset_m",
                 s.thigh_sensor_offset_m().to_string(),
@@ -576,20 +582,26 @@ impl Simulator {
             put(&mut session, "imu_errors", self.cfg.imu_errors.name());
         }
         let cal = kv_map([
-            ("theta1_deg", "0".to_owned()),
-            ("delta_r1", g.bench_readings.0.to_string()),
-            ("theta2_deg", "90".to_owned()),
-            ("delta_r2", g.bench_readings.1.to_string()),
+            (gc::THETA1_DEG, "0".to_owned()),
+            (gc::DELTA_R1, g.bench_readings.0.to_string()),
+            (gc::THETA2_DEG, "90".to_owned()),
+            (gc::DELTA_R2, g.bench_readings.1.to_string()),
         ]);
         let align = kv_map([
-            ("thigh_s", fmt_list(&flat(&s.reference_s[0]))),
-            ("shank_s", fmt_list(&flat(&s.reference_s[1]))),
+            (
+                reference_alignment::THIGH_S,
+                fmt_list(&flat(&s.reference_s[0])),
+            ),
+            (
+                reference_alignment::SHANK_S,
+                fmt_list(&flat(&s.reference_s[1])),
+            ),
         ]);
         vec![
-            ("kneelog.session".to_owned(), session),
-            ("kneelog.goniometer_calibration".to_owned(), cal),
-            ("kneelog.reference_alignment".to_owned(), align),
-            ("kneelog.truth".to_owned(), self.truth_metadata()),
+            (meta::SESSION.to_owned(), session),
+            (meta::GONIOMETER_CALIBRATION.to_owned(), cal),
+            (meta::REFERENCE_ALIGNMENT.to_owned(), align),
+            (meta::TRUTH.to_owned(), self.truth_metadata()),
         ]
     }
 

@@ -1,13 +1,14 @@
 //! The session's words, shared by every crate that makes, stores or reads a session (the
 //! simulator, the importers and recorders, session I/O, the fusion pipeline, the viewer):
 //! the [`Sample`] of a kneelog input channel, the [`Segment`] it belongs to, the
-//! [`EventKind`] of a protocol event, the event [`labels`] and the channel [`topics`]. No I/O and no encoding:
-//! the protobuf mapping lives in kneelog-mcap, so the simulator can speak these words
+//! [`EventKind`] of a protocol event, the event [`labels`], the channel [`topics`] and the
+//! [`meta`]data records. No I/O and no encoding: the protobuf mapping lives in kneelog-mcap, so the simulator can speak these words
 //! without depending on MCAP. Its only dependency is serde (for JSON output of samples).
 
 use serde::Serialize;
 
 pub mod labels;
+pub mod meta;
 
 /// Which leg segment a sensor is on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]

@@ -20,7 +20,7 @@ use kneelog_fusion::method::{Method, MethodFuser};
 use kneelog_fusion::params::Params;
 use kneelog_fusion::pipeline::{self, FusedFrame, SensorFrame};
 use kneelog_mcap::{AlignOptions, Aligner, EventKind, Filter, Frame, SessionReader, meta};
-use kneelog_pipeline::fuse::parse_matrix;
+use kneelog_pipeline::fuse::calibration_records;
 use kneelog_pipeline::fuse::windows::{event_window, to_sensor_frame};
 use nalgebra::Matrix3;
 use rayon::prelude::*;
@@ -51,30 +51,8 @@ struct Session {
 fn eval(path: &Path, params: &Params) -> anyhow::Result<Session> {
     let reader =
         SessionReader::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let cal = reader
-        .metadata_record(meta::GONIOMETER_CALIBRATION)?
-        .context("no goniometer calibration")?;
-    let num = |k: &str| -> anyhow::Result<f64> {
-        Ok(cal
-            .get(k)
-            .context("calibration field")?
-            .trim()
-            .parse::<f64>()?)
-    };
-    let calib = TwoPointCalibration {
-        theta1_deg: num("theta1_deg")?,
-        delta_r1: num("delta_r1")?,
-        theta2_deg: num("theta2_deg")?,
-        delta_r2: num("delta_r2")?,
-    };
-    let reference_s = reader
-        .metadata_record(meta::REFERENCE_ALIGNMENT)?
-        .and_then(|m| {
-            Some((
-                parse_matrix(m.get("thigh_s")?)?,
-                parse_matrix(m.get("shank_s")?)?,
-            ))
-        });
+    let (calib, reference_s) = calibration_records(&reader)?;
+    let calib = calib.context("no goniometer calibration")?;
     let events = kneelog_mcap::events(&reader)?;
     let window_of = |label: &str| event_window(&events, label);
     let mut trials: Vec<(String, u64, u64)> = events

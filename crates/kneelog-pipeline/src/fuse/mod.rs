@@ -3,7 +3,7 @@
 //! of the session is written with the derived channels added (replaced, when the input was
 //! fused). The fusion itself is kneelog-fusion; this is its I/O.
 
-use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::collections::{BTreeSet, VecDeque};
 use std::io::Read;
 use std::path::Path;
 
@@ -108,24 +108,6 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
-fn parse_f64(m: &BTreeMap<String, String>, key: &str, record: &str) -> Result<f64> {
-    let v = m.get(key).ok_or_else(|| {
-        Error::new(
-            ErrorKind::MissingInput,
-            format!("metadata `{record}` has no `{key}`"),
-        )
-    })?;
-    v.trim()
-        .parse::<f64>()
-        .ok()
-        .filter(|x| x.is_finite())
-        .ok_or_else(|| {
-            Error::msg(format!(
-                "metadata `{record}`.`{key}` = `{v}` is not a finite number"
-            ))
-        })
-}
-
 /// Parses a row-major 3x3 matrix written as 9 comma-separated numbers (`meta::parse_matrix`).
 pub fn parse_matrix(s: &str) -> Option<Matrix3<f64>> {
     meta::parse_matrix(s).map(|rows| Matrix3::from_row_slice(rows.as_flattened()))
@@ -142,7 +124,7 @@ fn format_matrix(m: &Matrix3<f64>) -> String {
 }
 
 /// The reference IMUs' sensor-to-segment rotations (thigh, shank), when the session has them.
-type ReferenceS = (Matrix3<f64>, Matrix3<f64>);
+pub type ReferenceS = (Matrix3<f64>, Matrix3<f64>);
 
 /// The session's goniometer calibration (Eq. 4) and reference alignment, read before any
 /// frame: without the calibration there is no theta_g to fuse.
@@ -162,32 +144,50 @@ fn session_inputs(
             ),
         ));
     }
-    let cal = reader
-        .metadata_record(meta::GONIOMETER_CALIBRATION)?
-        .ok_or_else(|| {
-            Error::new(
-                ErrorKind::MissingInput,
-                format!(
-                    "{}: no `{}` metadata record: the goniometer's two-point calibration (theta1_deg, delta_r1, theta2_deg, delta_r2) is needed",
-                    input.display(),
-                    meta::GONIOMETER_CALIBRATION
-                ),
-            )
-        })?;
-    let rec = meta::GONIOMETER_CALIBRATION;
-    let calib = TwoPointCalibration {
-        theta1_deg: parse_f64(&cal, "theta1_deg", rec)?,
-        delta_r1: parse_f64(&cal, "delta_r1", rec)?,
-        theta2_deg: parse_f64(&cal, "theta2_deg", rec)?,
-        delta_r2: parse_f64(&cal, "delta_r2", rec)?,
+    let (calib, reference_s) = calibration_records(reader)?;
+    let calib = calib.ok_or_else(|| {
+        Error::new(
+            ErrorKind::MissingInput,
+            format!(
+                "{}: no `{}` metadata record: the goniometer's two-point calibration (theta1_deg, delta_r1, theta2_deg, delta_r2) is needed",
+                input.display(),
+                meta::GONIOMETER_CALIBRATION
+            ),
+        )
+    })?;
+    Ok((calib, reference_s))
+}
+
+/// The session's goniometer calibration (Eq. 4) and the reference IMUs' sensor-to-segment
+/// rotations, from their metadata records: `None` for an absent record, an error for a
+/// calibration that does not parse (a reference alignment that does not parse is left out:
+/// only the evaluation against the reference needs it).
+pub fn calibration_records(
+    reader: &SessionReader,
+) -> Result<(Option<TwoPointCalibration>, Option<ReferenceS>)> {
+    let calib = match reader.metadata_record(meta::GONIOMETER_CALIBRATION)? {
+        None => None,
+        Some(fields) => {
+            let c = meta::GoniometerCalibration::from_fields(&fields).map_err(|e| {
+                let kind = match e {
+                    meta::MetaError::Missing { .. } => ErrorKind::MissingInput,
+                    meta::MetaError::Invalid { .. } => ErrorKind::Failure,
+                };
+                Error::new(kind, e.to_string())
+            })?;
+            Some(TwoPointCalibration {
+                theta1_deg: c.theta1_deg,
+                delta_r1: c.delta_r1,
+                theta2_deg: c.theta2_deg,
+                delta_r2: c.delta_r2,
+            })
+        }
     };
+    let matrix = |m: &[[f64; 3]; 3]| Matrix3::from_row_slice(m.as_flattened());
     let reference_s = reader
         .metadata_record(meta::REFERENCE_ALIGNMENT)?
-        .and_then(|m| {
-            let s1 = parse_matrix(m.get("thigh_s")?)?;
-            let s2 = parse_matrix(m.get("shank_s")?)?;
-            Some((s1, s2))
-        });
+        .and_then(|m| meta::ReferenceAlignment::from_fields(&m).ok())
+        .map(|r| (matrix(&r.thigh_s), matrix(&r.shank_s)));
     Ok((calib, reference_s))
 }
 
