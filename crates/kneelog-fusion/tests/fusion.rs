@@ -9,4 +9,5 @@ mod method;
 mod operator_free;
 mod pipeline;
 mod seel;
+mod session_alignment;
 mod simio;

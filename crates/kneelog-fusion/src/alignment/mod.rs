@@ -17,6 +17,13 @@ use crate::validate::{ParamsError, at_least, non_negative, positive, require};
 
 use serde::{Deserialize, Serialize};
 
+pub mod axis;
+pub mod robust;
+pub mod session;
+
+pub use robust::RobustParams;
+pub use session::{SessionFit, StaticPose, calibrate};
+
 /// Accelerometer alignment settings and failure thresholds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -45,6 +52,8 @@ pub struct AlignmentParams {
     pub max_alpha_sd_deg: f64,
     /// Minimum distance of the reported second local minimum from the best one, degrees.
     pub min_separation_deg: f64,
+    /// The robust fit over a session's movement (`alignment::calibrate`).
+    pub robust: RobustParams,
 }
 
 impl Default for AlignmentParams {
@@ -62,6 +71,7 @@ impl Default for AlignmentParams {
             noise_floor_mps2: 0.1,
             max_alpha_sd_deg: 3.0,
             min_separation_deg: 20.0,
+            robust: RobustParams::default(),
         }
     }
 }
@@ -111,7 +121,8 @@ impl AlignmentParams {
             sd,
             "must be > 0 (inf disables the check)",
         )?;
-        non_negative("alignment.min_separation_deg", self.min_separation_deg)
+        non_negative("alignment.min_separation_deg", self.min_separation_deg)?;
+        self.robust.validate()
     }
 }
 
@@ -401,15 +412,28 @@ fn ddu(a: f64) -> Vector3<f64> {
 impl FlexionSums {
     /// Adds one frame: goniometer angle (degrees) and the static-step-aligned accelerations.
     pub fn push(&mut self, theta_g_deg: f64, eta1s: &Vector3<f64>, eta2s: &Vector3<f64>) {
+        // A weight of exactly 1 leaves every term as it was.
+        self.push_weighted(theta_g_deg, eta1s, eta2s, 1.0);
+    }
+
+    /// [`FlexionSums::push`] with the frame's terms scaled by `weight` (>= 0): the objective,
+    /// gradient and Hessian become the weighted sums, with the same closed forms.
+    pub fn push_weighted(
+        &mut self,
+        theta_g_deg: f64,
+        eta1s: &Vector3<f64>,
+        eta2s: &Vector3<f64>,
+        weight: f64,
+    ) {
         let r = r21(theta_g_deg.to_radians());
         let b1 = basis(eta1s);
         let b2 = basis(eta2s);
         for (i, b2i) in b2.iter().enumerate() {
             for (j, b1j) in b1.iter().enumerate() {
-                self.m[(i, j)] += b2i.dot(&(r * b1j));
+                self.m[(i, j)] += weight * b2i.dot(&(r * b1j));
             }
         }
-        self.s0 += eta1s.norm_squared() + eta2s.norm_squared();
+        self.s0 += weight * (eta1s.norm_squared() + eta2s.norm_squared());
         self.n += 1;
     }
 
@@ -717,6 +741,8 @@ pub struct Aligned {
     pub result: AlignmentResult,
     /// Failed quality checks, in the order they were made.
     pub warnings: Vec<AlignmentError>,
+    /// What the fit chose and why, when that is worth saying (not a failed check).
+    pub notes: Vec<String>,
 }
 
 /// RMS change of theta_acc (degrees) over `frames` when the flexion-step angles move from
@@ -756,6 +782,18 @@ pub fn alpha_effect_deg(
     worst
 }
 
+/// The note for an alpha whose spread passed its limit but whose effect on theta is within
+/// [`MAX_ALPHA_EFFECT_DEG`]: no failed check, said and gone on with.
+fn harmless_note(r: &AlignmentResult, a: &AlignmentParams) -> Option<String> {
+    let effect = r.alpha_effect_deg?;
+    (effect <= MAX_ALPHA_EFFECT_DEG).then(|| {
+        format!(
+            "sd(alpha) {:.1} / {:.1} deg is above {} deg, but moves theta_acc by only {effect:.2} deg RMS: harmless, going on",
+            r.alpha1_sd_deg, r.alpha2_sd_deg, a.max_alpha_sd_deg
+        )
+    })
+}
+
 /// In-plane fraction after alignment: the mean |eta_xy| / |eta| of both sensors over the
 /// flexion frames (a second pass over the borrowed frames).
 fn xy_fraction(flexion_frames: &[SensorFrame], r1: &Matrix3<f64>, r2: &Matrix3<f64>) -> f64 {
@@ -790,7 +828,27 @@ fn alpha_sds(fit: &AlphaFit, nf: f64, a: &AlignmentParams) -> (f64, f64) {
         let v2 = 2.0 * sigma2 * h[(0, 0)] / det;
         (v1.sqrt().to_degrees(), v2.sqrt().to_degrees())
     } else {
-        (f64::INFINITY, f64::INFINITY)
+        // A flat (or rounding-negative) direction: the alpha it mostly moves is undefined,
+        // the other keeps its conditional spread, so the effect on theta is judged per angle.
+        let e = nalgebra::SymmetricEigen::new(h);
+        let k = if e.eigenvalues[0] <= e.eigenvalues[1] {
+            0
+        } else {
+            1
+        };
+        let flat = e.eigenvectors.column(k);
+        let cond = |i: usize| {
+            if h[(i, i)] > 0.0 {
+                (2.0 * sigma2 / h[(i, i)]).sqrt().to_degrees()
+            } else {
+                f64::INFINITY
+            }
+        };
+        if flat[0].abs() >= flat[1].abs() {
+            (f64::INFINITY, cond(1))
+        } else {
+            (cond(0), f64::INFINITY)
+        }
     }
 }
 
@@ -886,8 +944,10 @@ pub fn two_step(
     // A spread beyond the limit fails only if it moves theta: judged by its effect on the
     // accelerometer angle over the same frames.
     let mut alpha_effect = 0.0;
+    let mut judged = false;
     if !(sd1 <= a.max_alpha_sd_deg && sd2 <= a.max_alpha_sd_deg) {
         let d = |sd: f64| sd.min(MAX_ALPHA_PERTURBATION_DEG).to_radians();
+        judged = true;
         alpha_effect = alpha_effect_deg(
             flexion_frames,
             &rs1,
@@ -938,9 +998,14 @@ pub fn two_step(
         static_end_ns: st1.t1.max(st2.t1),
         flexion_start_ns: f0,
         flexion_end_ns: f1,
-        alpha_effect_deg: (alpha_effect > 0.0).then_some(alpha_effect),
+        alpha_effect_deg: judged.then_some(alpha_effect),
     };
-    Ok(Aligned { result, warnings })
+    let notes = harmless_note(&result, a).into_iter().collect();
+    Ok(Aligned {
+        result,
+        warnings,
+        notes,
+    })
 }
 
 #[cfg(test)]
