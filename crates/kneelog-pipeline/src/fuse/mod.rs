@@ -12,7 +12,7 @@ use kneelog_fusion::detect::Detector;
 use kneelog_fusion::goniometer::TwoPointCalibration;
 use kneelog_fusion::method::{Method, MethodFuser};
 use kneelog_fusion::params::Params;
-use kneelog_fusion::pipeline::{AlignmentResult, FusedFrame, SensorFrame, align_with};
+use kneelog_fusion::pipeline::{AlignmentResult, FusedFrame, SensorFrame};
 use kneelog_fusion::realign::Realigner;
 use kneelog_mcap::{
     AlignOptions, Aligner, Filter, Frame, SessionReader, SessionWriter, WriterOptions, meta,
@@ -215,27 +215,12 @@ fn align_session(
         Checks::Lenient
     };
     let (static_w, flex_w) = (w.static_w, w.flex_w);
-    match align_with(
-        &w.static_frames,
-        &w.flex_frames,
-        calib,
-        &opts.params,
-        checks,
-    ) {
+    match windows::align_windows(w, calib, &opts.params, checks) {
         Ok(a) => {
             summary
                 .warnings
                 .extend(a.warnings.iter().map(|w| w.to_string()));
-            if let Some(effect) = a.result.alpha_effect_deg
-                && a.warnings.is_empty()
-            {
-                summary.notes.push(format!(
-                    "sd(alpha) {:.1} / {:.1} deg is above {} deg, but moves theta_acc by only {effect:.2} deg RMS: harmless",
-                    a.result.alpha1_sd_deg,
-                    a.result.alpha2_sd_deg,
-                    opts.params.alignment.max_alpha_sd_deg
-                ));
-            }
+            summary.notes.extend(a.notes.iter().cloned());
             Ok(Aligned {
                 alignment: a.result,
                 forced: false,

@@ -3,10 +3,13 @@
 //! the session's quietest second and all of its movement. Batch fuse's up-to-date check
 //! asks the same functions, so both sides pick windows one way.
 
+use kneelog_fusion::alignment::axis::axes_from_frames;
+use kneelog_fusion::alignment::session::SEATED_MIN_DEG;
+use kneelog_fusion::alignment::{Aligned, AlignmentError, Checks, SessionFit, calibrate};
 use kneelog_fusion::detect::{DetectedWindow, Detector, WindowKind, choice_frames, choose};
 use kneelog_fusion::goniometer::TwoPointCalibration;
 use kneelog_fusion::params::Params;
-use kneelog_fusion::pipeline::SensorFrame;
+use kneelog_fusion::pipeline::{SensorFrame, align_with};
 use kneelog_mcap::{AlignOptions, Aligner, EventKind, Filter, Frame, SessionReader};
 use kneelog_schema as schema;
 
@@ -110,8 +113,8 @@ fn fallback_windows(
     }
     let win_ns = (FALLBACK_STATIC_S * 1e9).round() as u64;
     let g = params.gravity_mps2;
-    // (prefers a straight knee, score, start index, end index)
-    let mut best: Option<(bool, f64, usize, usize)> = None;
+    // (pose rank, score, start index, end index)
+    let mut best: Option<(u8, f64, usize, usize)> = None;
     let mut j = 0usize;
     for i in 0..n {
         while j < n && frames[j].t_ns < frames[i].t_ns.saturating_add(win_ns) {
@@ -135,19 +138,27 @@ fn fallback_windows(
         let (s1, d1) = seg(0);
         let (s2, d2) = seg(6);
         let knee = (pre[j][12] - pre[i][12]) / mf;
-        let upright = knee < 20.0
-            && d1 <= a.max_static_gravity_deviation_mps2
-            && d2 <= a.max_static_gravity_deviation_mps2;
-        let cand = (upright, s1 + s2, i, j);
+        // A quiet, gravity-sized stretch ranks by its pose: upright (Eq. 5), then seated
+        // (the goniometer's angle in the model), then anything else.
+        let usable = d1 <= a.max_static_gravity_deviation_mps2
+            && d2 <= a.max_static_gravity_deviation_mps2
+            && s1 <= a.max_static_std_mps2
+            && s2 <= a.max_static_std_mps2;
+        let rank = match usable {
+            true if knee < 20.0 => 2u8,
+            true if knee > SEATED_MIN_DEG => 1,
+            _ => 0,
+        };
+        let cand = (rank, s1 + s2, i, j);
         let better = match best {
             None => true,
-            Some((bu, bs, ..)) => (upright && !bu) || (upright == bu && cand.1 < bs),
+            Some((br, bs, ..)) => rank > br || (rank == br && cand.1 < bs),
         };
         if better {
             best = Some(cand);
         }
     }
-    let Some((upright, score, i, j)) = best else {
+    let Some((rank, score, i, j)) = best else {
         return Ok(None);
     };
     let static_frames = frames[i..j].to_vec();
@@ -157,13 +168,13 @@ fn fallback_windows(
     let flex_w = (frames[0].t_ns, frames[n - 1].t_ns);
     let s = |t: u64| t.saturating_sub(t0) as f64 / 1e9;
     warnings.push(format!(
-        "no calibration windows recorded or found (static stand then slow flexions): static pose from the quietest {FALLBACK_STATIC_S} s at {:.2}..{:.2} s (accelerometer spread {score:.3} m/s^2{}), Eq. 6 over the session's movement {:.2}..{:.2} s",
+        "no calibration windows recorded or found (static stand then slow flexions): static pose from the quietest {FALLBACK_STATIC_S} s at {:.2}..{:.2} s (accelerometer spread {score:.3} m/s^2{}), robust Eq. 6 over the session's movement {:.2}..{:.2} s",
         s(static_w.0),
         s(static_w.1),
-        if upright {
-            ""
-        } else {
-            "; no quiet stretch with a straight knee and gravity-sized readings"
+        match rank {
+            2 => "",
+            1 => "; seated: no quiet stretch with a straight knee",
+            _ => "; no quiet stretch with a straight or seated knee and gravity-sized readings",
         },
         s(flex_w.0),
         s(flex_w.1)
@@ -176,6 +187,7 @@ fn fallback_windows(
         static_score: score,
         flex_score: f64::NAN,
         episodes: 0,
+        fallback: true,
     }))
 }
 
@@ -188,6 +200,8 @@ struct FoundWindows {
     static_score: f64,
     flex_score: f64,
     episodes: usize,
+    /// From [`fallback_windows`]: a quiet stretch and all movement, not calibration windows.
+    fallback: bool,
 }
 
 /// Finds a static stand followed by slow flexions in the first [`AUTO_SEARCH_S`] of the
@@ -276,6 +290,7 @@ fn detect_windows(
         static_score: st.score,
         flex_score: flex.iter().map(|w| w.score).fold(0.0, f64::max),
         episodes: flex.len(),
+        fallback: false,
     }))
 }
 
@@ -310,6 +325,9 @@ pub(crate) struct Windows {
     /// The `auto_windows` mark saying what was found, when the data chose.
     pub auto_event: Option<schema::SessionEvent>,
     pub source: WindowsSource,
+    /// The flexion frames are a session's movement, not calibration flexions: the alignment
+    /// is [`align_windows`]'s session fit.
+    pub session_fit: bool,
 }
 
 /// A `[start, end)` window, ns.
@@ -375,6 +393,7 @@ pub(crate) fn choose_windows(
             } else {
                 WindowsSource::Events
             },
+            session_fit: false,
         });
     }
     let found = match detect_windows(reader, calib, &opts.params)? {
@@ -418,6 +437,7 @@ pub(crate) fn choose_windows(
         Some(w) => (w, frames_in(reader, w.0, w.1)?),
         None => (found.static_w, found.static_frames),
     };
+    let session_fit = found.fallback && fw.is_none();
     let (flex_w, flex_frames) = match fw {
         Some(w) => (w, frames_in(reader, w.0, w.1)?),
         None => (found.flex_w, found.flex_frames),
@@ -429,5 +449,38 @@ pub(crate) fn choose_windows(
         flex_frames,
         auto_event,
         source: WindowsSource::Detected,
+        session_fit,
     })
+}
+
+/// The alignment over the chosen windows: the paper's two-step procedure (Eq. 5-6) on
+/// calibration windows, else the session fit (any quiet pose, upright or seated, robust
+/// Eq. 6 over all movement, the gyros' joint axes where recorded).
+pub(crate) fn align_windows(
+    w: &Windows,
+    calib: &TwoPointCalibration,
+    params: &Params,
+    checks: Checks,
+) -> std::result::Result<Aligned, AlignmentError> {
+    if !w.session_fit {
+        return align_with(&w.static_frames, &w.flex_frames, calib, params, checks);
+    }
+    let joint_axes = match calib.coefficients() {
+        Ok(nominal) => axes_from_frames(&w.flex_frames, &nominal, &params.seel).ok(),
+        Err(_) => None,
+    };
+    let fit = SessionFit {
+        robust: true,
+        allow_seated: true,
+        joint_axes,
+    };
+    calibrate(
+        &w.static_frames,
+        &w.flex_frames,
+        calib,
+        &params.alignment,
+        params.gravity_mps2,
+        checks,
+        &fit,
+    )
 }
