@@ -411,3 +411,10 @@ fn cut_chunks_leave_no_junk_in_the_recovered_file() {
         "no cut exercised the validation of suspect records"
     );
 }
+
+/// Not a test: the process [`kneelog_tests::kneelog_peak`] measures a command in.
+#[test]
+#[ignore = "helper: run by the memory measurements in a process of its own"]
+fn peak_probe() {
+    kneelog_tests::peak_probe();
+}

@@ -49,6 +49,64 @@ pub fn kneelog_ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).expect("utf-8 stdout")
 }
 
+/// Environment variable carrying the arguments (one per line) of the command that
+/// [`peak_probe`] runs.
+pub const PEAK_ARGS_VAR: &str = "KNEELOG_TEST_PEAK_ARGS";
+
+/// The body of the ignored `damage::peak_probe` test: when run by [`kneelog_peak`] in a
+/// process of its own, runs `kneelog` once and prints its exit code and peak resident
+/// memory (the process's only child, so `RUSAGE_CHILDREN` is that command's alone).
+pub fn peak_probe() {
+    let Some(spec) = std::env::var_os(PEAK_ARGS_VAR) else {
+        return;
+    };
+    let spec = spec.into_string().expect("utf-8 arguments");
+    let args: Vec<&str> = spec.lines().collect();
+    let out = kneelog(&args);
+    let peak = nix::sys::resource::getrusage(nix::sys::resource::UsageWho::RUSAGE_CHILDREN)
+        .expect("getrusage")
+        .max_rss();
+    println!(
+        "PEAK_KIB={peak} CODE={}",
+        out.status
+            .code()
+            .map_or("signal".to_string(), |c| c.to_string())
+    );
+    println!("STDERR_BEGIN");
+    print!("{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// Runs `kneelog` with `args` in a fresh process (the test binary's ignored
+/// `damage::peak_probe`) and returns its exit code (`None`: a signal), its stderr and its
+/// peak resident memory, KiB: measured apart from the other tests' children.
+pub fn kneelog_peak(args: &[&str]) -> (Option<i32>, String, u64) {
+    let exe = std::env::current_exe().expect("test executable");
+    let out = Command::new(exe)
+        .args([
+            "--exact",
+            "damage::peak_probe",
+            "--ignored",
+            "--nocapture",
+            "--test-threads=1",
+        ])
+        .env(PEAK_ARGS_VAR, args.join("\n"))
+        .output()
+        .expect("spawn the probe");
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    // The harness prints the test's name on the same line first.
+    let line = text
+        .lines()
+        .find_map(|l| l.find("PEAK_KIB=").map(|i| &l[i..]))
+        .unwrap_or_else(|| panic!("probe printed no figure: {text}"));
+    let mut it = line.split_whitespace();
+    let peak: u64 = it.next().and_then(|p| p[9..].parse().ok()).expect("peak");
+    let code = it.next().and_then(|c| c[5..].parse().ok());
+    let err = text
+        .split_once("STDERR_BEGIN\n")
+        .map_or(String::new(), |(_, e)| e.to_string());
+    (code, err, peak)
+}
+
 /// The repository root (where `samples/` and `tests/data/` live).
 pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

@@ -601,11 +601,13 @@ fn decompression_bomb(claimed: u64, real: u64) -> Vec<u8> {
     out
 }
 
-/// Every reading command ends a decompression bomb with a clear error naming the chunk,
-/// whether the chunk header admits the huge size or understates it.
+/// Every reading command meets a decompression bomb with bounded memory (peak resident set
+/// well under 150 MB, measured) and either a clear error or a warning naming the skipped
+/// chunk, whether the chunk header admits the huge size or understates it.
 #[test]
 fn decompression_bomb_is_refused_by_every_reader() {
     let dir = tempfile::tempdir().expect("tmp");
+    let mut figures = Vec::new();
     for (name, claimed, real) in [
         ("claims-1e9", 1_000_000_000u64, 1_000_000_000u64),
         ("understates", 1 << 20, 1_000_000_000),
@@ -615,33 +617,47 @@ fn decompression_bomb_is_refused_by_every_reader() {
         let fs = fs_str(&f);
         let fused = dir.path().join(format!("{name}.fused.mcap"));
         let trimmed = dir.path().join(format!("{name}.trimmed.mcap"));
+        let recovered = dir.path().join(format!("{name}.recovered.mcap"));
         for args in [
-            vec!["info", fs],
-            vec!["cat", fs],
+            vec!["info", "--json", fs],
+            vec!["cat", fs, "--format", "none"],
             vec!["fuse", fs, "-o", fs_str(&fused)],
             vec!["trim", fs, "-o", fs_str(&trimmed)],
+            vec!["recover", fs, "-o", fs_str(&recovered)],
         ] {
-            let o = kneelog(&args);
-            let err = String::from_utf8_lossy(&o.stderr);
-            assert!(!o.status.success(), "{name} {args:?} succeeded");
-            assert_ne!(
-                o.status.code(),
-                Some(101),
-                "{name} {args:?} panicked: {err}"
-            );
-            let clear = if claimed > 64 << 20 {
-                err.contains("more than the 67108864-byte limit")
-            } else {
-                err.contains("header says 1048576")
-            };
-            assert!(clear, "{name} {args:?}: {err}");
-            // The chunk follows the magic and the 21-byte header record.
+            let (code, err, peak_kib) = kneelog_tests::kneelog_peak(&args);
             assert!(
-                err.contains("offset 29"),
-                "{name} {args:?} names the chunk: {err}"
+                peak_kib < 150 << 10,
+                "{name} {args:?}: peak {peak_kib} KiB: {err}"
+            );
+            figures.push((name, args[0].to_string(), peak_kib));
+            assert_ne!(code, Some(101), "{name} {args:?} panicked: {err}");
+            let why = if claimed > 64 << 20 {
+                "more than the 67108864-byte limit"
+            } else {
+                "header says 1048576"
+            };
+            if args[0] == "fuse" {
+                // Nothing of the session is left to fuse: refused, for that reason.
+                assert_eq!(code, Some(4), "{name}: {err}");
+                assert!(err.contains("no /goniometer channel"), "{name}: {err}");
+                continue;
+            }
+            assert_eq!(code, Some(0), "{name} {args:?}: {err}");
+            if args[0] == "recover" {
+                // Its report (on stdout) lists the lost chunk; the output holds the rest.
+                assert!(recovered.exists(), "{name}: no recovered file");
+                continue;
+            }
+            // The chunk follows the magic and the 21-byte header record.
+            let named = err.contains("offset 29") || err.contains("chunk @29");
+            assert!(
+                named && err.contains(why),
+                "{name} {args:?} names the skipped chunk and why: {err}"
             );
         }
     }
+    println!("decompression bomb, peak resident set (KiB): {figures:?}");
 }
 
 /// One flipped byte anywhere in the summary or the footer's summary fields: the reader

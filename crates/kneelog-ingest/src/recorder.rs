@@ -801,9 +801,13 @@ mod tests {
     fn finish_declares_the_remaining_holes() {
         let w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
         let mut r = Recorder::new(w, RecorderOptions::default()).unwrap();
-        for (i, s) in [0u64, 2, 1, 5].iter().enumerate() {
+        for (i, s) in [0u64, 2, 1].iter().enumerate() {
             r.packet(gonio(*s, 1_000 + s * 10), i as u64).unwrap();
         }
+        // The first packets wait the window (one may still be overtaken), then leave.
+        let window = RecorderOptions::default().reorder_window_ns;
+        r.poll(window).unwrap();
+        r.packet(gonio(5, 1_050), window + 1).unwrap();
         let rep = r.finish().unwrap();
         assert_eq!(rep.counts.devices[&1].missing, 2);
         assert_eq!(rep.counts.samples_written, 4);
@@ -892,9 +896,13 @@ mod tests {
     fn file_content_matches_releases() {
         let w = SessionWriter::new(Cursor::new(Vec::new()), Default::default()).unwrap();
         let mut r = Recorder::new(w, RecorderOptions::default()).unwrap();
-        for (i, s) in [0u64, 2, 1, 5].iter().enumerate() {
+        for (i, s) in [0u64, 2, 1].iter().enumerate() {
             r.packet(gonio(*s, 1_000 + s * 10), i as u64).unwrap();
         }
+        // The first packets wait the window (one may still be overtaken), then leave.
+        let window = RecorderOptions::default().reorder_window_ns;
+        r.poll(window).unwrap();
+        r.packet(gonio(5, 1_050), window + 1).unwrap();
         let Recorder { writer, .. } = r;
         let (cursor, _) = writer.finish_into_inner().unwrap();
         let (samples, _f) = read(cursor.into_inner());

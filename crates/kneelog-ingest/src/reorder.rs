@@ -142,8 +142,19 @@ impl<T> ReorderBuffer<T> {
     }
 
     /// Offers a packet that arrived at host time `now_ns`; releases what became ready.
+    /// The device's first packets wait the window like any other, so that one overtaken
+    /// by a later number still comes out first (and is not taken for a duplicate).
     pub fn push(&mut self, seq: u64, item: T, now_ns: u64, out: &mut Vec<Release<T>>) -> Admission {
-        let next = *self.next.get_or_insert(seq);
+        let Some(next) = self.next else {
+            if self.pending.contains_key(&seq) {
+                return Admission::Duplicate;
+            }
+            self.pending.insert(seq, (now_ns, item));
+            while self.pending.len() > self.max_pending {
+                self.force_head(out);
+            }
+            return Admission::Accepted;
+        };
         if seq < next {
             if self.missing.remove(seq) {
                 out.push(Release::Item(seq, item));
@@ -242,6 +253,7 @@ mod tests {
             let dup = (i == 3) || (i == 5);
             assert_eq!(a == Admission::Duplicate, dup, "push {s}");
         }
+        b.poll(7 + 1000, &mut out);
         assert_eq!(items(&out), vec![10, 11, 12, 13, 14, 15]);
         assert!(out.iter().all(|r| matches!(r, Release::Item(..))));
     }
@@ -253,6 +265,8 @@ mod tests {
         b.push(0, 0, 0, &mut out);
         b.push(3, 3, 10, &mut out);
         b.poll(500, &mut out);
+        assert!(out.is_empty());
+        b.poll(1000, &mut out);
         assert_eq!(items(&out), vec![0]);
         b.poll(1010, &mut out);
         assert_eq!(out[1], Release::Gap { first: 1, count: 2 });
@@ -325,7 +339,34 @@ mod tests {
         let mut out = Vec::new();
         b.push(u64::MAX - 1, 0, 0, &mut out);
         b.push(u64::MAX, 1, 0, &mut out);
+        b.poll(0, &mut out);
         assert_eq!(items(&out), vec![u64::MAX - 1, u64::MAX]);
+    }
+
+    #[test]
+    fn a_packet_overtaken_before_the_first_is_not_a_duplicate() {
+        let mut b = ReorderBuffer::new(1000, 100);
+        let mut out = Vec::new();
+        assert_eq!(b.push(6, 6, 0, &mut out), Admission::Accepted);
+        assert_eq!(b.push(5, 5, 1, &mut out), Admission::Accepted);
+        assert_eq!(b.push(7, 7, 2, &mut out), Admission::Accepted);
+        assert_eq!(b.push(5, 5, 3, &mut out), Admission::Duplicate);
+        assert!(out.is_empty(), "nothing leaves before the window");
+        b.poll(500, &mut out);
+        assert!(out.is_empty());
+        b.poll(1001, &mut out);
+        assert_eq!(items(&out), vec![5, 6, 7]);
+        assert!(out.iter().all(|r| matches!(r, Release::Item(..))));
+        // Once started, packets leave as soon as they are in order.
+        assert_eq!(b.push(8, 8, 1002, &mut out), Admission::Accepted);
+        assert_eq!(items(&out), vec![5, 6, 7, 8]);
+        // A full buffer starts the device too.
+        let mut b = ReorderBuffer::new(u64::MAX, 2);
+        let mut out = Vec::new();
+        for s in [3u64, 2, 4] {
+            b.push(s, s, 0, &mut out);
+        }
+        assert_eq!(items(&out), vec![2, 3, 4]);
     }
 
     #[test]

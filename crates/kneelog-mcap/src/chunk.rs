@@ -20,8 +20,8 @@ pub(crate) struct Policy {
     pub verify_crc: bool,
     /// Repair, for damaged files: a wrong compression name is worked around when the data
     /// shows what it is, and a wrong uncompressed size is noted when the CRC vouches for the
-    /// data. Without it the header is enforced: a chunk claiming more than `cap` is refused
-    /// unread and decompression stops one byte past the claim.
+    /// data. Without it, or without a CRC to vouch, the header is enforced: a chunk claiming
+    /// more than `cap` is refused unread and decompression stops one byte past the claim.
     pub repair: bool,
 }
 
@@ -59,7 +59,10 @@ pub(crate) fn decompress(
     } else {
         head.compression.as_str()
     };
-    let limit = if p.repair {
+    // Only a CRC can vouch for data that disagrees with the claimed size: without one,
+    // reading past the claim cannot lead to an accepted chunk.
+    let vouchable = p.verify_crc && head.uncompressed_crc != 0;
+    let limit = if p.repair && vouchable {
         if compression.is_empty() && src.len() as u64 > p.cap {
             return Err(Error::TooLarge {
                 offset,
@@ -80,7 +83,7 @@ pub(crate) fn decompress(
         claim.saturating_add(1)
     };
     inflate(src, compression, p.cap, limit, offset, out)?;
-    if p.repair && out.len() as u64 > p.cap {
+    if p.repair && vouchable && out.len() as u64 > p.cap {
         return Err(Error::TooLarge {
             offset,
             len: out.len() as u64,
@@ -180,11 +183,11 @@ pub(crate) fn inflate(
             let wlog = (64 - cap.max(1 << 10).leading_zeros()).clamp(10, 27);
             let mut d = zstd::stream::read::Decoder::with_buffer(src).map_err(dec_err)?;
             d.window_log_max(wlog).map_err(dec_err)?;
-            d.take(limit).read_to_end(out).map_err(dec_err)?;
+            read_capped(d, limit, out).map_err(dec_err)?;
         }
         "lz4" => {
             let d = lz4::Decoder::new(src).map_err(dec_err)?;
-            d.take(limit).read_to_end(out).map_err(dec_err)?;
+            read_capped(d, limit, out).map_err(dec_err)?;
         }
         other => {
             return Err(Error::UnsupportedCompression {
@@ -192,6 +195,28 @@ pub(crate) fn inflate(
                 compression: other.to_string(),
             });
         }
+    }
+    Ok(())
+}
+
+/// Reads `r` to its end or to `limit` bytes into `out`, growing `out` by doubling but never
+/// past `limit` (`read_to_end` may double past it: twice the cap for a bomb).
+fn read_capped<R: Read>(mut r: R, limit: u64, out: &mut Vec<u8>) -> std::io::Result<()> {
+    let limit = usize::try_from(limit).unwrap_or(usize::MAX);
+    let mut piece = vec![0u8; 64 << 10];
+    while out.len() < limit {
+        let want = piece.len().min(limit - out.len());
+        let n = match r.read(&mut piece[..want]) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
+        if out.capacity() - out.len() < n {
+            let grow = out.capacity().max(n).min(limit - out.len());
+            out.reserve_exact(grow.max(n));
+        }
+        out.extend_from_slice(&piece[..n]);
     }
     Ok(())
 }

@@ -151,6 +151,9 @@ pub struct Scanner<R: ReadAt> {
     out: Vec<u8>,
     stats: ScanStats,
     pending: Option<(u64, u64, String)>,
+    /// Repair chunk headers that disagree with their data (doctor, recover); when false the
+    /// header is enforced, so a chunk claiming more than the cap is refused unread.
+    repair: bool,
 }
 
 impl Scanner<File> {
@@ -180,6 +183,7 @@ impl<R: ReadAt> Scanner<R> {
             out: Vec::new(),
             stats: ScanStats::default(),
             pending: None,
+            repair: true,
         };
         if len >= 16 {
             let mut tail = [0u8; 8];
@@ -193,6 +197,14 @@ impl<R: ReadAt> Scanner<R> {
     /// File size, bytes.
     pub fn file_len(&self) -> u64 {
         self.len
+    }
+
+    /// Enforces chunk headers instead of repairing them (the session reader's policy): a
+    /// chunk claiming more than the cap is refused unread, one whose data disagrees with
+    /// its header is damaged.
+    pub(crate) fn enforce_headers(mut self) -> Self {
+        self.repair = false;
+        self
     }
 
     /// Offset of the next record to be read.
@@ -515,7 +527,7 @@ impl<R: ReadAt> Scanner<R> {
         let policy = chunk::Policy {
             cap: self.opts.max_record_bytes,
             verify_crc: self.opts.verify_crc,
-            repair: true,
+            repair: self.repair,
         };
         let result = chunk::decompress(
             &self.rec[9..][records_pos..src_end as usize],

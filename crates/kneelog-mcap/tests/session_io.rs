@@ -99,6 +99,17 @@ fn session(w: &mut SessionWriter<impl std::io::Write + std::io::Seek>, secs: u64
     }
 }
 
+/// Every message's (log time, sequence), in read order.
+fn read_all(p: &Path) -> Vec<(u64, u32)> {
+    SessionReader::open(p)
+        .expect("open")
+        .messages(&Filter::default())
+        .expect("iter")
+        .map(|m| m.map(|m| (m.log_time_ns, m.sequence)))
+        .collect::<Result<_, _>>()
+        .expect("read")
+}
+
 fn tmp() -> tempfile::TempDir {
     tempfile::tempdir().expect("tempdir")
 }
@@ -534,7 +545,7 @@ fn footer_summary_start(bytes: &[u8]) -> usize {
 }
 
 #[test]
-fn crc_mismatch_is_a_typed_error_with_offset() {
+fn crc_mismatch_skips_the_chunk_or_is_a_typed_error_when_strict() {
     let d = tmp();
     let p = d.path().join("crc.mcap");
     let opts = WriterOptions {
@@ -542,7 +553,9 @@ fn crc_mismatch_is_a_typed_error_with_offset() {
         ..WriterOptions::default()
     };
     write_file(&p, opts, |w| session(w, 2));
-    let mut bytes = std::fs::read(&p).expect("read");
+    let clean = std::fs::read(&p).expect("read");
+    let all = read_all(&p);
+    let mut bytes = clean.clone();
     let summary = mcap::Summary::read(&bytes).expect("s").expect("s");
     let mut chunks = summary.chunk_indexes.clone();
     chunks.sort_by_key(|c| c.chunk_start_offset);
@@ -551,7 +564,50 @@ fn crc_mismatch_is_a_typed_error_with_offset() {
     let at = (c.chunk_start_offset + c.chunk_length - 5) as usize;
     bytes[at] ^= 0x55;
     std::fs::write(&p, &bytes).expect("write");
+
+    // The default reader steps over the damaged chunk, says so, and keeps every other one.
     let r = SessionReader::open(&p).expect("open (summary intact)");
+    let got: Vec<(u64, u32)> = r
+        .messages(&Filter::default())
+        .expect("iter")
+        .map(|m| m.map(|m| (m.log_time_ns, m.sequence)))
+        .collect::<Result<_, _>>()
+        .expect("no error past a damaged chunk");
+    let (lo, hi) = (c.message_start_time, c.message_end_time);
+    let kept: Vec<(u64, u32)> = all
+        .iter()
+        .copied()
+        .filter(|(t, _)| *t < lo || *t > hi)
+        .collect();
+    assert_eq!(got, kept, "every message outside the damaged chunk");
+    assert!(got.len() < all.len());
+    let notes = r.notes();
+    assert_eq!(notes.len(), 1, "{notes:?}");
+    assert!(
+        notes[0].contains(&format!("chunk at offset {}", c.chunk_start_offset))
+            && notes[0].contains("CRC"),
+        "{notes:?}"
+    );
+    // Reading again notes the chunk once.
+    let _ = r.messages(&Filter::default()).expect("iter").count();
+    assert_eq!(r.skipped().len(), 1);
+    // So does the chunk iterator, in file order.
+    let r = SessionReader::open(&p).expect("open");
+    let offsets: Vec<u64> = r
+        .chunks()
+        .map(|c| c.map(|c| c.offset()))
+        .collect::<Result<_, _>>()
+        .expect("chunks past the damaged one");
+    assert_eq!(offsets.len(), chunks.len() - 1);
+    assert!(!offsets.contains(&c.chunk_start_offset));
+    assert_eq!(r.skipped().len(), 1);
+
+    // A strict reader stops at the damaged chunk with a typed error.
+    let strict = OpenOptions {
+        strict: true,
+        ..OpenOptions::default()
+    };
+    let r = SessionReader::open_with(&p, strict.clone()).expect("open (summary intact)");
     let errs: Vec<Error> = r
         .messages(&Filter::default())
         .expect("iter")
@@ -594,10 +650,6 @@ fn crc_mismatch_is_a_typed_error_with_offset() {
         "{:?}",
         r.notes()
     );
-    let strict = OpenOptions {
-        strict: true,
-        ..OpenOptions::default()
-    };
     match SessionReader::open_with(&p, strict) {
         Err(Error::Crc {
             what: "summary",
@@ -605,6 +657,76 @@ fn crc_mismatch_is_a_typed_error_with_offset() {
             ..
         }) => assert_eq!(offset as usize, ss),
         other => panic!("expected summary Crc, got {other:?}"),
+    }
+}
+
+#[test]
+fn the_fallback_scan_steps_over_a_damaged_chunk_and_a_lying_length() {
+    let d = tmp();
+    let p = d.path().join("scan.mcap");
+    write_file(&p, WriterOptions::default(), |w| session(w, 4));
+    let clean = std::fs::read(&p).expect("read");
+    let all = read_all(&p);
+    let summary = mcap::Summary::read(&clean).expect("s").expect("s");
+    let mut chunks = summary.chunk_indexes.clone();
+    chunks.sort_by_key(|c| c.chunk_start_offset);
+    assert!(chunks.len() >= 4, "{} chunks", chunks.len());
+    let outside = |c: &mcap::records::ChunkIndex| -> Vec<(u64, u32)> {
+        all.iter()
+            .copied()
+            .filter(|(t, _)| *t < c.message_start_time || *t > c.message_end_time)
+            .collect()
+    };
+    // No summary to go by (cut after the data end), so the reader scans.
+    let ss = footer_summary_start(&clean);
+    let (c1, c2) = (chunks[1].chunk_start_offset, chunks[2].chunk_start_offset);
+    for (what, c, at, repaired) in [
+        // A payload byte: the chunk does not decompress or fails its CRC.
+        (
+            "payload",
+            &chunks[1],
+            vec![c1 + chunks[1].chunk_length - 5],
+            false,
+        ),
+        // The record length: the chunk's own compressed size still places the next record.
+        ("length", &chunks[2], vec![c2 + 2], true),
+        // The record length and the compressed size: nothing places the next record, the
+        // walk resynchronises on it.
+        ("length and size", &chunks[2], vec![c2 + 2, c2 + 46], false),
+    ] {
+        let mut bytes = clean[..ss].to_vec();
+        for a in at {
+            bytes[a as usize] ^= 0x55;
+        }
+        std::fs::write(&p, &bytes).expect("write");
+        let r = SessionReader::open(&p).expect("open");
+        assert_eq!(r.mode(), ReadMode::Scanned, "{what}");
+        let got = read_all(&p);
+        let want = if repaired { all.clone() } else { outside(c) };
+        assert!(
+            got == want,
+            "{what}: {} messages read, {} expected, {} in all; {:?}",
+            got.len(),
+            want.len(),
+            all.len(),
+            r.notes()
+        );
+        assert!(r.truncated_at().is_none(), "{what}: damage is not a cut");
+        let notes = r.notes();
+        assert!(
+            notes
+                .iter()
+                .any(|n| n.contains(&c.chunk_start_offset.to_string())),
+            "{what}: {notes:?}"
+        );
+        let strict = OpenOptions {
+            strict: true,
+            ..OpenOptions::default()
+        };
+        assert!(
+            SessionReader::open_with(&p, strict).is_err(),
+            "{what}: a strict reader refuses the damage"
+        );
     }
 }
 

@@ -311,13 +311,18 @@ impl<'r> Iterator for ChunkIter<'r> {
             return None;
         }
         let reader = self.reader;
-        let b = &reader.blocks[self.order[self.next]];
-        self.next += 1;
-        let r = self.load(b);
-        if r.is_err() {
-            self.failed = true;
+        loop {
+            let b = &reader.blocks[*self.order.get(self.next)?];
+            self.next += 1;
+            match self.load(b) {
+                Err(e) if reader.skip_damaged(b.offset, &e) => continue,
+                Err(e) => {
+                    self.failed = true;
+                    return Some(Err(e));
+                }
+                ok => return Some(ok),
+            }
         }
-        Some(r)
     }
 }
 

@@ -1,175 +1,220 @@
 //! The linear scan that replaces a missing, incomplete or damaged summary: one pass over
-//! the data section through the shared read-ahead window, stopping at the first cut.
+//! the data section with the damage-tolerant [`Scanner`], so a damaged record or chunk is
+//! stepped over (noted, the walk resynchronised on the next good record) and only a cut at
+//! the end stops the walk.
 
 use crate::error::{Error, Result};
 use crate::parse::{self, op};
+use crate::scan::{ScanEvent, ScanOptions, Scanner};
 
-use crate::walk::{self, Window};
-
-use super::{
-    AttachmentInfo, Block, BlockKind, MetadataEntry, RAW_RUN_LIMIT, SessionReader, decompress_chunk,
-};
+use super::{AttachmentInfo, Block, BlockKind, MetadataEntry, RAW_RUN_LIMIT, SessionReader};
 
 impl SessionReader {
-    /// `len` bytes at `off` through the scan's read-ahead window, under the record cap.
-    fn peek<'w>(&self, win: &'w mut Window, off: u64, len: u64) -> Result<&'w [u8]> {
-        if len > self.opts.max_record_bytes {
-            return Err(Error::TooLarge {
-                offset: off,
-                len,
-                limit: self.opts.max_record_bytes,
-            });
-        }
-        win.get(&self.file, self.len, off, len)
-    }
-
     /// Linear scan of `[start, end)`: collects schemas, channels, blocks, metadata and
-    /// attachments with bounded memory (a 1 MiB window, or one record when larger).
+    /// attachments with the scanner's bounded memory (its window and one chunk).
     pub(super) fn scan(&mut self, start: u64, end: u64) -> Result<()> {
-        let mut win = Window::default();
-        let mut pos = start;
+        let opts = ScanOptions {
+            max_record_bytes: self.opts.max_chunk_bytes.min(self.opts.max_record_bytes),
+            verify_crc: self.opts.verify_crc,
+        };
+        let file = self.file.try_clone()?;
+        let mut sc = Scanner::new(&file, opts).enforce_headers();
         let mut run: Option<Block> = None;
-        let mut chunk_buf = Vec::new();
-        while pos < end {
-            if end - pos < 9 {
-                self.cut(pos, "record header", &mut run)?;
-                break;
-            }
-            let (opcode, rlen) = { walk::prefix(self.peek(&mut win, pos, 9)?) };
-            if opcode == 0 {
-                // Zero-filled tail (preallocated file after a crash): no record starts here.
-                self.cut(pos, "zero bytes where a record should start", &mut run)?;
-                break;
-            }
-            let total = match rlen.checked_add(9) {
-                Some(t) if t <= end - pos => t,
-                _ => {
-                    self.cut(
-                        pos,
-                        &format!("record (opcode {opcode:#04x}) of {rlen} bytes"),
-                        &mut run,
-                    )?;
-                    break;
-                }
-            };
-            let body_off = pos + 9;
-            match opcode {
-                op::FOOTER | op::DATA_END => {
+        while let Some(ev) = sc.next_event()? {
+            match ev {
+                ScanEvent::Magic { .. } => {}
+                ScanEvent::TrailingMagic { .. } => break,
+                ScanEvent::Damaged {
+                    start: s,
+                    end: e,
+                    reason,
+                } => {
+                    if e <= start {
+                        continue;
+                    }
+                    if s >= end {
+                        break;
+                    }
                     flush_run(&mut run, &mut self.blocks);
-                    break;
-                }
-                op::SCHEMA => {
-                    let s = parse::schema(self.peek(&mut win, body_off, rlen)?, pos)?;
-                    self.add_schema(s);
-                }
-                op::CHANNEL => {
-                    let c = parse::channel(self.peek(&mut win, body_off, rlen)?, pos)?;
-                    self.add_channel(c, pos)?;
-                }
-                op::MESSAGE => {
-                    let mh =
-                        parse::message_header(self.peek(&mut win, body_off, rlen.min(22))?, pos)?;
-                    let extend = run.as_ref().is_some_and(|r| {
-                        r.offset + r.length == pos && r.length + total <= RAW_RUN_LIMIT
-                    });
-                    if !extend {
-                        flush_run(&mut run, &mut self.blocks);
-                        run = Some(Block {
-                            start_ns: mh.log_time,
-                            end_ns: mh.log_time,
-                            offset: pos,
-                            length: 0,
-                            kind: BlockKind::Raw,
-                            channels: Some(Vec::new()),
-                            index_len: 0,
+                    if e >= self.len {
+                        // Nothing checks out up to the end: the file was cut here.
+                        self.cut(s, &reason)?;
+                        break;
+                    }
+                    if self.opts.strict {
+                        return Err(Error::Malformed {
+                            offset: s,
+                            what: "record",
+                            detail: reason,
                         });
                     }
-                    if let Some(r) = run.as_mut() {
-                        r.start_ns = r.start_ns.min(mh.log_time);
-                        r.end_ns = r.end_ns.max(mh.log_time);
-                        r.length = pos + total - r.offset;
-                        if let Some(ch) = r.channels.as_mut()
-                            && !ch.contains(&mh.channel_id)
-                        {
-                            ch.push(mh.channel_id);
-                        }
-                    }
+                    self.notes.push(format!(
+                        "bytes {s}..{e} are damaged ({reason}); skipped, the scan resumed after them"
+                    ));
                 }
-                op::CHUNK => {
+                ScanEvent::Oversized {
+                    offset,
+                    opcode,
+                    length,
+                } => {
+                    if offset < start {
+                        continue;
+                    }
+                    if offset >= end {
+                        break;
+                    }
                     flush_run(&mut run, &mut self.blocks);
-                    let body = self.read_at(body_off, rlen, "chunk")?;
-                    let ch = parse::chunk_header(&body, pos)?;
-                    decompress_chunk(self, &body, &ch, pos, &mut chunk_buf)?;
-                    let mut ids = Vec::new();
-                    for rec in parse::Records::new(&chunk_buf, pos, "chunk") {
-                        let (o, _, b) = rec?;
-                        match o {
-                            op::SCHEMA => {
-                                let s = parse::schema(b, pos)?;
-                                self.add_schema(s);
-                            }
-                            op::CHANNEL => {
-                                let c = parse::channel(b, pos)?;
-                                self.add_channel(c, pos)?;
-                            }
-                            op::MESSAGE => {
-                                let mh = parse::message_header(b, pos)?;
-                                if !ids.contains(&mh.channel_id) {
-                                    ids.push(mh.channel_id);
-                                }
-                            }
-                            _ => {}
-                        }
+                    if opcode == op::ATTACHMENT {
+                        let info = self.scan_attachment(offset, length - 9)?;
+                        self.attachments.push(info);
+                        continue;
                     }
-                    self.chunk_count += 1;
-                    self.blocks.push(Block {
-                        start_ns: ch.head.message_start_time,
-                        end_ns: ch.head.message_end_time,
-                        offset: pos,
-                        length: total,
-                        kind: BlockKind::Chunk,
-                        channels: Some(ids),
-                        index_len: 0,
-                    });
-                }
-                op::MESSAGE_INDEX => {
-                    // Remember the index records that follow a chunk, for verbatim copies.
-                    if let Some(last) = self.blocks.last_mut()
-                        && last.kind == BlockKind::Chunk
-                        && last.offset + last.length + last.index_len == pos
-                    {
-                        last.index_len += total;
+                    let limit = self.opts.max_chunk_bytes.min(self.opts.max_record_bytes);
+                    if self.opts.strict {
+                        return Err(Error::TooLarge {
+                            offset,
+                            len: length,
+                            limit,
+                        });
                     }
+                    self.notes.push(format!(
+                        "record at offset {offset} (opcode {opcode:#04x}) of {length} bytes is over the {limit}-byte limit; skipped"
+                    ));
                 }
-                op::ATTACHMENT => {
+                ScanEvent::Chunk {
+                    offset,
+                    length,
+                    head,
+                    records,
+                    notes,
+                } => {
+                    if offset < start {
+                        continue;
+                    }
+                    if offset >= end {
+                        break;
+                    }
                     flush_run(&mut run, &mut self.blocks);
-                    let info = self.scan_attachment(pos, rlen)?;
-                    self.attachments.push(info);
+                    let inner = match (records, notes.first()) {
+                        (Ok(_), Some(n)) if self.opts.strict => Err(Error::Malformed {
+                            offset,
+                            what: "chunk",
+                            detail: n.clone(),
+                        }),
+                        (records, _) => records.and_then(|buf| self.chunk_contents(buf, offset)),
+                    };
+                    match inner {
+                        Ok(ids) => {
+                            for n in notes {
+                                self.notes.push(format!("chunk at offset {offset}: {n}"));
+                            }
+                            self.chunk_count += 1;
+                            self.blocks.push(Block {
+                                start_ns: head.message_start_time,
+                                end_ns: head.message_end_time,
+                                offset,
+                                length,
+                                kind: BlockKind::Chunk,
+                                channels: Some(ids),
+                                index_len: 0,
+                            });
+                        }
+                        Err(e) if self.opts.strict => return Err(e),
+                        Err(e) => self.notes.push(format!(
+                            "chunk at offset {offset} ({length} bytes) is damaged and skipped: {e}"
+                        )),
+                    }
                 }
-                op::METADATA => {
-                    let m = parse::metadata(self.peek(&mut win, body_off, rlen)?, pos)?;
-                    self.metadata.push(MetadataEntry {
-                        offset: pos,
-                        length: total,
-                        name: m.name,
-                    });
+                ScanEvent::Record {
+                    offset,
+                    opcode,
+                    body,
+                } => {
+                    if offset < start {
+                        continue;
+                    }
+                    if offset >= end || matches!(opcode, op::FOOTER | op::DATA_END) {
+                        break;
+                    }
+                    let total = body.len() as u64 + 9;
+                    match opcode {
+                        op::SCHEMA => {
+                            let s = parse::schema(body, offset)?;
+                            self.add_schema(s);
+                        }
+                        op::CHANNEL => {
+                            let c = parse::channel(body, offset)?;
+                            self.add_channel(c, offset)?;
+                        }
+                        op::MESSAGE => {
+                            let mh = parse::message_header(body, offset)?;
+                            raw_message(&mut run, &mut self.blocks, &mh, offset, total);
+                        }
+                        op::MESSAGE_INDEX => {
+                            // The index records after a chunk, for verbatim copies.
+                            if let Some(last) = self.blocks.last_mut()
+                                && last.kind == BlockKind::Chunk
+                                && last.offset + last.length + last.index_len == offset
+                            {
+                                last.index_len += total;
+                            }
+                        }
+                        op::ATTACHMENT => {
+                            flush_run(&mut run, &mut self.blocks);
+                            let info = self.scan_attachment(offset, total - 9)?;
+                            self.attachments.push(info);
+                        }
+                        op::METADATA => {
+                            let m = parse::metadata(body, offset)?;
+                            self.metadata.push(MetadataEntry {
+                                offset,
+                                length: total,
+                                name: m.name,
+                            });
+                        }
+                        _ => {}
+                    }
                 }
-                _ => {}
             }
-            pos += total;
         }
         flush_run(&mut run, &mut self.blocks);
         Ok(())
     }
 
-    fn cut(&mut self, pos: u64, what: &str, run: &mut Option<Block>) -> Result<()> {
+    /// Schemas and channels of a decompressed chunk added to the index; the channel ids
+    /// of its messages returned.
+    fn chunk_contents(&mut self, buf: &[u8], offset: u64) -> Result<Vec<u16>> {
+        let mut ids = Vec::new();
+        for rec in parse::Records::new(buf, offset, "chunk") {
+            let (o, _, b) = rec?;
+            match o {
+                op::SCHEMA => {
+                    let s = parse::schema(b, offset)?;
+                    self.add_schema(s);
+                }
+                op::CHANNEL => {
+                    let c = parse::channel(b, offset)?;
+                    self.add_channel(c, offset)?;
+                }
+                op::MESSAGE => {
+                    let mh = parse::message_header(b, offset)?;
+                    if !ids.contains(&mh.channel_id) {
+                        ids.push(mh.channel_id);
+                    }
+                }
+                _ => {}
+            }
+        }
+        Ok(ids)
+    }
+
+    fn cut(&mut self, pos: u64, what: &str) -> Result<()> {
         if self.opts.strict {
             return Err(Error::Truncated {
                 offset: pos,
                 what: what.to_string(),
             });
         }
-        flush_run(run, &mut self.blocks);
         self.truncated_at = Some(pos);
         Ok(())
     }
@@ -224,6 +269,42 @@ impl SessionReader {
             offset: pos,
             length: rlen + 9,
         })
+    }
+}
+
+/// Adds an un-chunked message record to the current run of them (a new run when it does
+/// not follow the last one or the run is full).
+fn raw_message(
+    run: &mut Option<Block>,
+    blocks: &mut Vec<Block>,
+    mh: &parse::MessageHeader,
+    pos: u64,
+    total: u64,
+) {
+    let extend = run
+        .as_ref()
+        .is_some_and(|r| r.offset + r.length == pos && r.length + total <= RAW_RUN_LIMIT);
+    if !extend {
+        flush_run(run, blocks);
+        *run = Some(Block {
+            start_ns: mh.log_time,
+            end_ns: mh.log_time,
+            offset: pos,
+            length: 0,
+            kind: BlockKind::Raw,
+            channels: Some(Vec::new()),
+            index_len: 0,
+        });
+    }
+    if let Some(r) = run.as_mut() {
+        r.start_ns = r.start_ns.min(mh.log_time);
+        r.end_ns = r.end_ns.max(mh.log_time);
+        r.length = pos + total - r.offset;
+        if let Some(ch) = r.channels.as_mut()
+            && !ch.contains(&mh.channel_id)
+        {
+            ch.push(mh.channel_id);
+        }
     }
 }
 

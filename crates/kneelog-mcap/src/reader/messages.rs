@@ -165,23 +165,16 @@ impl MessageIter<'_> {
         self.next_block += 1;
         let b = &self.reader.blocks[self.blocks[order]];
         let mut buf = self.pool.pop().unwrap_or_default();
-        self.reader.load_block(b, &mut self.comp_buf, &mut buf)?;
         let mut msgs = Vec::new();
-        for rec in parse::Records::new(&buf, b.offset, "block") {
-            let (opcode, pos, body) = rec?;
-            if opcode != op::MESSAGE {
-                continue;
+        let loaded = self
+            .reader
+            .load_block(b, &mut self.comp_buf, &mut buf)
+            .and_then(|()| self.block_messages(&buf, b.offset, &mut msgs));
+        if let Err(e) = loaded {
+            if !self.reader.skip_damaged(b.offset, &e) {
+                return Err(e);
             }
-            let h = parse::message_header(body, b.offset)?;
-            if h.log_time < self.start || h.log_time > self.end {
-                continue;
-            }
-            if let Some(w) = &self.wanted
-                && !w.contains(&h.channel_id)
-            {
-                continue;
-            }
-            msgs.push(MsgRef::new(&h, pos, body.len()));
+            msgs.clear();
         }
         // Stable: equal log times keep their order in the block.
         msgs.sort_by_key(|m| m.log_time);
@@ -198,6 +191,27 @@ impl MessageIter<'_> {
             );
         } else {
             self.pool.push(buf);
+        }
+        Ok(())
+    }
+
+    /// The wanted messages of a loaded block, into `msgs`.
+    fn block_messages(&self, buf: &[u8], offset: u64, msgs: &mut Vec<MsgRef>) -> Result<()> {
+        for rec in parse::Records::new(buf, offset, "block") {
+            let (opcode, pos, body) = rec?;
+            if opcode != op::MESSAGE {
+                continue;
+            }
+            let h = parse::message_header(body, offset)?;
+            if h.log_time < self.start || h.log_time > self.end {
+                continue;
+            }
+            if let Some(w) = &self.wanted
+                && !w.contains(&h.channel_id)
+            {
+                continue;
+            }
+            msgs.push(MsgRef::new(&h, pos, body.len()));
         }
         Ok(())
     }

@@ -44,9 +44,12 @@ pub enum ReadMode {
 /// Options of [`SessionReader::open_with`].
 #[derive(Debug, Clone)]
 pub struct OpenOptions {
-    /// Fail with [`Error::Truncated`] when the file ends inside a record. When false (the
-    /// default) the reader keeps every complete record before the cut and reports the cut
-    /// in [`SessionReader::truncated_at`]: that is how a crashed recording reads.
+    /// Fail with [`Error::Truncated`] when the file ends inside a record, and with the
+    /// chunk's error when a chunk is damaged. When false (the default) the reader keeps
+    /// every complete record before the cut and reports the cut in
+    /// [`SessionReader::truncated_at`] (that is how a crashed recording reads), and steps
+    /// over a damaged chunk or region with a note ([`SessionReader::notes`]), keeping every
+    /// intact chunk.
     pub strict: bool,
     /// Check chunk, attachment and summary CRCs (default true).
     pub verify_crc: bool,
@@ -132,6 +135,8 @@ pub struct SessionReader {
     chunk_count: u64,
     summary_message_count: Option<u64>,
     notes: Vec<String>,
+    /// Chunks found damaged while reading (by file offset), skipped with a note.
+    skipped: std::sync::Mutex<BTreeMap<u64, String>>,
 }
 
 const RAW_RUN_LIMIT: u64 = 1 << 20;
@@ -166,6 +171,7 @@ impl SessionReader {
             chunk_count: 0,
             summary_message_count: None,
             notes: Vec::new(),
+            skipped: std::sync::Mutex::new(BTreeMap::new()),
         };
         r.load()?;
         Ok(r)
@@ -328,10 +334,38 @@ impl SessionReader {
         Ok(())
     }
 
-    /// Repairs made to open the file (a damaged summary read past by a linear scan), for
-    /// callers to print as warnings; empty for an undamaged file.
-    pub fn notes(&self) -> &[String] {
-        &self.notes
+    /// Repairs made to open the file (a damaged summary read past by a linear scan, a
+    /// damaged region stepped over) and the damaged chunks skipped by the reads so far
+    /// ([`skipped`](Self::skipped)), for callers to print as warnings; empty for an
+    /// undamaged file.
+    pub fn notes(&self) -> Vec<String> {
+        let mut v = self.notes.clone();
+        v.extend(self.skipped());
+        v
+    }
+
+    /// The damaged chunks that reads so far skipped (one note each, in file order): a chunk
+    /// that does not decompress or fails its CRC costs its own messages only, unless the
+    /// reader is [`strict`](OpenOptions::strict).
+    pub fn skipped(&self) -> Vec<String> {
+        self.skipped
+            .lock()
+            .map(|m| m.values().cloned().collect())
+            .unwrap_or_default()
+    }
+
+    /// Whether an error reading the block at `offset` is damage to step over (noted), not
+    /// a failure: only in a lenient reader, and never for I/O errors.
+    pub(crate) fn skip_damaged(&self, offset: u64, e: &Error) -> bool {
+        if self.opts.strict || matches!(e, Error::Io(_) | Error::Open { .. }) {
+            return false;
+        }
+        if let Ok(mut m) = self.skipped.lock() {
+            m.entry(offset).or_insert_with(|| {
+                format!("chunk at offset {offset} is damaged and skipped (its messages are lost; `kneelog recover` keeps the rest): {e}")
+            });
+        }
+        true
     }
 
     /// How the structure was found (indexed summary or linear scan).

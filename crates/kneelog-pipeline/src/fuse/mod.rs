@@ -447,9 +447,15 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
     let reader =
         SessionReader::open(input).with_context(|| format!("opening {}", input.display()))?;
     let mut summary = FuseSummary {
-        reader_notes: reader.notes().iter().map(|n| n.to_string()).collect(),
+        reader_notes: reader.notes(),
         ..FuseSummary::default()
     };
+    if let Some(off) = reader.truncated_at() {
+        summary.warnings.push(format!(
+            "the input is cut at byte {off} of {} (a crashed recording?): fused up to the cut; `kneelog recover` rewrites it whole",
+            reader.file_len()
+        ));
+    }
     let (calib, reference_s) = session_inputs(input, &reader)?;
     // Hashing reads the whole input: it runs beside the fusion and is written at the end.
     let sha_input = input.to_path_buf();
@@ -519,6 +525,15 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
         .join()
         .map_err(|_| Error::msg("internal: the hashing thread panicked"))??;
     fusion_meta.input_sha256 = Some(input_sha);
+    let skipped = reader.skipped();
+    if !skipped.is_empty() {
+        // Damaged chunks are found only when read: the record says what the fusion lacks.
+        let mut lines: Vec<String> = fusion_meta.warning_lines();
+        lines.extend(skipped.iter().cloned());
+        fusion_meta.warnings = Some(lines.join("\n"));
+        fusion_meta.quality.get_or_insert_with(|| "degraded".into());
+        summary.reader_notes = reader.notes();
+    }
     w.write_metadata(meta::FUSION, &fusion_meta.to_fields())?;
     let (file, _) = w.finish_into_inner().context("finishing the output")?;
     file.finish()

@@ -155,6 +155,7 @@ fn cat(args: &Args) -> anyhow::Result<ExitCode> {
     }
     out.flush()?;
     drop(out);
+    super::warn_reader_skips(&args.file, &reader);
     if args.format == Format::None {
         eprintln!("decoded {} messages", c.count);
     }

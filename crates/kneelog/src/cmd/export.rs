@@ -28,6 +28,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let out = std::io::BufWriter::with_capacity(1 << 16, file);
     let s = export_csv(&reader, &args.file, out)?;
     staged.commit()?;
+    super::warn_reader_skips(&args.file, &reader);
     eprintln!(
         "wrote {} ({} rows{}{})",
         args.output.display(),

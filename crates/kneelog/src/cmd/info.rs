@@ -26,6 +26,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .info()
         .with_context(|| format!("cannot read {}", args.file.display()))?;
     if args.json {
+        // The text report lists the warnings; beside JSON they go to stderr.
+        for w in &info.warnings {
+            eprintln!("kneelog: warning: {}: {w}", args.file.display());
+        }
         println!("{}", serde_json::to_string(&info)?);
     } else {
         print!("{}", render(&args.file, &info));

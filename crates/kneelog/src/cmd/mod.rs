@@ -20,9 +20,17 @@ pub mod trim;
 pub mod view;
 
 /// Prints the repairs the reader made to open `path` (a damaged summary read past by a
-/// linear scan): the output is complete, but the file wants `kneelog recover`.
+/// linear scan, a damaged region stepped over): the file wants `kneelog recover`.
 pub fn warn_reader_notes(path: &std::path::Path, reader: &kneelog_mcap::SessionReader) {
     for n in reader.notes() {
+        eprintln!("kneelog: warning: {}: {n}", path.display());
+    }
+}
+
+/// Prints the damaged chunks a pass over `path` skipped (found only when read): the output
+/// lacks their messages.
+pub fn warn_reader_skips(path: &std::path::Path, reader: &kneelog_mcap::SessionReader) {
+    for n in reader.skipped() {
         eprintln!("kneelog: warning: {}: {n}", path.display());
     }
 }

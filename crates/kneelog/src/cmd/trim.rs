@@ -85,6 +85,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         )?;
     }
     let (_, stats) = w.finish()?;
+    super::warn_reader_skips(&args.file, &reader);
     staged.commit()?;
     if args.json {
         println!("{}", serde_json::to_string(&stats)?);
