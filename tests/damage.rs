@@ -418,3 +418,141 @@ fn cut_chunks_leave_no_junk_in_the_recovered_file() {
 fn peak_probe() {
     kneelog_tests::peak_probe();
 }
+
+/// `samples/` file `name` with one byte flipped in the middle of a middle chunk's
+/// compressed data; returns the damaged bytes and that chunk's (offset, message count).
+fn with_a_damaged_chunk(name: &str) -> (Vec<u8>, u64, u64) {
+    let data =
+        std::fs::read(kneelog_tests::repo_root().join("samples").join(name)).expect("sample");
+    let summary = mcap::Summary::read(&data)
+        .expect("summary")
+        .expect("summary");
+    let mut chunks = summary.chunk_indexes.clone();
+    chunks.sort_by_key(|c| c.chunk_start_offset);
+    assert!(chunks.len() >= 5, "{name}: {} chunks", chunks.len());
+    let c = &chunks[chunks.len() / 2];
+    let (_, _, n) = chunk_messages(&data, c.chunk_start_offset);
+    let mut d = data.clone();
+    d[(c.chunk_start_offset + c.chunk_length / 2) as usize] ^= 0x5A;
+    (d, c.chunk_start_offset, n)
+}
+
+/// Messages in the chunk record at `offset` of `data` (with its time range).
+fn chunk_messages(data: &[u8], offset: u64) -> (u64, u64, u64) {
+    let mut sc = Scanner::new(data, ScanOptions::default());
+    while let Some(ev) = sc.next_event().expect("scan") {
+        if let ScanEvent::Chunk {
+            offset: o,
+            head,
+            records: Ok(recs),
+            ..
+        } = ev
+            && o == offset
+        {
+            let n = chunk_records(recs, o)
+                .filter(|r| r.as_ref().is_ok_and(|(op, _, _)| *op == 0x05))
+                .count();
+            return (head.message_start_time, head.message_end_time, n as u64);
+        }
+    }
+    panic!("no chunk at {offset}");
+}
+
+fn message_count(p: &std::path::Path) -> u64 {
+    SessionReader::open(p)
+        .expect("open")
+        .messages(&Filter::default())
+        .expect("iter")
+        .map(|m| m.expect("message"))
+        .count() as u64
+}
+
+/// One flipped byte inside a chunk in the middle of a session (its CRC or its compressed
+/// data fails): every reading command warns about that chunk on stderr and still works,
+/// keeping every intact chunk; fuse's record says what the fusion lacks.
+#[test]
+fn a_damaged_chunk_mid_file_costs_that_chunk_only() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let s = |p: &std::path::Path| p.to_str().expect("utf-8").to_string();
+    let (raw, raw_at, raw_lost) = with_a_damaged_chunk("S1-45s.raw.mcap");
+    let (fused, fused_at, fused_lost) = with_a_damaged_chunk("S1-45s.fused.mcap");
+    let rawp = dir.path().join("raw.mcap");
+    let fusedp = dir.path().join("fused.mcap");
+    std::fs::write(&rawp, &raw).expect("write");
+    std::fs::write(&fusedp, &fused).expect("write");
+    let clean = kneelog_tests::repo_root().join("samples");
+    let (fo, to, eo) = (
+        dir.path().join("f.mcap"),
+        dir.path().join("t.mcap"),
+        dir.path().join("e.csv"),
+    );
+    let runs: Vec<(Vec<String>, u64)> = vec![
+        (vec!["info".into(), "--json".into(), s(&rawp)], raw_at),
+        (
+            vec!["cat".into(), s(&rawp), "--format".into(), "none".into()],
+            raw_at,
+        ),
+        (vec!["fuse".into(), s(&rawp), "-o".into(), s(&fo)], raw_at),
+        (vec!["trim".into(), s(&rawp), "-o".into(), s(&to)], raw_at),
+        (vec!["export".into(), s(&rawp), "-o".into(), s(&eo)], raw_at),
+        (vec!["eval".into(), s(&fusedp)], fused_at),
+    ];
+    for (args, at) in &runs {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = kneelog_tests::kneelog(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{a:?}: {err}");
+        assert!(
+            err.contains(&format!("chunk at offset {at} is damaged and skipped"))
+                || err.contains(&format!("chunk at offset {at} ("))
+                    && err.contains("damaged and skipped"),
+            "{a:?} warns about the chunk: {err}"
+        );
+    }
+    // Every other message is there: the trimmed copy holds all but the lost chunk's.
+    let all = message_count(&clean.join("S1-45s.raw.mcap"));
+    assert_eq!(message_count(&to), all - raw_lost);
+    assert!(raw_lost > 0 && fused_lost > 0);
+    let r = SessionReader::open(&fo).expect("fused output");
+    let rec = r
+        .metadata_record(kneelog_mcap::meta::FUSION)
+        .expect("read")
+        .expect("fusion record");
+    let w = rec.get("warnings").map(String::as_str).unwrap_or("");
+    assert!(
+        w.contains(&format!("chunk at offset {raw_at}")),
+        "the fusion record names the skipped chunk: {rec:?}"
+    );
+}
+
+/// A truncated input (a crashed recording) fuses up to the cut, with a warning on stderr
+/// and in the fusion record.
+#[test]
+fn fuse_warns_about_a_truncated_input() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data =
+        std::fs::read(kneelog_tests::repo_root().join("samples/S1-45s.raw.mcap")).expect("sample");
+    let cut = data.len() * 8 / 10;
+    let p = dir.path().join("cut.mcap");
+    std::fs::write(&p, &data[..cut]).expect("write");
+    let out = dir.path().join("f.mcap");
+    let o = kneelog_tests::kneelog(&[
+        "fuse",
+        p.to_str().expect("u"),
+        "-o",
+        out.to_str().expect("u"),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("the input is cut at byte"), "{err}");
+    let rec = SessionReader::open(&out)
+        .expect("output")
+        .metadata_record(kneelog_mcap::meta::FUSION)
+        .expect("read")
+        .expect("fusion record");
+    assert!(
+        rec.get("warnings")
+            .is_some_and(|w| w.contains("the input is cut at byte")),
+        "{rec:?}"
+    );
+}
