@@ -962,3 +962,183 @@ fn sensbiotk_trial_imports_by_directory_or_files_and_bad_rows_name_line_and_colu
     );
     assert!(!out.exists(), "no output after an error");
 }
+
+/// Peak resident memory of a running process, KiB (`VmHWM`).
+fn vm_hwm_kib(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// A hostile sender beside three good streams: valid-CRC packets whose sequence numbers
+/// jump at random over 64 bits, 10 k device ids, NaN payloads, and malformed datagrams
+/// (garbage, cut packets, bad CRCs). The recorder stays under 100 MB resident, ends
+/// promptly on SIGTERM, and every good packet is in the file, bit for bit.
+#[test]
+fn a_hostile_sender_neither_stalls_nor_bloats_the_recorder() {
+    use kneelog_ingest::protocol::{Packet, Payload};
+    use kneelog_mcap::Segment;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("rec.mcap");
+    let (mut child, addr) = spawn_recorder(&out, &[]);
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut buf = Vec::new();
+    let mut send = |p: &Packet, buf: &mut Vec<u8>| {
+        buf.clear();
+        p.encode(buf);
+        sock.send_to(buf, addr).unwrap();
+    };
+    const T0: u64 = 1_000_000_000;
+    const N: u64 = 1_000;
+    // Hostile numbers live far above the good streams' 0..N.
+    const HOSTILE: u64 = 1 << 40;
+    let good = |dev: u32, seq: u64| -> Packet {
+        let x = seq as f64 * 0.01;
+        Packet {
+            device_id: dev,
+            clock_domain: 0,
+            sequence: seq,
+            device_time_ns: T0 + seq * 10_000_000,
+            payload: match dev {
+                1 => Payload::Goniometer { delta_r: x.sin() },
+                _ => Payload::Imu {
+                    segment: if dev == 2 {
+                        Segment::Thigh
+                    } else {
+                        Segment::Shank
+                    },
+                    accel: Some([9.81, x.cos(), -1.0 - x]),
+                    gyro: None,
+                    orientation: None,
+                },
+            },
+        }
+    };
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    let mut peak = 0u64;
+    let t_burst = Instant::now();
+    for seq in 0..N {
+        for dev in 1..=3u32 {
+            send(&good(dev, seq), &mut buf);
+        }
+        if seq < 50 {
+            continue; // the good devices announce themselves first
+        }
+        for k in 0..40u64 {
+            let mut p = good(1 + (k % 3) as u32, seq);
+            match k % 4 {
+                // Random 64-bit sequence jumps on devices of their own.
+                0 => {
+                    p.device_id = 10 + (k % 8) as u32;
+                    p.sequence = next() | HOSTILE;
+                }
+                // Ten thousand device ids over the burst.
+                1 => {
+                    p.device_id = 1_000 + ((seq * 10 + k / 4) % 10_000) as u32;
+                    p.sequence = HOSTILE + seq;
+                }
+                // NaN payloads.
+                2 => {
+                    p.device_id = 20 + (k % 3) as u32;
+                    p.sequence = HOSTILE + seq * 10 + k;
+                    p.payload = match p.payload {
+                        Payload::Goniometer { .. } => Payload::Goniometer { delta_r: f64::NAN },
+                        Payload::Imu { segment, .. } => Payload::Imu {
+                            segment,
+                            accel: Some([f64::NAN, f64::INFINITY, 1.0]),
+                            gyro: None,
+                            orientation: None,
+                        },
+                    };
+                }
+                // Malformed: garbage, a cut packet, a bad CRC.
+                _ => {
+                    buf.clear();
+                    match seq % 3 {
+                        0 => buf.extend((0..(next() % 120)).map(|_| next() as u8)),
+                        1 => {
+                            p.encode(&mut buf);
+                            buf.truncate(buf.len() / 2);
+                        }
+                        _ => {
+                            p.encode(&mut buf);
+                            let n = buf.len();
+                            buf[n - 1] ^= 0xFF;
+                        }
+                    }
+                    sock.send_to(&buf, addr).unwrap();
+                    continue;
+                }
+            }
+            send(&p, &mut buf);
+        }
+        // Paced (about 20 k datagrams/s) so that no good packet is lost to a full receive
+        // queue: what is under test is the recorder's work per hostile packet.
+        std::thread::sleep(Duration::from_millis(2));
+        if seq % 10 == 0 {
+            peak = peak.max(vm_hwm_kib(child.id()).unwrap_or(0));
+        }
+    }
+    let burst = t_burst.elapsed();
+    std::thread::sleep(Duration::from_millis(500));
+    peak = peak.max(vm_hwm_kib(child.id()).unwrap_or(0));
+    let t_term = Instant::now();
+    signal(&child, "-TERM");
+    let st = wait_bounded(&mut child, Duration::from_secs(5));
+    let stop = t_term.elapsed();
+    eprintln!(
+        "hostile burst of {:.2} s ({} datagrams): recorder peak {peak} KiB resident, exit {stop:?} after SIGTERM",
+        burst.as_secs_f64(),
+        N * 3 + (N - 50) * 40
+    );
+    assert!(st.success(), "{st}");
+    assert!(peak > 0 && peak < 100 << 10, "peak {peak} KiB");
+    // Every good packet, bit for bit, on its topic.
+    let r = SessionReader::open(&out).unwrap();
+    let mut got: BTreeMap<&str, Vec<(u64, String)>> = BTreeMap::new();
+    for s in r.samples(&Filter::default()).unwrap() {
+        match s.unwrap() {
+            Sample::Goniometer {
+                sequence, delta_r, ..
+            } if sequence < HOSTILE => got
+                .entry("gonio")
+                .or_default()
+                .push((sequence, format!("{delta_r:?}"))),
+            Sample::Accel {
+                segment,
+                sequence,
+                v,
+                ..
+            } if sequence < HOSTILE => got
+                .entry(if segment == Segment::Thigh {
+                    "thigh"
+                } else {
+                    "shank"
+                })
+                .or_default()
+                .push((sequence, format!("{v:?}"))),
+            _ => {}
+        }
+    }
+    for (name, dev) in [("gonio", 1u32), ("thigh", 2), ("shank", 3)] {
+        let want: Vec<(u64, String)> = (0..N)
+            .map(|s| match good(dev, s).payload {
+                Payload::Goniometer { delta_r } => (s, format!("{delta_r:?}")),
+                Payload::Imu { accel, .. } => (s, format!("{:?}", accel.unwrap())),
+            })
+            .collect();
+        let have = got.remove(name).unwrap_or_default();
+        assert!(
+            have == want,
+            "{name}: {} of {N} good samples, first difference {:?}",
+            have.len(),
+            have.iter().zip(&want).find(|(a, b)| a != b)
+        );
+    }
+}
