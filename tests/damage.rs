@@ -463,7 +463,7 @@ fn message_count(p: &std::path::Path) -> u64 {
         .expect("open")
         .messages(&Filter::default())
         .expect("iter")
-        .map(|m| m.expect("message"))
+        .inspect(|m| assert!(m.is_ok(), "{m:?}"))
         .count() as u64
 }
 

@@ -983,7 +983,7 @@ fn a_hostile_sender_neither_stalls_nor_bloats_the_recorder() {
     let (mut child, addr) = spawn_recorder(&out, &[]);
     let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut buf = Vec::new();
-    let mut send = |p: &Packet, buf: &mut Vec<u8>| {
+    let send = |p: &Packet, buf: &mut Vec<u8>| {
         buf.clear();
         p.encode(buf);
         sock.send_to(buf, addr).unwrap();
