@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::alignment::AlignmentParams;
 pub use crate::detect::DetectParams;
 pub use crate::health::HealthParams;
+pub use crate::joint_position::JointPositionParams;
 pub use crate::kalman::FilterParams;
 pub use crate::kneelog_params::KneelogParams;
 pub use crate::realign::RealignParams;
@@ -37,6 +38,8 @@ pub struct Params {
     pub realign: RealignParams,
     /// Gyro baseline (Seel et al. 2014).
     pub seel: SeelParams,
+    /// Sensor positions from the gyros and accelerations moved to the joint centre.
+    pub joint_position: JointPositionParams,
 }
 
 impl Default for Params {
@@ -50,6 +53,7 @@ impl Default for Params {
             detect: DetectParams::default(),
             realign: RealignParams::default(),
             seel: SeelParams::default(),
+            joint_position: JointPositionParams::default(),
         }
     }
 }
@@ -89,7 +93,8 @@ impl Params {
         self.kneelog.validate()?;
         self.detect.validate()?;
         self.realign.validate()?;
-        self.seel.validate()
+        self.seel.validate()?;
+        self.joint_position.validate()
     }
 }
 
