@@ -7,6 +7,7 @@ mod demo_e2e;
 mod fuse_batch;
 mod fuse_e2e;
 mod ingest_e2e;
+mod joint_position_e2e;
 mod live_view;
 mod outputs;
 mod python_client;

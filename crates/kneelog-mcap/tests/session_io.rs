@@ -181,6 +181,8 @@ fn every_message_type_round_trips() {
             rotation: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
             mis_s: f64::NAN,
             mis_s_identity: 0.5,
+            lever_arm_m: vec![0.2, 0.05, 0.01],
+            lever_arm_sd_m: 0.003,
         }],
         residual_rms: 0.1,
         alpha1_sd_deg: 0.2,
@@ -189,6 +191,9 @@ fn every_message_type_round_trips() {
         static_end_ns: 2,
         flexion_start_ns: 3,
         flexion_end_ns: 4,
+        lever_arm_samples: 5,
+        lever_arm_residual_before: 2.5,
+        lever_arm_residual_after: 0.5,
     };
     let mis = Misalignment {
         timestamp: ts(9),

@@ -2,6 +2,7 @@
 //! columnar `/fusion/frames` blocks, `/fusion/alignment` and `/fusion/misalignment`.
 
 use kneelog_fusion::health::HealthReport;
+use kneelog_fusion::joint_position::JointPosition;
 use kneelog_fusion::pipeline::{AlignmentResult, FusedFrame, SensorFrame};
 use kneelog_fusion::{hinge, metrics};
 use kneelog_mcap::SessionWriter;
@@ -64,7 +65,8 @@ impl DerivedWriter {
         }
     }
 
-    /// Writes the `/fusion/alignment` message of the alignment the filter starts from.
+    /// Writes the `/fusion/alignment` message of the alignment the filter starts from, with
+    /// the lever arms when the accelerations were moved to the joint centre.
     pub fn alignment<W: std::io::Write>(
         &mut self,
         w: &mut SessionWriter<W>,
@@ -72,6 +74,7 @@ impl DerivedWriter {
         reference_s: Option<&(Matrix3<f64>, Matrix3<f64>)>,
         t_ns: u64,
         windows: ((u64, u64), (u64, u64)),
+        joint: Option<&JointPosition>,
     ) -> Result<()> {
         let seg = |name: &str,
                    s: &kneelog_fusion::alignment::SegmentAlignment,
@@ -84,14 +87,24 @@ impl DerivedWriter {
                 rotation: s.rotation.transpose().as_slice().to_vec(),
                 mis_s: refs.map_or(f64::NAN, |r| metrics::mis_s(&s.rotation, r)),
                 mis_s_identity: refs.map_or(f64::NAN, |r| metrics::mis_s(&Matrix3::identity(), r)),
+                ..schema::SegmentAlignment::default()
             }
         };
+        let lever = |s: &mut schema::SegmentAlignment, r: &Matrix3<f64>, o: [f64; 3], sd: f64| {
+            s.lever_arm_m = (r * nalgebra::Vector3::from(o)).as_slice().to_vec();
+            s.lever_arm_sd_m = sd;
+        };
+        let mut segments = vec![
+            seg("thigh", &a.thigh, reference_s.map(|r| &r.0)),
+            seg("shank", &a.shank, reference_s.map(|r| &r.1)),
+        ];
+        if let Some(jp) = joint {
+            lever(&mut segments[0], &a.thigh.rotation, jp.thigh_m, jp.sd_m[0]);
+            lever(&mut segments[1], &a.shank.rotation, jp.shank_m, jp.sd_m[1]);
+        }
         let msg = schema::Alignment {
             timestamp: Some(schema::timestamp_from_ns(t_ns)),
-            segments: vec![
-                seg("thigh", &a.thigh, reference_s.map(|r| &r.0)),
-                seg("shank", &a.shank, reference_s.map(|r| &r.1)),
-            ],
+            segments,
             residual_rms: a.residual_rms_mps2,
             alpha1_sd_deg: a.alpha1_sd_deg,
             alpha2_sd_deg: a.alpha2_sd_deg,
@@ -99,6 +112,9 @@ impl DerivedWriter {
             static_end_ns: windows.0.1,
             flexion_start_ns: windows.1.0,
             flexion_end_ns: windows.1.1,
+            lever_arm_samples: joint.map_or(0, |j| j.samples as u32),
+            lever_arm_residual_before: joint.map_or(0.0, |j| j.residual_rms_zero_mps2),
+            lever_arm_residual_after: joint.map_or(0.0, |j| j.residual_rms_mps2),
         };
         w.write(derived::ALIGNMENT, t_ns, &msg)?;
         Ok(())

@@ -10,6 +10,7 @@ use std::path::Path;
 use kneelog_fusion::alignment::Checks;
 use kneelog_fusion::detect::Detector;
 use kneelog_fusion::goniometer::TwoPointCalibration;
+use kneelog_fusion::joint_position::{self, Compensator, JointPosition};
 use kneelog_fusion::method::{Method, MethodFuser};
 use kneelog_fusion::params::Params;
 use kneelog_fusion::pipeline::{AlignmentResult, FusedFrame, SensorFrame, align_with};
@@ -314,7 +315,59 @@ fn start_fusion(
         gonio_only: a.gonio_only,
         events: Vec::new(),
         realignments: 0,
+        compensator: None,
+        ready: Vec::new(),
     })
+}
+
+/// The sensor positions relative to the joint centre (`joint_position`) from the first
+/// `estimate_s` of the session, when the method compensates and both gyroscopes are
+/// recorded; why there is none goes into `notes` (the accelerations are then left as measured).
+fn estimate_joint_position(
+    reader: &SessionReader,
+    opts: &FuseOptions,
+    t0: u64,
+    notes: &mut Vec<String>,
+) -> Result<Option<JointPosition>> {
+    let p = &opts.params.joint_position;
+    let gyros = [
+        kneelog_mcap::topics::THIGH_GYRO,
+        kneelog_mcap::topics::SHANK_GYRO,
+    ]
+    .iter()
+    .all(|t| reader.channel(t).is_some());
+    if !p.enabled || !gyros || (opts.method == Method::Tognetti2015 && !p.paper_method) {
+        return Ok(None);
+    }
+    let end = t0.saturating_add((p.estimate_s * 1e9).round() as u64);
+    let samples = joint_position::samples_from_frames(&windows::frames_in(reader, t0, end)?, p);
+    match joint_position::estimate(&samples, p) {
+        Ok(jp) => Ok(Some(jp)),
+        Err(e) => {
+            notes.push(format!(
+                "{e}: the accelerations are not moved to the joint centre"
+            ));
+            Ok(None)
+        }
+    }
+}
+
+/// The fuse note giving the estimated lever arms in the segment frames.
+fn joint_position_note(jp: &JointPosition, a: &AlignmentResult) -> String {
+    let cm = |r: &Matrix3<f64>, o: [f64; 3]| {
+        let v = r * nalgebra::Vector3::from(o) * 100.0;
+        format!("({:.1}, {:.1}, {:.1}) cm", v.x, v.y, v.z)
+    };
+    format!(
+        "joint centre from {} frames of motion: thigh sensor at {}, shank sensor at {} (segment x, y, z; sd {:.1} / {:.1} cm); norm residual {:.2} -> {:.2} m/s^2 RMS: accelerations moved to the joint centre",
+        jp.samples,
+        cm(&a.thigh.rotation, jp.thigh_m),
+        cm(&a.shank.rotation, jp.shank_m),
+        jp.sd_m[0] * 100.0,
+        jp.sd_m[1] * 100.0,
+        jp.residual_rms_zero_mps2,
+        jp.residual_rms_mps2
+    )
 }
 
 /// The `kneelog.fusion` record without what is only known at the end (gyro lag, input hash).
@@ -456,9 +509,28 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
     let input_sha = std::thread::spawn(move || sha256_file(&sha_input));
 
     let t0 = reader.start_ns()?.unwrap_or(0);
-    let win = windows::choose_windows(&reader, &calib, opts, t0, &mut summary.warnings)?;
+    let mut win = windows::choose_windows(&reader, &calib, opts, t0, &mut summary.warnings)?;
+    let joint = estimate_joint_position(&reader, opts, t0, &mut summary.notes)?;
+    if let Some(jp) = &joint {
+        let p = &opts.params.joint_position;
+        // Eq. 5's pose is static, where the terms vanish: compensating it adds only the
+        // gyro derivative's noise (measured: worse alignments on quiet-but-not-still stands).
+        win.flex_frames = joint_position::compensate_frames(&win.flex_frames, jp, p);
+    }
     let aligned = align_session(&win, &calib, opts, t0, &mut summary)?;
+    // Along the knee axis the motion defines the positions least (measured: compensating
+    // with the in-plane parts alone is better on walking).
+    let a = &aligned.alignment;
+    let joint = joint
+        .filter(|_| !aligned.gonio_only)
+        .map(|jp| jp.in_knee_plane(&a.thigh.rotation, &a.shank.rotation));
     let mut fuser = start_fusion(&aligned, &calib, opts, reference_s)?;
+    if let Some(jp) = &joint {
+        summary
+            .notes
+            .push(joint_position_note(jp, &aligned.alignment));
+        fuser.compensator = Some(Compensator::new(jp, &opts.params.joint_position));
+    }
 
     let mut w = create_output(output, opts)?;
     let plan = copy_session_records(&reader, &mut w)?;
@@ -472,6 +544,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
         reference_s.as_ref(),
         win.flex_w.1,
         (win.static_w, win.flex_w),
+        joint.as_ref(),
     )?;
     if let Some(e) = &win.auto_event {
         w.write(derived::EVENTS, win.flex_w.1, e)?;
@@ -499,7 +572,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
     } else {
         run.copy_messages(&reader, &plan)?
     };
-    let last_health = run.fuser.fuser.finish(&mut run.outputs);
+    let last_health = run.fuser.finish(&mut run.outputs)?;
     run.emit()?;
     run.fuser.write_events(run.w)?;
     summary.frames = run.frames;

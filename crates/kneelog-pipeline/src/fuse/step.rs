@@ -2,7 +2,9 @@
 //! (re-alignment after a sensor moved in its pocket).
 
 use kneelog_fusion::detect::{DetectedWindow, Detector};
+use kneelog_fusion::health::HealthReport;
 use kneelog_fusion::hinge;
+use kneelog_fusion::joint_position::Compensator;
 use kneelog_fusion::method::MethodFuser;
 use kneelog_fusion::pipeline::{AlignmentResult, FusedFrame, SensorFrame};
 use kneelog_fusion::realign::{RealignReason, Realigner, RealignmentEvent};
@@ -29,11 +31,44 @@ pub(super) struct Step {
     pub events: Vec<(u64, schema::SessionEvent)>,
     /// Re-alignments so far.
     pub realignments: u64,
+    /// Moves the accelerations to the joint centre before the fusion (frames come out later).
+    pub compensator: Option<Compensator>,
+    /// Compensated frames not yet fused.
+    pub ready: Vec<SensorFrame>,
 }
 
 impl Step {
-    /// Fuses one frame (outputs may come later) and watches it for a slip.
+    /// Fuses one frame (outputs may come later), compensated when a joint position is known.
     pub fn push(&mut self, input: &SensorFrame, outputs: &mut Vec<FusedFrame>) -> Result<()> {
+        let Some(c) = self.compensator.as_mut() else {
+            return self.push_one(input, outputs);
+        };
+        c.push(input, &mut self.ready);
+        self.drain_ready(outputs)
+    }
+
+    /// Ends the run: the frames still in the compensator, then the fuser's remaining frames;
+    /// returns the last partial health window.
+    pub fn finish(&mut self, outputs: &mut Vec<FusedFrame>) -> Result<Option<HealthReport>> {
+        if let Some(c) = self.compensator.as_mut() {
+            c.finish(&mut self.ready);
+            self.drain_ready(outputs)?;
+        }
+        Ok(self.fuser.finish(outputs))
+    }
+
+    fn drain_ready(&mut self, outputs: &mut Vec<FusedFrame>) -> Result<()> {
+        let ready = std::mem::take(&mut self.ready);
+        for f in &ready {
+            self.push_one(f, outputs)?;
+        }
+        self.ready = ready;
+        self.ready.clear();
+        Ok(())
+    }
+
+    /// Fuses one frame (outputs may come later) and watches it for a slip.
+    fn push_one(&mut self, input: &SensorFrame, outputs: &mut Vec<FusedFrame>) -> Result<()> {
         let before = outputs.len();
         if self.gonio_only {
             let bare = SensorFrame {
