@@ -5,6 +5,7 @@
 
 use nalgebra::{Vector2, Vector3};
 
+use crate::consistency::{ConsistencyGuard, GuardInput};
 use crate::gyro_rate::{GyroLag, rate_observation};
 use crate::hinge::r21;
 use crate::kalman::{FilterParams, GateReason, InnovationRecord};
@@ -39,6 +40,8 @@ pub(crate) struct PendingFrame {
     pub(crate) seq: u64,
     /// Knee flexion rate from the two gyroscopes (segment z), rad/s.
     pub(crate) gyro_rate: Option<f64>,
+    /// Larger segment angular rate `max_i |omega_i|`, rad/s, where both gyros are recorded.
+    pub(crate) gyro_peak: Option<f64>,
 }
 
 /// Counters of the forward filter.
@@ -54,6 +57,8 @@ pub(crate) struct ForwardStats {
     pub(crate) gyro_updates: u64,
     /// Gyro knee-rate observations skipped by their gate.
     pub(crate) gyro_gated: u64,
+    /// Accelerometer updates skipped or down-weighted by the consistency guard.
+    pub(crate) guarded: u64,
 }
 
 /// The forward filter's state, covariance and the per-frame memory its updates need.
@@ -76,6 +81,10 @@ pub(crate) struct ForwardFilter {
     last_rate_phi: Option<(u64, StateVector)>,
     /// Latest frame time filtered in order.
     t_max: u64,
+    /// Weight of the accelerometer correction from the consistency of its observations.
+    guard: ConsistencyGuard,
+    /// The guard's model weight at the latest accelerometer step (the gyro rate update's).
+    model_weight: f64,
     stats: ForwardStats,
 }
 
@@ -132,6 +141,8 @@ impl ForwardFilter {
             lag: GyroLag::new(k.gyro_lag_initial_s, k.gyro_lag_max_s),
             last_rate_phi: None,
             t_max: 0,
+            guard: ConsistencyGuard::new(&k.guard),
+            model_weight: 1.0,
             stats: ForwardStats::default(),
         }
     }
@@ -178,7 +189,7 @@ impl ForwardFilter {
         accel: f64,
         rate_reading: Option<f64>,
     ) -> Filtered {
-        let base = c.base;
+        let mut base = c.base;
         let mut dt_q = 0.0;
         if !c.out_of_order {
             let dt = self
@@ -222,13 +233,15 @@ impl ForwardFilter {
             base.acc_shank_segment,
             c.out_of_order,
         ) {
-            innovation = Some(self.measurement_update(
+            let (rec, weight) = self.measurement_update(
                 &phi,
                 &Vector3::from(a),
                 &Vector3::from(b),
-                rate,
-                accel,
-            ));
+                (rate, accel),
+                (base.t_ns, c.gyro_peak),
+            );
+            innovation = Some(rec);
+            base.acc_weight = Some(weight);
         }
         let rate_phi = phi.map(|mut p| {
             p[0] = rate_reading.unwrap_or(p[0]);
@@ -272,11 +285,17 @@ impl ForwardFilter {
     }
 
     /// Scalar update with the gyro knee rate `w` (rad/s) observed as `h . x`; the covariance
-    /// update is the rank-one `P - P h h^T P / s` (optimal gain), symmetrised.
+    /// update is the rank-one `P - P h h^T P / s` (optimal gain), symmetrised. Its noise is
+    /// divided by the guard's model weight: the rate is projected with the accelerometers'
+    /// alignment, so where the guard finds that inconsistent the rate is no better.
     /// Returns the innovation after the update (`None`: not applied).
     fn gyro_update(&mut self, h: &StateVector, w: f64) -> Option<f64> {
+        if self.model_weight < self.guard.min_weight() {
+            self.stats.gyro_gated += 1;
+            return None;
+        }
         let ph = self.p * h;
-        let r = self.cfg.gyro_rate_sd_rad_s * self.cfg.gyro_rate_sd_rad_s;
+        let r = self.cfg.gyro_rate_sd_rad_s * self.cfg.gyro_rate_sd_rad_s / self.model_weight;
         let s = h.dot(&ph) + r;
         let innov = w - h.dot(&self.x);
         if !(s.is_finite() && s > 0.0 && innov.is_finite()) {
@@ -295,15 +314,18 @@ impl ForwardFilter {
     }
 
     /// The accelerometer update (Eq. 23 with the model's regressor): R grown by d and the
-    /// predicted rotational acceleration, the gates, and a Huber weight on the innovation.
+    /// predicted rotational acceleration, the gates, a Huber weight on the innovation and the
+    /// consistency guard's weight `w` (R / w; skipped below `min_weight`). `knee`: theta_g's
+    /// rate and acceleration; `frame`: the time and the larger segment gyro rate.
+    /// Returns the record and the weight the correction got (0 when skipped).
     fn measurement_update(
         &mut self,
         phi: &StateVector,
         eta1: &Vector3<f64>,
         eta2: &Vector3<f64>,
-        rate: f64,
-        accel: f64,
-    ) -> InnovationRecord {
+        (rate, accel): (f64, f64),
+        (t_ns, gyro_peak): (u64, Option<f64>),
+    ) -> (InnovationRecord, f64) {
         let k = &self.cfg;
         let theta_prior = phi.dot(&self.x);
         let b = r21(theta_prior * DEG) * eta1;
@@ -340,12 +362,23 @@ impl ForwardFilter {
             s.try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
         };
         let nis = inv(&s).map_or(f64::INFINITY, |si| (zeta.transpose() * si * zeta)[(0, 0)]);
+        let figures = self.guard.observe(&GuardInput {
+            t_ns,
+            nis,
+            zeta_z: zeta3.z,
+            dynamic_mps2: gdev,
+            gyro_rad_s: gyro_peak,
+        });
+        let weight = figures.weight;
+        self.model_weight = figures.model_weight;
         let gate = if d > k.norm_difference_gate_mps2 {
             Some(GateReason::NormDifference)
         } else if gdev > k.gravity_deviation_gate_mps2 || a_rot > k.max_rot_accel_mps2 {
             Some(GateReason::Gravity)
         } else if !nis.is_finite() {
             Some(GateReason::Nis)
+        } else if weight < self.guard.min_weight() {
+            Some(GateReason::Inconsistent)
         } else {
             None
         };
@@ -354,9 +387,15 @@ impl ForwardFilter {
             if m > k.huber {
                 // Huber weight w = huber / m on the whole innovation: same as R / w.
                 r = r_base * m / k.huber;
-                s = innov_cov(r);
                 self.stats.downweighted += 1;
             }
+            if weight < 1.0 {
+                r /= weight;
+            }
+            s = innov_cov(r);
+        }
+        if weight < 1.0 {
+            self.stats.guarded += 1;
         }
         let mut applied = false;
         if let (None, Some(s_inv)) = (gate, inv(&s)) {
@@ -372,7 +411,7 @@ impl ForwardFilter {
         } else {
             self.stats.gated += 1;
         }
-        InnovationRecord {
+        let rec = InnovationRecord {
             zeta: [zeta.x, zeta.y, zeta3.z],
             s: [[s[(0, 0)], s[(0, 1)]], [s[(1, 0)], s[(1, 1)]]],
             nis,
@@ -381,6 +420,7 @@ impl ForwardFilter {
             gate,
             norm_difference: d,
             gravity_deviation: gdev,
-        }
+        };
+        (rec, if applied { weight } else { 0.0 })
     }
 }

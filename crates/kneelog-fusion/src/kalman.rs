@@ -100,6 +100,8 @@ pub enum GateReason {
     Gravity,
     /// The normalised innovation squared exceeded the chi-square gate.
     Nis,
+    /// The consistency guard of `--method kneelog` gave the observation (almost) no weight.
+    Inconsistent,
 }
 
 /// What the measurement step saw and did at one frame (the /fusion/innovation record).

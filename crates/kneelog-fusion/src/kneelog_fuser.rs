@@ -51,6 +51,8 @@ pub struct KneelogStats {
     pub gyro_updates: u64,
     /// Gyro knee-rate observations skipped by their gate.
     pub gyro_gated: u64,
+    /// Accelerometer updates skipped or down-weighted by the consistency guard.
+    pub guarded: u64,
 }
 
 /// The local fits the method makes per frame, each keeping its own weights (reused while
@@ -138,6 +140,7 @@ impl KneelogFuser {
             max_buffered: self.max_buffered,
             gyro_updates: f.gyro_updates,
             gyro_gated: f.gyro_gated,
+            guarded: f.guarded,
         }
     }
 
@@ -203,6 +206,7 @@ impl KneelogFuser {
             direction: self.direction.direction(),
             seq: self.seq,
             gyro_rate,
+            gyro_peak: segment_rate_peak(f.gyro_thigh, f.gyro_shank),
         });
         if let Some((old, extremum)) = flip {
             if self.cfg.play_transition {
@@ -453,4 +457,12 @@ fn fit_around(
         n += 1;
     }
     fitter.fit(&pts[..n])
+}
+
+/// The larger of the two segments' angular rates, rad/s (a norm: no alignment needed), for
+/// the consistency guard; `None` unless both gyros are recorded and finite.
+fn segment_rate_peak(thigh: Option<[f64; 3]>, shank: Option<[f64; 3]>) -> Option<f64> {
+    let norm = |g: [f64; 3]| (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+    let m = norm(thigh?).max(norm(shank?));
+    m.is_finite().then_some(m)
 }

@@ -7,6 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::consistency::GuardParams;
 use crate::validate::{ParamsError, non_negative, positive, require};
 
 /// Settings of `--method kneelog` (`[kneelog]` in the parameter TOML).
@@ -109,6 +110,8 @@ pub struct KneelogParams {
     pub gyro_lag_initial_s: f64,
     /// Largest lag the estimate may reach, either sign, s.
     pub gyro_lag_max_s: f64,
+    /// The consistency guard's weight of the accelerometer correction (`[kneelog.guard]`).
+    pub guard: GuardParams,
 }
 
 impl Default for KneelogParams {
@@ -154,6 +157,7 @@ impl Default for KneelogParams {
             gyro_lag_estimate: true,
             gyro_lag_initial_s: 0.0,
             gyro_lag_max_s: 0.05,
+            guard: GuardParams::default(),
         }
     }
 }
@@ -161,6 +165,7 @@ impl Default for KneelogParams {
 impl KneelogParams {
     /// Checks ranges (called by `Params::validate`).
     pub fn validate(&self) -> Result<(), ParamsError> {
+        self.guard.validate()?;
         // The local fits hold at most 64 points (no allocation per frame).
         require(
             self.smooth_reading_half_frames <= 31,

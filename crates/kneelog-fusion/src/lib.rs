@@ -6,6 +6,7 @@
 
 pub mod alignment;
 pub mod baselines;
+pub mod consistency;
 pub mod detect;
 pub mod forward;
 pub mod frame;
@@ -28,6 +29,7 @@ pub mod smoother;
 pub mod validate;
 
 pub use alignment::{AlignmentError, AlignmentResult, Segment, SegmentAlignment};
+pub use consistency::{ConsistencyGuard, GuardParams};
 pub use detect::{CalibrationChoice, DetectParams, DetectedWindow, Detector, WindowKind};
 pub use goniometer::{CalibrationError, Coefficients, TwoPointCalibration};
 pub use health::{HealthFigures, HealthMonitor, HealthReport};

@@ -125,6 +125,9 @@ pub struct FusedFrame {
     pub calibration: CalibrationState,
     /// The measurement step, when both accelerations were present.
     pub innovation: Option<InnovationRecord>,
+    /// Weight (0..1) of the accelerometer correction of `--method kneelog` (`consistency`);
+    /// `None` without an accelerometer step or with the paper's filter.
+    pub acc_weight: Option<f64>,
     /// A completed health window, when this frame closed one.
     pub health: Option<HealthReport>,
     /// Thigh acceleration in the segment frame, m/s^2.
@@ -336,6 +339,7 @@ impl Fuser {
             theta_gyro_deg: theta_gyro,
             calibration: self.kf.state(),
             innovation,
+            acc_weight: None,
             health,
             acc_thigh_segment: e1.map(|v| [v.x, v.y, v.z]),
             acc_shank_segment: e2.map(|v| [v.x, v.y, v.z]),

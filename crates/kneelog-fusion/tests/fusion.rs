@@ -3,6 +3,7 @@
 
 mod alignment;
 mod common;
+mod consistency;
 mod filter;
 mod gyro_rate;
 mod method;

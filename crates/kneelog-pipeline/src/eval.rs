@@ -71,6 +71,13 @@ pub struct SessionTrial {
     /// (least-squares c1, c2 of theta_r on dR): what the paper's model could reach at best
     /// with (c1, c2) fixed over the trial; hysteresis and creep of the textile sensor set it.
     pub constant_calibration_floor: Option<f64>,
+    /// Mean weight (0..1) of the accelerometer correction over the trial's frames that have
+    /// one (`/fusion/frames` `acc_weight`); `None` without any (the paper's method, older
+    /// files).
+    pub acc_weight_mean: Option<f64>,
+    /// Fraction of those frames with a weight below 0.5: how much of the trial the fusion
+    /// did not trust the accelerometers.
+    pub acc_weight_low_fraction: Option<f64>,
 }
 
 /// Running sums of a least-squares line y = c1 x + c2 (for the constant-calibration floor).
@@ -206,6 +213,7 @@ struct Row {
     gyro: Option<f64>,
     truth: Option<f64>,
     delta_r: Option<f64>,
+    weight: Option<f64>,
 }
 
 impl Row {
@@ -219,6 +227,7 @@ impl Row {
             gyro: finite(r.theta_gyro_deg),
             truth: None,
             delta_r: None,
+            weight: finite(r.acc_weight),
         }
     }
 }
@@ -264,6 +273,8 @@ struct TrialSums {
     frames: Vec<u64>,
     acc_missing: Vec<u64>,
     floors: Vec<LineFit>,
+    /// (frames with a weight, their sum, those below 0.5) per trial.
+    weights: Vec<(u64, f64, u64)>,
 }
 
 impl TrialSums {
@@ -276,6 +287,7 @@ impl TrialSums {
             frames: vec![0; n],
             acc_missing: vec![0; n],
             floors: vec![LineFit::default(); n],
+            weights: vec![(0, 0.0, 0); n],
         }
     }
 
@@ -290,6 +302,12 @@ impl TrialSums {
         }
         if let (Some(dr), Some(r)) = (row.delta_r, row.r) {
             self.floors[w].add(dr, r);
+        }
+        if let Some(x) = row.weight {
+            let s = &mut self.weights[w];
+            s.0 += 1;
+            s.1 += x;
+            s.2 += u64::from(x < 0.5);
         }
         if let Some(r) = row.r {
             self.vs_ref[w].add(row, r);
@@ -310,9 +328,21 @@ impl TrialSums {
                 frames: self.frames[i],
                 acc_missing: self.acc_missing[i],
                 constant_calibration_floor: self.floors[i].rms_residual(),
+                acc_weight_mean: weight_mean(self.weights[i]),
+                acc_weight_low_fraction: weight_low_fraction(self.weights[i]),
             })
             .collect()
     }
+}
+
+/// Mean of a trial's weights, from (count, sum, count below 0.5).
+fn weight_mean((n, sum, _): (u64, f64, u64)) -> Option<f64> {
+    (n > 0).then(|| sum / n as f64)
+}
+
+/// Fraction of a trial's weights below 0.5, from (count, sum, count below 0.5).
+fn weight_low_fraction((n, _, low): (u64, f64, u64)) -> Option<f64> {
+    (n > 0).then(|| low as f64 / n as f64)
 }
 
 /// Joins `/fusion/frames` with the truth and goniometer channels by frame time and adds
@@ -490,6 +520,11 @@ pub struct TrialSummary {
     pub paper: Option<Rmse>,
     /// Mean over subjects of the constant-calibration floor (see [`SessionTrial`]).
     pub constant_calibration_floor: Option<f64>,
+    /// Mean over subjects of the accelerometer correction's mean weight (see
+    /// [`SessionTrial`]).
+    pub acc_weight_mean: Option<f64>,
+    /// Mean over subjects of the fraction of frames weighted below 0.5.
+    pub acc_weight_low_fraction: Option<f64>,
     /// Per-subject figures against the primary target.
     pub per_subject: Vec<PerSubject>,
 }
@@ -595,8 +630,14 @@ pub fn summarise(sessions: Vec<SessionEval>, against: Against) -> Report {
             .iter()
             .filter_map(|(_, t)| t.constant_calibration_floor)
             .collect();
+        let of = |f: fn(&SessionTrial) -> Option<f64>| {
+            let v: Vec<f64> = rows.iter().filter_map(|(_, t)| f(t)).collect();
+            mean_of(&v)
+        };
         trials.push(TrialSummary {
             constant_calibration_floor: mean_of(&floor),
+            acc_weight_mean: of(|t| t.acc_weight_mean),
+            acc_weight_low_fraction: of(|t| t.acc_weight_low_fraction),
             per_subject: rows
                 .iter()
                 .map(|(s, t)| PerSubject {

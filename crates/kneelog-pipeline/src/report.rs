@@ -24,6 +24,9 @@ pub const DEFAULT_MAX_TILT_DEG: f64 = 2.0;
 pub const DEFAULT_MAX_GATED_PERCENT: f64 = 50.0;
 /// Default [`ReportOptions::max_rmse_deg`].
 pub const DEFAULT_MAX_RMSE_DEG: f64 = 5.0;
+/// Share of a trial's frames whose accelerometer weight is below 0.5 above which the report
+/// warns that the fusion did not trust the accelerometers there, percent.
+pub const MAX_UNTRUSTED_PERCENT: f64 = 25.0;
 
 /// Swing peaks of theta_hy above this count as strides, degrees.
 pub const STRIDE_PEAK_DEG: f64 = 40.0;
@@ -368,6 +371,10 @@ pub struct TrialFigures {
     pub cadence: Option<f64>,
     /// Measurement updates gated, percent of innovations in the trial.
     pub gated_percent: Option<f64>,
+    /// Mean weight (0..1) of the accelerometer correction (`--method kneelog`).
+    pub acc_weight_mean: Option<f64>,
+    /// Frames with an accelerometer weight below 0.5, percent of those with a weight.
+    pub untrusted_percent: Option<f64>,
     /// Largest health-monitor tilt in the trial, degrees.
     pub max_tilt_deg: Option<f64>,
 }
@@ -384,6 +391,8 @@ pub struct Trial {
     /// theta_hy, theta_r, theta_g, theta_acc (indices [`HY`], [`R`], [`G`], [`ACC`]) from
     /// the trial's start.
     pub series: [MinMaxSeries; 4],
+    /// The accelerometer correction's weight (0..1) from the trial's start.
+    pub weight: MinMaxSeries,
 }
 
 /// Something the reader of the report should know, in the order the report found it.
@@ -461,6 +470,14 @@ pub enum Warning {
         /// Trial name.
         trial: String,
         /// Gated share, percent.
+        percent: f64,
+    },
+    /// More than [`MAX_UNTRUSTED_PERCENT`] of a trial's frames have an accelerometer weight
+    /// below 0.5: theta_hy there is mostly the goniometer's.
+    Untrusted {
+        /// Trial name.
+        trial: String,
+        /// Share of frames weighted below 0.5, percent.
         percent: f64,
     },
     /// A trial holds no fused frames.
@@ -612,6 +629,9 @@ struct TrialAcc {
     start_ns: u64,
     end_ns: u64,
     series: [MinMaxSeries; 4],
+    weight: MinMaxSeries,
+    /// (frames with a weight, their sum, those below 0.5).
+    weights: (u64, f64, u64),
     hy: Extent,
     r: Extent,
     frames: u64,
@@ -649,6 +669,8 @@ fn trial_windows(reader: &SessionReader, period_ns: u64) -> Result<(Vec<TrialAcc
                         start_ns: s,
                         end_ns: e.t_ns,
                         series: [mk(), mk(), mk(), mk()],
+                        weight: mk(),
+                        weights: (0, 0.0, 0),
                         hy: Extent::default(),
                         r: Extent::default(),
                         frames: 0,
@@ -766,6 +788,12 @@ impl Pass {
             if r.zeta[0].is_finite() {
                 tr.updates += 1;
                 tr.gated += u64::from(r.gated);
+            }
+            if r.acc_weight.is_finite() {
+                tr.weight.push(r.t_ns, r.acc_weight);
+                tr.weights.0 += 1;
+                tr.weights.1 += r.acc_weight;
+                tr.weights.2 += u64::from(r.acc_weight < 0.5);
             }
             if r.theta_r_deg.is_finite() {
                 tr.r.add(r.theta_r_deg);
@@ -960,6 +988,17 @@ fn finish_trials(
                 percent: g,
             });
         }
+        let (nw, sum_w, low_w) = tr.weights;
+        let acc_weight_mean = (nw > 0).then(|| sum_w / nw as f64);
+        let untrusted_percent = (nw > 0).then(|| 100.0 * low_w as f64 / nw as f64);
+        if let Some(u) = untrusted_percent
+            && u > MAX_UNTRUSTED_PERCENT
+        {
+            warnings.push(Warning::Untrusted {
+                trial: tr.name.clone(),
+                percent: u,
+            });
+        }
         if tr.frames == 0 {
             warnings.push(Warning::EmptyTrial(tr.name.clone()));
         } else if tr.acc_missing * 10 > tr.frames {
@@ -994,9 +1033,12 @@ fn finish_trials(
                 strides,
                 stride_s: found.and_then(|s| s.mean_stride_s),
                 gated_percent,
+                acc_weight_mean,
+                untrusted_percent,
                 max_tilt_deg: tr.max_tilt,
             },
             series: tr.series,
+            weight: tr.weight,
         });
     }
     out

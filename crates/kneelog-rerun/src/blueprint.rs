@@ -140,6 +140,10 @@ fn alignment() -> Horizontal {
             .with_origin("/innovation")
             .with_contents([exact(paths::NIS), exact(paths::GATED)])
             .into(),
+        TimeSeriesView::new("Accelerometer weight (0..1: trust in the correction)")
+            .with_origin("/innovation")
+            .with_contents([exact(paths::ACC_WEIGHT)])
+            .into(),
         TimeSeriesView::new("Misalignment (RMS z / g) and tilt (deg)")
             .with_origin("/misalignment")
             .into(),

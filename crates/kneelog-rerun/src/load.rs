@@ -232,6 +232,9 @@ fn apply(
                     row[ic::R_USED] = r.r_used;
                     d.innovation.push(rt, st, &row)?;
                 }
+                if r.acc_weight.is_finite() {
+                    d.acc_weight.push(rt, st, &[r.acc_weight])?;
+                }
                 if r.theta_hy_deg.is_finite()
                     && let Some(q) = crate::model::quat_from_wxyz(&r.thigh_q)
                 {

@@ -76,6 +76,8 @@ pub mod paths {
     pub const GATED: &str = "innovation/gated";
     /// | ||eta2|| - ||eta1|| |.
     pub const NORM_DIFFERENCE: &str = "innovation/norm_difference";
+    /// Weight (0..1) of the accelerometer correction.
+    pub const ACC_WEIGHT: &str = "innovation/acc_weight";
     /// Misalignment health figure.
     pub const MISALIGNMENT: &str = "misalignment/value";
     /// Misalignment tilt, degrees.
@@ -149,6 +151,7 @@ pub mod series {
                 &[[255, 99, 71], [135, 206, 250]],
             ),
             paths::NIS => (&["NIS"], &[[186, 85, 211]]),
+            paths::ACC_WEIGHT => (&["accelerometer weight (0..1)"], &[[46, 139, 87]]),
             paths::NORM_DIFFERENCE => (&["| ‖η2‖ − ‖η1‖ | (m/s²)"], &[[160, 160, 160]]),
             paths::MISALIGNMENT => (&["misalignment (RMS z / g)"], &[[255, 165, 0]]),
             paths::MISALIGNMENT_TILT => (&["tilt off knee axis (deg)"], &[[255, 105, 180]]),
@@ -743,6 +746,13 @@ fn log_time_series(
         &[ic::NORM_DIFFERENCE],
     )?;
     log_gated(rec, data, sum)?;
+    send_series(
+        rec,
+        sum,
+        paths::ACC_WEIGHT,
+        &red.series(&data.acc_weight),
+        &[0],
+    )?;
     let mis = red.series(&data.misalignment);
     send_series(rec, sum, paths::MISALIGNMENT, &mis, &[0])?;
     send_series(rec, sum, paths::MISALIGNMENT_TILT, &mis, &[1])?;

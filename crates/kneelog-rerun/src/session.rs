@@ -344,6 +344,9 @@ pub struct SessionData {
     pub calibration: Series,
     /// `/fusion/frames` innovation columns: zeta_x, zeta_y, zeta_z, nis, gated (0/1), norm_difference, r_used.
     pub innovation: Series,
+    /// `/fusion/frames` acc_weight: the accelerometer correction's weight (0..1), where
+    /// the fusion recorded one.
+    pub acc_weight: Series,
     /// `/fusion/misalignment`: value, tilt_deg.
     pub misalignment: Series,
     /// `/fusion/frames` thigh_q*: thigh orientation (w, x, y, z), segment to world.
@@ -392,6 +395,7 @@ impl SessionData {
             theta_r: Series::new(1),
             calibration: Series::new(2),
             innovation: Series::new(innovation_col::WIDTH),
+            acc_weight: Series::new(1),
             misalignment: Series::new(2),
             thigh_segment: Series::new(4),
             shank_segment: Series::new(4),

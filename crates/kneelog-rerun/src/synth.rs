@@ -102,6 +102,9 @@ pub fn session(o: &SynthOptions) -> SessionData {
             row[ic::NORM_DIFFERENCE] = 0.1 * (1.1 * t).sin().abs();
             row[ic::R_USED] = 0.01;
             ok(d.innovation.push(ts, tsen, &row));
+            // Untrusted for a second around each gated update.
+            let w = if i % 250 < 50 { 0.2 } else { 1.0 };
+            ok(d.acc_weight.push(ts, tsen, &[w]));
             if i % (o.rate_hz as i64).max(1) == 0 {
                 ok(d.misalignment
                     .push(ts, tsen, &[0.01 + 0.002 * t.sqrt(), 0.5]));

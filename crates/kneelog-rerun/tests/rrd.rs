@@ -58,6 +58,7 @@ fn fused_session_entities_and_rows() {
         paths::C2,
         paths::ZETA,
         paths::NIS,
+        paths::ACC_WEIGHT,
         paths::NORM_DIFFERENCE,
         paths::DELTA_R,
         paths::RAW_THIGH_ACCEL,

@@ -38,6 +38,8 @@ pub struct FusedRow {
     pub gated: bool,
     /// Thigh segment-to-world quaternion `[w, x, y, z]`.
     pub thigh_q: [f64; 4],
+    /// Weight (0..1) of the accelerometer correction.
+    pub acc_weight: f64,
 }
 
 impl Default for FusedRow {
@@ -60,6 +62,7 @@ impl Default for FusedRow {
             norm_difference: n,
             gated: false,
             thigh_q: [n; 4],
+            acc_weight: n,
         }
     }
 }
@@ -148,6 +151,7 @@ impl FusedFrames {
         self.thigh_qx.push(r.thigh_q[1]);
         self.thigh_qy.push(r.thigh_q[2]);
         self.thigh_qz.push(r.thigh_q[3]);
+        self.acc_weight.push(r.acc_weight);
     }
 
     /// Empties the block, keeping its allocations for the next one.
@@ -178,14 +182,26 @@ impl FusedFrames {
         self.thigh_qx.clear();
         self.thigh_qy.clear();
         self.thigh_qz.clear();
+        self.acc_weight.clear();
     }
 
     /// Checks that every column has one entry per frame (a producer's bug or a damaged
     /// message otherwise; readers refuse such a block rather than misalign its columns).
+    /// `acc_weight` may also be empty: blocks written before it existed.
     pub fn check(&self) -> Result<(), RaggedBlock> {
         let frames = self.t_ns.len();
+        let optional = [("acc_weight", self.acc_weight.len())];
         for (column, len) in columns!(self, len) {
             if len != frames {
+                return Err(RaggedBlock {
+                    column,
+                    len,
+                    frames,
+                });
+            }
+        }
+        for (column, len) in optional {
+            if len != frames && len != 0 {
                 return Err(RaggedBlock {
                     column,
                     len,
@@ -221,6 +237,7 @@ impl FusedFrames {
                 self.thigh_qy[i],
                 self.thigh_qz[i],
             ],
+            acc_weight: self.acc_weight.get(i).copied().unwrap_or(f64::NAN),
         }))
     }
 }
@@ -247,6 +264,7 @@ mod tests {
             zeta: [x, -x, 0.25],
             gated: i.is_multiple_of(3),
             thigh_q: [1.0, 0.0, 0.0, 0.0],
+            acc_weight: 1.0 / (1.0 + x),
             ..FusedRow::default()
         }
     }
@@ -268,6 +286,24 @@ mod tests {
         }
         b.clear();
         assert!(b.is_empty() && b.timestamp.is_none() && b.check().is_ok());
+    }
+
+    #[test]
+    fn a_block_without_acc_weight_reads_as_nan_weights() {
+        let mut b = FusedFrames::default();
+        b.push(&row(0));
+        b.push(&row(1));
+        // A block written before the column existed.
+        b.acc_weight.clear();
+        let back = FusedFrames::decode(b.encode_to_vec().as_slice()).expect("decodes");
+        let rows: Vec<FusedRow> = back
+            .rows()
+            .expect("an absent column is not ragged")
+            .collect();
+        assert!(rows.iter().all(|r| r.acc_weight.is_nan()));
+        assert_eq!(rows[1].theta_hy_deg, 1.0);
+        b.acc_weight.push(0.5);
+        assert_eq!(b.check().expect_err("one of two").column, "acc_weight");
     }
 
     #[test]

@@ -138,6 +138,7 @@ impl DerivedWriter {
             c1: c.c1,
             c2: c.c2,
             p: [c.p[0][0], c.p[0][1], c.p[1][1]],
+            acc_weight: out.acc_weight.unwrap_or(nan),
             ..schema::FusedRow::default()
         };
         if let Some(i) = &out.innovation {

@@ -113,6 +113,24 @@ pub fn render_table(r: &Report) -> String {
         s,
         "\n  (floor: best constant c1, c2 per trial against the reference, the limit of Eq. 3)"
     );
+    if r.trials.iter().any(|t| t.acc_weight_mean.is_some()) {
+        let _ = write!(s, "{:<18}", "acc weight (mean)");
+        for t in &r.trials {
+            let _ = write!(s, " {:>12}", cell(t.acc_weight_mean));
+        }
+        let _ = write!(s, "\n{:<18}", "  weight < 0.5 (%)");
+        for t in &r.trials {
+            let _ = write!(
+                s,
+                " {:>12}",
+                cell(t.acc_weight_low_fraction.map(|f| 100.0 * f))
+            );
+        }
+        let _ = writeln!(
+            s,
+            "\n  (acc weight: the consistency guard's trust in the accelerometer correction, 0..1)"
+        );
+    }
     // What fuse flagged comes first: the figures above rest on it.
     for sess in r.sessions.iter().filter(|x| x.quality.is_some()) {
         let _ = writeln!(

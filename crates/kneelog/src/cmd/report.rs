@@ -376,6 +376,10 @@ fn warning_html(w: &Warning) -> String {
             "Trial <b>{}</b>: {percent:.0}% of accelerometer updates were gated (impacts or sensor disagreement); θhy there relies on the goniometer calibration.",
             esc(trial)
         ),
+        Warning::Untrusted { trial, percent } => format!(
+            "Trial <b>{}</b>: in {percent:.0}% of its frames the fusion gave the accelerometer correction a weight below 0.5 (the accelerometers disagreed with the knee's hinge model: impacts, a wrong alignment or a moved sensor); θhy there is mostly the goniometer's.",
+            esc(trial)
+        ),
         Warning::EmptyTrial(trial) => {
             format!("Trial <b>{}</b> holds no fused frames.", esc(trial))
         }
@@ -435,7 +439,7 @@ fn summary_section(h: &mut String, data: &ReportData) {
     if has_truth {
         h.push_str("<th rowspan=\"2\">θhy RMSE vs<br>truth (deg)</th>");
     }
-    h.push_str("<th rowspan=\"2\">Gated<br>updates (%)</th><th rowspan=\"2\">Max health<br>tilt (deg)</th></tr>\n<tr><th>θhy</th><th>θg</th><th>θacc</th></tr>\n");
+    h.push_str("<th rowspan=\"2\">Gated<br>updates (%)</th><th rowspan=\"2\">Accel.<br>weight</th><th rowspan=\"2\">Weight<br>&lt; 0.5 (%)</th><th rowspan=\"2\">Max health<br>tilt (deg)</th></tr>\n<tr><th>θhy</th><th>θg</th><th>θacc</th></tr>\n");
     for f in data.trials.iter().map(|t| &t.figures) {
         let e = data.eval_of(&f.name);
         let _ = write!(
@@ -468,14 +472,16 @@ fn summary_section(h: &mut String, data: &ReportData) {
         }
         let _ = writeln!(
             h,
-            "<td>{}</td><td>{}</td></tr>",
+            "<td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             f1(f.gated_percent),
+            f2(f.acc_weight_mean),
+            f1(f.untrusted_percent),
             f2(f.max_tilt_deg)
         );
     }
     let _ = writeln!(
         h,
-        "</table>\n<div class=\"note\">Range of motion = peak &minus; minimum of the fused angle θhy. Strides = swing peaks of θhy above {STRIDE_PEAK_DEG:.0}° separated by more than {:.1} s (walking trials only); cadence = 2 &times; strides / trial duration &times; 60 steps/min (it includes the standing start and end of the trial, so it reads a few percent below the walking cadence 120 / stride time); stride time = mean interval between consecutive swing peaks. RMSE = root mean square difference from the reference angle θr of the reference IMUs (paper Eq. 28, corrected). Gated updates: accelerometer corrections skipped because the two accelerometers disagreed (impacts).</div></section>",
+        "</table>\n<div class=\"note\">Range of motion = peak &minus; minimum of the fused angle θhy. Strides = swing peaks of θhy above {STRIDE_PEAK_DEG:.0}° separated by more than {:.1} s (walking trials only); cadence = 2 &times; strides / trial duration &times; 60 steps/min (it includes the standing start and end of the trial, so it reads a few percent below the walking cadence 120 / stride time); stride time = mean interval between consecutive swing peaks. RMSE = root mean square difference from the reference angle θr of the reference IMUs (paper Eq. 28, corrected). Gated updates: accelerometer corrections skipped because the two accelerometers disagreed (impacts). Accel. weight: the mean trust (0..1) the fusion gave the accelerometer correction, from the consistency of the accelerometers with the knee's hinge model; weight &lt; 0.5: the share of frames where θhy rests mostly on the goniometer.</div></section>",
         STRIDE_MIN_SEPARATION_NS as f64 * 1e-9
     );
 }

@@ -1,0 +1,103 @@
+//! End to end: a wrong alignment (the calibration windows pointed at the wrong motion) must
+//! not make the fused angle worse than the goniometer: the consistency guard of `--method
+//! kneelog` stops trusting the accelerometers, `/fusion/frames` records its weight and
+//! `eval` reads it back.
+
+use std::path::Path;
+
+use kneelog_tests::kneelog_ok;
+
+fn p(path: &Path) -> &str {
+    path.to_str().expect("utf-8 path")
+}
+
+/// Per trial (name, hy, g, mean weight, fraction below 0.5) from `eval --json`.
+fn trials(fused: &Path) -> Vec<(String, f64, f64, f64, f64)> {
+    let v: serde_json::Value =
+        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(fused)])).expect("eval json");
+    v["trials"]
+        .as_array()
+        .expect("trials")
+        .iter()
+        .map(|t| {
+            let f = |k: &str| t[k].as_f64().unwrap_or(f64::NAN);
+            (
+                t["name"].as_str().expect("name").to_string(),
+                t["rmse"]["hy"].as_f64().expect("hy"),
+                t["rmse"]["g"].as_f64().expect("g"),
+                f("acc_weight_mean"),
+                f("acc_weight_low_fraction"),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_wrong_alignment_falls_back_on_the_goniometer_and_the_weight_says_so() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("tug.raw.mcap");
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "tug",
+        "--subject",
+        "2",
+        "-o",
+        p(&raw),
+    ]);
+    // Its own windows: the accelerometers are trusted.
+    let good = dir.path().join("good.mcap");
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&good)]);
+    for (name, hy, g, w, low) in trials(&good) {
+        assert!(hy < g, "{name}: hy {hy:.2} vs g {g:.2}");
+        assert!(
+            w > 0.7 && low < 0.3,
+            "{name}: weight {w:.2}, {low:.2} below 0.5"
+        );
+    }
+    // The static window in a walk, the flexions over a stand and a sit: a wrong alignment.
+    let args = |out: &Path| -> Vec<String> {
+        [
+            "fuse",
+            p(&raw),
+            "-o",
+            p(out),
+            "--static-window",
+            "20..21",
+            "--flexion-window",
+            "40..60",
+            "--force",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let bad = dir.path().join("bad.mcap");
+    let a = args(&bad);
+    kneelog_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let t = trials(&bad);
+    assert_eq!(t.len(), 9);
+    for (name, hy, g, w, low) in &t {
+        // Measured at most -0.01 (65 deg worse without the guard).
+        assert!(*hy <= g + 0.1, "{name}: hy {hy:.2} vs g {g:.2}");
+        assert!(
+            *w < 0.1 && *low > 0.9,
+            "{name}: weight {w:.2}, {low:.2} below 0.5"
+        );
+    }
+    let text = kneelog_ok(&["eval", p(&bad)]);
+    assert!(text.contains("acc weight (mean)"), "{text}");
+    // The same without the guard: the case needs it.
+    let params = dir.path().join("noguard.toml");
+    std::fs::write(&params, "[kneelog.guard]\nenabled = false\n").expect("params");
+    let off = dir.path().join("off.mcap");
+    let mut a = args(&off);
+    a.extend(["--params".to_string(), p(&params).to_string()]);
+    kneelog_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let worst = trials(&off)
+        .iter()
+        .map(|(_, hy, g, _, _)| hy - g)
+        .fold(f64::MIN, f64::max);
+    assert!(worst > 10.0, "unguarded worst hy - g {worst:.2}");
+}
