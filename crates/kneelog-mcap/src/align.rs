@@ -1,4 +1,5 @@
-//! Streaming alignment of every input stream onto the goniometer clock.
+//! Streaming alignment of every input stream onto the goniometer clock (or, for a session
+//! without a goniometer, the thigh accelerometer's: [`Clock`]).
 //!
 //! Repair rules (docs/format.md, "Alignment"): per stream, a sample whose time equals the
 //! previous accepted one is a duplicate and is dropped; one earlier than it is out of order
@@ -40,13 +41,25 @@ impl AlignOptions {
     }
 }
 
-/// One aligned frame at a goniometer timestamp.
+/// Which stream's samples the frames are made at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Clock {
+    /// One frame per goniometer sample (the fusion's clock).
+    #[default]
+    Goniometer,
+    /// One frame per thigh accelerometer sample, for sessions without a goniometer (the
+    /// IMU-only path); a goniometer, if any, is interpolated like the other streams.
+    ThighImu,
+}
+
+/// One aligned frame at a sample time of the clock stream.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Frame {
-    /// Goniometer time, ns.
+    /// Time of the clock stream's sample, ns.
     pub t_ns: u64,
-    /// Goniometer resistance difference, ohm.
-    pub delta_r: f64,
+    /// Goniometer resistance difference, ohm (`None` only on the [`Clock::ThighImu`] clock,
+    /// where no goniometer sample brackets the frame).
+    pub delta_r: Option<f64>,
     /// Thigh specific force, m/s^2.
     pub thigh_acc: Option<[f64; 3]>,
     /// Shank specific force, m/s^2.
@@ -80,7 +93,7 @@ pub struct StreamReport {
     pub gaps: u64,
     /// Longest interval between accepted samples, ns.
     pub max_interval_ns: u64,
-    /// Frames in which this stream had no value (always 0 for the goniometer).
+    /// Frames in which this stream had no value (always 0 for the clock stream).
     pub missing_in_frames: u64,
 }
 
@@ -109,6 +122,7 @@ const NAMES: [&str; N_STREAMS] = [
     "truth",
 ];
 const GON: usize = 0;
+const THIGH_ACC: usize = 1;
 const Q_STREAMS: [usize; 2] = [5, 6];
 
 #[derive(Default)]
@@ -122,6 +136,7 @@ struct Stream {
 /// `max_gap_ns` of data).
 pub struct Aligner {
     opts: AlignOptions,
+    clock: Clock,
     streams: [Stream; N_STREAMS],
     pending: VecDeque<(u64, f64)>,
     latest_ns: u64,
@@ -130,10 +145,16 @@ pub struct Aligner {
 }
 
 impl Aligner {
-    /// A new aligner.
+    /// A new aligner on the goniometer clock.
     pub fn new(opts: AlignOptions) -> Self {
+        Self::with_clock(opts, Clock::Goniometer)
+    }
+
+    /// A new aligner whose frames are made at the samples of `clock`.
+    pub fn with_clock(opts: AlignOptions, clock: Clock) -> Self {
         Self {
             opts,
+            clock,
             streams: Default::default(),
             pending: VecDeque::new(),
             latest_ns: 0,
@@ -192,10 +213,16 @@ impl Aligner {
         }
         st.last_t = Some(t);
         st.report.accepted += 1;
-        if idx == GON {
-            self.pending.push_back((t, v[0]));
-        } else {
-            st.samples.push_back((t, v));
+        match self.clock {
+            Clock::Goniometer if idx == GON => self.pending.push_back((t, v[0])),
+            Clock::Goniometer => st.samples.push_back((t, v)),
+            Clock::ThighImu => {
+                // The thigh sample is both the frame's time and its (exact) value.
+                if idx == THIGH_ACC {
+                    self.pending.push_back((t, f64::NAN));
+                }
+                st.samples.push_back((t, v));
+            }
         }
         self.latest_ns = self.latest_ns.max(t);
         self.drain(false, out);
@@ -220,13 +247,18 @@ impl Aligner {
     }
 
     fn drain(&mut self, last: bool, out: &mut impl FnMut(Frame)) {
-        while let Some(&(t, delta_r)) = self.pending.front() {
+        // On the goniometer clock its samples go to `pending`, never to a stream buffer.
+        let first = match self.clock {
+            Clock::Goniometer => 1,
+            Clock::ThighImu => 0,
+        };
+        while let Some(&(t, gon_value)) = self.pending.front() {
             // Input is in time order, so once any stream is past t + max_gap, a stream that
             // has nothing at or after t can only get a bracket wider than max_gap.
             let horizon_passed = self.latest_ns > t.saturating_add(self.opts.max_gap_ns);
             let ready = last
                 || horizon_passed
-                || self.streams[1..]
+                || self.streams[first..]
                     .iter()
                     .all(|s| s.samples.back().is_some_and(|(ts, _)| *ts >= t));
             if !ready {
@@ -234,7 +266,7 @@ impl Aligner {
             }
             self.pending.pop_front();
             let mut vals: [Option<[f64; 4]>; N_STREAMS] = [None; N_STREAMS];
-            for (i, st) in self.streams.iter_mut().enumerate().skip(1) {
+            for (i, st) in self.streams.iter_mut().enumerate().skip(first) {
                 vals[i] = interpolate(&st.samples, t, self.opts.max_gap_ns, Q_STREAMS.contains(&i));
                 if vals[i].is_none() {
                     st.report.missing_in_frames += 1;
@@ -245,6 +277,10 @@ impl Aligner {
                 }
             }
             let v3 = |v: Option<[f64; 4]>| v.map(|a| [a[0], a[1], a[2]]);
+            let delta_r = match self.clock {
+                Clock::Goniometer => Some(gon_value),
+                Clock::ThighImu => vals[GON].map(|a| a[0]),
+            };
             self.frames += 1;
             out(Frame {
                 t_ns: t,
@@ -418,8 +454,57 @@ mod tests {
         assert_eq!(r.streams["thigh_acc"].non_finite, 1);
         assert_eq!(
             f.iter().map(|f| f.delta_r).collect::<Vec<_>>(),
-            vec![1.0, 3.0]
+            vec![Some(1.0), Some(3.0)]
         );
+    }
+
+    #[test]
+    fn imu_clock_makes_a_frame_per_thigh_sample_without_a_goniometer() {
+        let ms = 1_000_000;
+        let mut s = Vec::new();
+        for i in 0..20u64 {
+            s.push(acc(Segment::Thigh, i * 5 * ms, i as f64));
+            // The shank runs 2 ms behind: interpolated onto the thigh's times.
+            s.push(acc(Segment::Shank, i * 5 * ms + 2 * ms, 10.0 * i as f64));
+        }
+        let mut a = Aligner::with_clock(AlignOptions::for_rate_hz(200.0), Clock::ThighImu);
+        let mut f = Vec::new();
+        for x in s.clone() {
+            a.push(x, &mut |fr| f.push(fr));
+        }
+        a.finish(&mut |fr| f.push(fr));
+        assert_eq!(f.len(), 20, "one frame per thigh sample");
+        assert!(f.iter().all(|fr| fr.delta_r.is_none()));
+        assert_eq!(f[3].t_ns, 15 * ms);
+        assert_eq!(f[3].thigh_acc, Some([3.0, 6.0, -3.0]));
+        // Shank at 12 and 17 ms holds 20 and 30: 15 ms is 3/5 of the way.
+        let sh = f[3].shank_acc.expect("bracketed");
+        assert!((sh[0] - 26.0).abs() < 1e-9, "{}", sh[0]);
+        assert_eq!(f[0].shank_acc, None, "nothing before 2 ms");
+        let r = a.report();
+        assert_eq!(r.streams["thigh_acc"].missing_in_frames, 0);
+        assert_eq!(r.streams["goniometer"].missing_in_frames, 20);
+        // The goniometer clock makes no frame at all from the same samples.
+        let (g, _) = run(s, AlignOptions::default());
+        assert!(g.is_empty());
+    }
+
+    #[test]
+    fn imu_clock_interpolates_a_goniometer_that_is_there() {
+        let ms = 1_000_000;
+        let s = vec![
+            gon(0, 0.0),
+            acc(Segment::Thigh, 5 * ms, 1.0),
+            gon(10 * ms, 4.0),
+        ];
+        let mut a = Aligner::with_clock(AlignOptions::default(), Clock::ThighImu);
+        let mut f = Vec::new();
+        for x in s {
+            a.push(x, &mut |fr| f.push(fr));
+        }
+        a.finish(&mut |fr| f.push(fr));
+        assert_eq!(f.len(), 1);
+        assert_eq!(f[0].delta_r, Some(2.0));
     }
 
     #[test]

@@ -31,7 +31,7 @@ pub mod records;
 pub mod recover;
 pub mod scan;
 
-pub use align::{AlignOptions, AlignReport, Aligner, Frame, StreamReport};
+pub use align::{AlignOptions, AlignReport, Aligner, Clock, Frame, StreamReport};
 pub use bgfile::BackgroundFile;
 pub use channel::ChannelSpec;
 pub use error::{Error, Result};

@@ -773,7 +773,7 @@ fn nan_and_non_monotonic_samples_are_dropped_and_counted_by_the_aligner() {
     assert_eq!(rep.streams["thigh_acc"].non_finite, 1);
     assert_eq!(rep.streams["thigh_acc"].duplicates, 1);
     assert_eq!(frames.len(), 99);
-    assert!(frames.iter().all(|f| f.delta_r.is_finite()));
+    assert!(frames.iter().all(|f| f.delta_r.is_some_and(f64::is_finite)));
     // Bracketing acc samples are <= 30 ms apart everywhere except before the first one.
     assert_eq!(frames[0].thigh_acc, None);
     assert!(

@@ -17,7 +17,7 @@ use crate::{Context, Error, ErrorKind, Result};
 pub fn to_sensor_frame(f: &Frame) -> SensorFrame {
     SensorFrame {
         t_ns: f.t_ns,
-        delta_r: f.delta_r,
+        delta_r: f.delta_r.unwrap_or(f64::NAN),
         acc_thigh: f.thigh_acc,
         acc_shank: f.shank_acc,
         q_thigh: f.thigh_q,
