@@ -11,6 +11,7 @@ mod live_view;
 mod outputs;
 mod python_client;
 mod report_e2e;
+mod sensbiotk_e2e;
 mod tidy;
 mod tools_e2e;
 mod view;

@@ -13,6 +13,7 @@ pub mod goniometer;
 pub mod gyro_rate;
 pub mod health;
 pub mod hinge;
+pub mod imu_only;
 pub mod kalman;
 pub mod kneelog_fuser;
 pub mod kneelog_params;

@@ -5,6 +5,7 @@ mod alignment;
 mod common;
 mod filter;
 mod gyro_rate;
+mod imu_only;
 mod method;
 mod operator_free;
 mod pipeline;

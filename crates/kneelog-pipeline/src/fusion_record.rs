@@ -27,7 +27,7 @@ pub struct FusionRecord {
     pub shank_rotation: Option<String>,
     /// A failed alignment was passed with `--force` (as written: `true` or `false`).
     pub forced: Option<String>,
-    /// `degraded` or `goniometer_only`; None when nothing is weak.
+    /// `degraded`, `goniometer_only` or `imu_only` (no goniometer); None when nothing is weak.
     pub quality: Option<String>,
     /// What is weak, one line each; None when nothing is.
     pub warnings: Option<String>,

@@ -25,6 +25,7 @@ use crate::fusion_record::FusionRecord;
 use crate::{Context, Error, ErrorKind, Result, derived};
 
 mod derived_writer;
+mod imu_only;
 mod read;
 mod step;
 pub mod windows;
@@ -150,13 +151,14 @@ fn session_inputs(
     input: &Path,
     reader: &SessionReader,
 ) -> Result<(TwoPointCalibration, Option<ReferenceS>)> {
-    // The frames are built on the goniometer's clock: without it nothing can be fused (an
-    // IMU-only angle is not implemented), which is a missing input, not an alignment failure.
+    // The frames are built on the goniometer's clock: without it there is nothing to fuse
+    // (`--strict` refuses; otherwise fuse_file took the IMU-only path before this), which is
+    // a missing input, not an alignment failure.
     if reader.channel(kneelog_mcap::topics::GONIOMETER).is_none() {
         return Err(Error::new(
             ErrorKind::MissingInput,
             format!(
-                "{}: no {} channel: fuse needs the goniometer (the accelerometers are aligned and the filter runs on its readings)",
+                "{}: no {} channel: fuse needs the goniometer (the accelerometers are aligned and the filter runs on its readings); without --strict it writes the IMU-only angle instead",
                 input.display(),
                 kneelog_mcap::topics::GONIOMETER
             ),
@@ -450,6 +452,9 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
         reader_notes: reader.notes().iter().map(|n| n.to_string()).collect(),
         ..FuseSummary::default()
     };
+    if !opts.strict && reader.channel(kneelog_mcap::topics::GONIOMETER).is_none() {
+        return imu_only::fuse_imu_only(input, output, opts, &reader, summary);
+    }
     let (calib, reference_s) = session_inputs(input, &reader)?;
     // Hashing reads the whole input: it runs beside the fusion and is written at the end.
     let sha_input = input.to_path_buf();

@@ -398,6 +398,8 @@ fn warning_html(w: &Warning) -> String {
 fn fusion_quality_html(quality: &str, warnings: &[String]) -> String {
     let what = if quality == "goniometer_only" {
         "the accelerometers were left out: the fused angle is the goniometer's alone"
+    } else if quality == "imu_only" {
+        "the session has no goniometer: the angle is the IMUs' alone, and there is no goniometer error to report"
     } else {
         "the fused angle rests on a weaker calibration than the protocol's"
     };
