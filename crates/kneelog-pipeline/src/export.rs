@@ -93,7 +93,7 @@ fn row(
         "{}.{:09},{:?}",
         rel / 1_000_000_000,
         rel % 1_000_000_000,
-        f.delta_r
+        f.delta_r.unwrap_or(f64::NAN)
     );
     push_vec(&mut r, f.thigh_acc.as_ref().map(|a| &a[..]), 3);
     push_vec(&mut r, f.shank_acc.as_ref().map(|a| &a[..]), 3);
