@@ -14,6 +14,7 @@ pub mod goniometer;
 pub mod gyro_rate;
 pub mod health;
 pub mod hinge;
+pub mod imu_only;
 pub mod joint_position;
 pub mod kalman;
 pub mod kneelog_fuser;

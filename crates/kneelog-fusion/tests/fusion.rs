@@ -6,6 +6,7 @@ mod common;
 mod consistency;
 mod filter;
 mod gyro_rate;
+mod imu_only;
 mod method;
 mod operator_free;
 mod pipeline;
