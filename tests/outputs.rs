@@ -173,24 +173,25 @@ fn a_failed_command_leaves_nothing_and_stale_temporaries_go() {
     assert!(partials(d).is_empty(), "{:?}", partials(d));
 }
 
-#[test]
-fn a_killed_command_leaves_no_file_under_the_final_name() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let d = dir.path();
-    let o = d.join("long.mcap");
+/// Starts `kneelog args` and kills it (SIGKILL) once a file in `d` holds more than 100 kB
+/// (its temporary, as the output grows), or after 60 s.
+fn kill_once_writing(args: &[&str], d: &Path) {
     let mut child = Command::new(kneelog_bin())
-        .args(["record", "sim", "--duration", "2h", "-o", s(&o)])
+        .args(args)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .expect("spawn");
-    // Kill it once it has written something under the temporary name (or after 20 s).
+    let before: Vec<_> = std::fs::read_dir(d)
+        .expect("dir")
+        .flatten()
+        .map(|e| e.path())
+        .collect();
     let start = std::time::Instant::now();
-    while start.elapsed() < Duration::from_secs(20) {
-        let written = std::fs::read_dir(d)
-            .expect("dir")
-            .flatten()
-            .any(|e| e.metadata().map(|m| m.len() > 100_000).unwrap_or(false));
+    while start.elapsed() < Duration::from_secs(60) {
+        let written = std::fs::read_dir(d).expect("dir").flatten().any(|e| {
+            !before.contains(&e.path()) && e.metadata().map(|m| m.len() > 100_000).unwrap_or(false)
+        });
         if written {
             break;
         }
@@ -198,9 +199,38 @@ fn a_killed_command_leaves_no_file_under_the_final_name() {
     }
     child.kill().expect("kill");
     let _ = child.wait();
+}
+
+#[test]
+fn a_killed_command_leaves_no_file_under_the_final_name() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let o = d.join("long.mcap");
+    kill_once_writing(&["record", "sim", "--duration", "2h", "-o", s(&o)], d);
     assert!(!o.exists(), "no plausible file under the final name");
     assert_eq!(partials(d).len(), 1, "the killed run's temporary");
     kneelog_ok(&["record", "sim", "--duration", "2s", "-o", s(&o)]);
+    assert!(o.exists());
+    assert!(
+        partials(d).is_empty(),
+        "the next run removed it: {:?}",
+        partials(d)
+    );
+}
+
+#[test]
+fn a_killed_fuse_leaves_no_file_under_the_final_name() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let raw = d.join("raw.mcap");
+    kneelog_ok(&["record", "sim", "--duration", "20m", "-o", s(&raw)]);
+    let o = d.join("fused.mcap");
+    kill_once_writing(&["fuse", s(&raw), "-o", s(&o)], d);
+    assert!(!o.exists(), "no fused-looking file under the final name");
+    assert_eq!(partials(d).len(), 1, "the killed run's temporary");
+    // `eval` has nothing to accept, and the next fuse removes the temporary.
+    assert!(!kneelog(&["eval", s(&o)]).status.success());
+    kneelog_ok(&["fuse", s(&raw), "-o", s(&o)]);
     assert!(o.exists());
     assert!(
         partials(d).is_empty(),

@@ -237,14 +237,19 @@ impl ConsistencyGuard {
         }
         // The first updates have the largest gains (the initial spreads): a wrong alignment
         // would pull the state off within a few frames, before a window could show it.
+        // The warm-up is not an inconsistency: it is not held (a session would otherwise lose
+        // window_s + hold_s of corrections at its start, 12 % of a 25 s walk).
         let first = *self.first_ns.get_or_insert(o.t_ns);
-        let warm = o.t_ns.saturating_sub(first) >= span_ns;
-        let now = if warm {
-            ramp(nis_ratio, c.nis_ratio_lo, c.nis_ratio_hi)
-                * ramp(oop, c.out_of_plane_lo_mps2, c.out_of_plane_hi_mps2)
-        } else {
-            0.0
-        };
+        if o.t_ns.saturating_sub(first) < span_ns {
+            return GuardFigures {
+                nis_ratio,
+                out_of_plane_rms_mps2: oop,
+                weight: 0.0,
+                model_weight: 0.0,
+            };
+        }
+        let now = ramp(nis_ratio, c.nis_ratio_lo, c.nis_ratio_hi)
+            * ramp(oop, c.out_of_plane_lo_mps2, c.out_of_plane_hi_mps2);
         while self.held.back().is_some_and(|&(_, w)| w >= now) {
             self.held.pop_back();
         }
@@ -305,14 +310,11 @@ mod tests {
         let cfg = GuardParams::default();
         let mut g = ConsistencyGuard::new(&cfg);
         let at = |g: &mut ConsistencyGuard, t: f64, nis: f64, z: f64| g.observe(&obs(t, nis, z));
-        // No weight until the window spans window_s (+ hold_s); then, with consistent
-        // innovations (NIS ~ 2), full weight.
-        for i in 0..310 {
+        // No weight until the window spans window_s; then, with consistent innovations
+        // (NIS ~ 2), full weight at once (the warm-up is not held).
+        for i in 0..400 {
             let w = at(&mut g, i as f64 * 0.01, 2.0, 0.1).weight;
-            assert_eq!(w, if i < 100 { 0.0 } else { w });
-        }
-        for i in 310..400 {
-            assert_eq!(at(&mut g, i as f64 * 0.01, 2.0, 0.1).weight, 1.0);
+            assert_eq!(w, if i < 100 { 0.0 } else { 1.0 }, "{i}");
         }
         // NIS far above its chi-square expectation for a second: no weight.
         let mut last = 1.0;

@@ -125,7 +125,8 @@ pub struct FusedFrame {
     pub calibration: CalibrationState,
     /// The measurement step, when both accelerations were present.
     pub innovation: Option<InnovationRecord>,
-    /// Weight (0..1) of the accelerometer correction of `--method kneelog` (`consistency`);
+    /// Weight (0..1) of the accelerometer correction of `--method kneelog` (`consistency`),
+    /// or how well the accelerometers back the angle on the IMU-only path (`imu_only`);
     /// `None` without an accelerometer step or with the paper's filter.
     pub acc_weight: Option<f64>,
     /// A completed health window, when this frame closed one.

@@ -542,10 +542,11 @@ impl LiveViewer {
         }
     }
 
-    /// True (and remembered) when `path` has no pose yet in `bin`: each entity gets the
-    /// first sample of each bin that can place it, whatever order the devices arrive in.
+    /// True (and remembered) when `bin` is later than `path`'s last pose: each entity gets
+    /// the first sample of each bin that can place it; a late sample of an earlier bin (the
+    /// devices' packets leave the reorder buffer in turns) adds no pose.
     fn pose_due(&mut self, path: &'static str, bin: i64) -> bool {
-        if self.pose_bins.get(path) == Some(&bin) {
+        if self.pose_bins.get(path).is_some_and(|&last| bin <= last) {
             return false;
         }
         self.pose_bins.insert(path, bin);

@@ -81,6 +81,9 @@ fn fused_frame(
         acc_thigh_segment: o.acc_thigh_segment,
         acc_shank_segment: o.acc_shank_segment,
         flags: FrameFlags::default(),
+        // How well the accelerometers back this frame's angle: the IMU-only counterpart of
+        // the filter's accelerometer weight.
+        acc_weight: o.quality.is_finite().then_some(o.quality),
     }
 }
 
@@ -183,6 +186,7 @@ pub(super) fn fuse_imu_only(
         reference_s.as_ref(),
         t_first,
         (setup.pose_ns, (0, 0)),
+        None,
     )?;
     for text in &summary.warnings {
         let e = schema::SessionEvent {
