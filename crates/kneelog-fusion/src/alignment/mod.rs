@@ -600,6 +600,67 @@ struct StaticStats {
     t1: u64,
 }
 
+/// Under Strict the first failed quality check is the error; under Lenient it is kept.
+struct Checker {
+    checks: Checks,
+    warnings: Vec<AlignmentError>,
+}
+
+impl Checker {
+    fn new(checks: Checks) -> Self {
+        Self {
+            checks,
+            warnings: Vec::new(),
+        }
+    }
+
+    fn check(&mut self, e: AlignmentError) -> Result<(), AlignmentError> {
+        match self.checks {
+            Checks::Strict => Err(e),
+            Checks::Lenient => {
+                self.warnings.push(e);
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Both segments' static statistics and the tilts (Eq. 5) from their mean gravity.
+struct StaticTilts {
+    st1: StaticStats,
+    st2: StaticStats,
+    beta1: f64,
+    gamma1: f64,
+    beta2: f64,
+    gamma2: f64,
+    rs1: Matrix3<f64>,
+    rs2: Matrix3<f64>,
+}
+
+/// The static window's statistics and tilts, shared by both procedures.
+fn static_tilts(
+    static_frames: &[SensorFrame],
+    a: &AlignmentParams,
+    gravity_mps2: f64,
+) -> Result<StaticTilts, AlignmentError> {
+    let st1 = static_stats(static_frames, Segment::Thigh, a, gravity_mps2)?;
+    let st2 = static_stats(static_frames, Segment::Shank, a, gravity_mps2)?;
+    let (beta1, gamma1) = static_angles(&st1.mean);
+    let (beta2, gamma2) = static_angles(&st2.mean);
+    let rs1 = rs(beta1, gamma1);
+    let rs2 = rs(beta2, gamma2);
+    Ok(StaticTilts {
+        st1,
+        st2,
+        beta1,
+        gamma1,
+        beta2,
+        gamma2,
+        rs1,
+        rs2,
+    })
+}
+
 fn check_finite3(v: &[f64; 3]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
@@ -886,24 +947,18 @@ pub fn two_step(
     gravity_mps2: f64,
     checks: Checks,
 ) -> Result<Aligned, AlignmentError> {
-    let mut warnings = Vec::new();
-    // Under Strict the first failed quality check is the error; under Lenient it is kept.
-    let mut check = |e: AlignmentError| -> Result<(), AlignmentError> {
-        match checks {
-            Checks::Strict => Err(e),
-            Checks::Lenient => {
-                warnings.push(e);
-                Ok(())
-            }
-        }
-    };
+    let mut checker = Checker::new(checks);
     let coeffs = calib.coefficients()?;
-    let st1 = static_stats(static_frames, Segment::Thigh, a, gravity_mps2)?;
-    let st2 = static_stats(static_frames, Segment::Shank, a, gravity_mps2)?;
-    let (beta1, gamma1) = static_angles(&st1.mean);
-    let (beta2, gamma2) = static_angles(&st2.mean);
-    let rs1 = rs(beta1, gamma1);
-    let rs2 = rs(beta2, gamma2);
+    let StaticTilts {
+        st1,
+        st2,
+        beta1,
+        gamma1,
+        beta2,
+        gamma2,
+        rs1,
+        rs2,
+    } = static_tilts(static_frames, a, gravity_mps2)?;
 
     let (sums, tmin, tmax, f0, f1) =
         accumulate(flexion_frames, &|dr| coeffs.theta_deg(dr), &rs1, &rs2)?;
@@ -924,7 +979,7 @@ pub fn two_step(
     let nf = sums.n as f64;
     let rms = (fit.f_min / nf).sqrt();
     if rms > a.max_residual_rms_mps2 {
-        check(AlignmentError::ResidualTooLarge {
+        checker.check(AlignmentError::ResidualTooLarge {
             rms_mps2: rms,
             max_mps2: a.max_residual_rms_mps2,
             alpha1_deg: fit.alpha1.to_degrees(),
@@ -935,7 +990,7 @@ pub fn two_step(
     let r2 = rx(fit.alpha2) * rs2;
     let xy_fraction = xy_fraction(flexion_frames, &r1, &r2);
     if xy_fraction < a.min_xy_fraction {
-        check(AlignmentError::GravityAlongKneeAxis {
+        checker.check(AlignmentError::GravityAlongKneeAxis {
             xy_fraction,
             min: a.min_xy_fraction,
         })?;
@@ -956,7 +1011,7 @@ pub fn two_step(
             (d(sd1), d(sd2)),
         );
         if alpha_effect.is_nan() || alpha_effect > MAX_ALPHA_EFFECT_DEG {
-            check(AlignmentError::PoorlyDefined {
+            checker.check(AlignmentError::PoorlyDefined {
                 alpha1_sd_deg: sd1,
                 alpha2_sd_deg: sd2,
                 max_deg: a.max_alpha_sd_deg,
@@ -1003,7 +1058,7 @@ pub fn two_step(
     let notes = harmless_note(&result, a).into_iter().collect();
     Ok(Aligned {
         result,
-        warnings,
+        warnings: checker.warnings,
         notes,
     })
 }
