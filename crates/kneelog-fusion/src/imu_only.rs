@@ -234,6 +234,9 @@ impl ImuOnlyEstimator {
     }
 }
 
+/// A frame with all four IMU vectors: its time and acc thigh, acc shank, gyro thigh, gyro shank.
+type Usable = (u64, [Vector3<f64>; 4]);
+
 /// The calm window whose two gravity readings are most alike: (start, end) indices into
 /// `usable`, its score parts and mean vectors.
 struct Pose {
@@ -245,12 +248,7 @@ struct Pose {
 
 /// The zero pose: over every [`POSE_WINDOW_S`] window of calm frames, the smallest
 /// `angle(a1, a2) + POSE_RATE_PENALTY_DEG * mean rate`.
-fn find_pose(
-    usable: &[(u64, [Vector3<f64>; 4])],
-    gravity: f64,
-    max_rate: f64,
-    max_dev: f64,
-) -> Option<Pose> {
+fn find_pose(usable: &[Usable], gravity: f64, max_rate: f64, max_dev: f64) -> Option<Pose> {
     let n = usable.len();
     // Prefix sums of the four vectors and of the rate: every window's means in O(1).
     let mut pre = vec![([Vector3::<f64>::zeros(); 4], 0.0f64); n + 1];
@@ -468,15 +466,9 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
-/// Finds the zero pose, the joint axes and their signs from the session's frames (time
-/// order): the alignment without a goniometer.
-pub fn setup(
-    frames: &[SensorFrame],
-    params: &SeelParams,
-    gravity_mps2: f64,
-) -> Result<ImuOnlySetup, ImuOnlyError> {
-    params.validate().map_err(SeelError::from)?;
-    let usable: Vec<(u64, [Vector3<f64>; 4])> = frames
+/// The frames with all four IMU vectors, as (time, vectors); too few of them is an error.
+fn usable_frames(frames: &[SensorFrame]) -> Result<Vec<Usable>, ImuOnlyError> {
+    let usable: Vec<Usable> = frames
         .iter()
         .filter_map(|f| imu4(f).map(|v| (f.t_ns, v)))
         .collect();
@@ -486,8 +478,14 @@ pub fn setup(
             min: MIN_FRAMES,
         });
     }
+    Ok(usable)
+}
+
+/// The zero pose: the strict calm window if its readings are alike enough, else the relaxed
+/// one if that is, else whichever was found.
+fn zero_pose(usable: &[Usable], gravity_mps2: f64) -> Result<Pose, ImuOnlyError> {
     let strict = find_pose(
-        &usable,
+        usable,
         gravity_mps2,
         POSE_MAX_RATE_RAD_S,
         POSE_MAX_GRAVITY_DEVIATION_MPS2,
@@ -496,7 +494,7 @@ pub fn setup(
     // instant of gait with the knee straight is the better zero.
     let relaxed = || {
         find_pose(
-            &usable,
+            usable,
             gravity_mps2,
             2.0 * POSE_MAX_RATE_RAD_S,
             2.0 * POSE_MAX_GRAVITY_DEVIATION_MPS2,
@@ -509,17 +507,15 @@ pub fn setup(
             _ => other,
         },
     };
-    let pose = pose.ok_or(ImuOnlyError::NoPose {
+    pose.ok_or(ImuOnlyError::NoPose {
         window_s: POSE_WINDOW_S,
         max_rate: POSE_MAX_RATE_RAD_S,
         max_dev: POSE_MAX_GRAVITY_DEVIATION_MPS2,
-    })?;
-    let quiet = pose.rate < QUIET_RATE_RAD_S;
-    let bias = if quiet {
-        [pose.mean[2], pose.mean[3]]
-    } else {
-        [Vector3::zeros(); 2]
-    };
+    })
+}
+
+/// The warnings about a doubtful (unlike readings) or restless (`quiet` false) zero pose.
+fn zero_pose_warnings(pose: &Pose, quiet: bool) -> Vec<String> {
     let mut warnings = Vec::new();
     if pose.alike_deg > MAX_POSE_ALIKE_DEG {
         warnings.push(format!(
@@ -533,8 +529,16 @@ pub fn setup(
                 .to_string(),
         );
     }
+    warnings
+}
 
-    // Seel's identification over the motion, thinned evenly to the baseline's frame budget.
+/// The frames with motion (bias-corrected gyro rate above `params.min_rate_rad_s`), thinned
+/// evenly to the baseline's frame budget: the input of the axis identification.
+fn motion_samples(
+    usable: &[Usable],
+    bias: &[Vector3<f64>; 2],
+    params: &SeelParams,
+) -> Vec<IdentifySample> {
     let motion: Vec<IdentifySample> = usable
         .iter()
         .filter_map(|(t, v)| {
@@ -548,9 +552,18 @@ pub fn setup(
         })
         .collect();
     let step = motion.len().div_ceil(params.max_identify_frames).max(1);
-    let thinned: Vec<IdentifySample> = motion.iter().copied().step_by(step).collect();
-    let mut axes = match fit_horizontal_axes(&thinned, &pose.mean[0], &pose.mean[1]) {
-        Ok(a) => a,
+    motion.iter().copied().step_by(step).collect()
+}
+
+/// Seel's identification of the joint axes over `thinned`, each unit's most horizontal axis
+/// (with a warning) when too little moved.
+fn identify_axes(
+    thinned: &[IdentifySample],
+    pose: &Pose,
+    warnings: &mut Vec<String>,
+) -> Result<JointAxes, ImuOnlyError> {
+    match fit_horizontal_axes(thinned, &pose.mean[0], &pose.mean[1]) {
+        Ok(a) => Ok(a),
         Err(ImuOnlyError::Seel(SeelError::TooFewFrames { frames, .. })) => {
             // Nothing moved: any horizontal axis gives the same (constant) angle.
             warnings.push(format!(
@@ -565,16 +578,26 @@ pub fn setup(
                 let j = (e - u * u.dot(&e)).normalize();
                 [j.x, j.y, j.z]
             };
-            JointAxes {
+            Ok(JointAxes {
                 j1: h(&pose.mean[0]),
                 j2: h(&pose.mean[1]),
                 rms_rad_s: f64::NAN,
                 frames,
                 sign_correlation: f64::NAN,
-            }
+            })
         }
-        Err(e) => return Err(e),
-    };
+        Err(e) => Err(e),
+    }
+}
+
+/// Replaces a unit's fitted axis by its dominant horizontal rotation axis (with a warning)
+/// when the unit hardly rotated about the fitted one.
+fn prefer_dominant_axes(
+    thinned: &[IdentifySample],
+    pose: &Pose,
+    axes: &mut JointAxes,
+    warnings: &mut Vec<String>,
+) {
     for (i, name) in [(0, "thigh"), (1, "shank")] {
         let g: Vec<Vector3<f64>> = thinned
             .iter()
@@ -597,17 +620,28 @@ pub fn setup(
             }
         }
     }
+}
 
-    // Pairing of the signs. In a sagittal movement the two pairings are mirror images (the
-    // angle is phi1 - phi2 or phi1 + phi2 from the zero pose), so the kinematics cannot tell
-    // them apart: the knee's range does (the wrong one hyperextends far as the shank swings),
-    // and where the shank hardly moves, units strapped alike have like axes.
-    let up = [pose.mean[0], pose.mean[1]];
+/// The axes' signs paired and flexion-oriented (warning when the pairing rests on the
+/// mounting alone), with the pairing's contrast and the 5th percentile of the moving angle.
+fn pair_signs(
+    frames: &[SensorFrame],
+    axes: JointAxes,
+    up: &[Vector3<f64>; 2],
+    bias: &[Vector3<f64>; 2],
+    params: &SeelParams,
+    gravity_mps2: f64,
+    warnings: &mut Vec<String>,
+) -> Result<(JointAxes, f64, f64), ImuOnlyError> {
+    // In a sagittal movement the two pairings are mirror images (the angle is phi1 - phi2 or
+    // phi1 + phi2 from the zero pose), so the kinematics cannot tell them apart: the knee's
+    // range does (the wrong one hyperextends far as the shank swings), and where the shank
+    // hardly moves, units strapped alike have like axes.
     let mut candidates = Vec::with_capacity(2);
     for sign in [1.0, -1.0] {
         let mut a = axes;
         a.j2 = (Vector3::from(axes.j2) * sign).into();
-        let (flip, theta, mut moving) = flexion_sign(frames, &a, &up, &bias, params, gravity_mps2)?;
+        let (flip, theta, mut moving) = flexion_sign(frames, &a, up, bias, params, gravity_mps2)?;
         let h = hyperextension(&theta);
         let p5 = quantile(&mut moving, 0.05);
         candidates.push((h, flip, a, p5));
@@ -625,7 +659,6 @@ pub fn setup(
         chosen.j1 = (-Vector3::from(chosen.j1)).into();
         chosen.j2 = (-Vector3::from(chosen.j2)).into();
     }
-    axes = chosen;
     let pairing = if decisive {
         1.0 - h_same.min(h_other) / h_same.max(h_other)
     } else {
@@ -636,8 +669,43 @@ pub fn setup(
             "imu-only: the pairing of the joint axes' signs rests on the units being strapped alike (the knee's range does not decide it: hyperextension {h_same:.1} vs {h_other:.1} deg^2)"
         ));
     }
+    Ok((chosen, pairing, p5))
+}
 
-    let s0 = ImuOnlySetup {
+/// Finds the zero pose, the joint axes and their signs from the session's frames (time
+/// order): the alignment without a goniometer.
+pub fn setup(
+    frames: &[SensorFrame],
+    params: &SeelParams,
+    gravity_mps2: f64,
+) -> Result<ImuOnlySetup, ImuOnlyError> {
+    params.validate().map_err(SeelError::from)?;
+    let usable = usable_frames(frames)?;
+    let pose = zero_pose(&usable, gravity_mps2)?;
+    let quiet = pose.rate < QUIET_RATE_RAD_S;
+    let bias = if quiet {
+        [pose.mean[2], pose.mean[3]]
+    } else {
+        [Vector3::zeros(); 2]
+    };
+    let mut warnings = zero_pose_warnings(&pose, quiet);
+
+    let thinned = motion_samples(&usable, &bias, params);
+    let mut axes = identify_axes(&thinned, &pose, &mut warnings)?;
+    prefer_dominant_axes(&thinned, &pose, &mut axes, &mut warnings);
+
+    let up = [pose.mean[0], pose.mean[1]];
+    let (axes, pairing, p5) = pair_signs(
+        frames,
+        axes,
+        &up,
+        &bias,
+        params,
+        gravity_mps2,
+        &mut warnings,
+    )?;
+
+    let mut s = ImuOnlySetup {
         axes,
         up: [up[0].into(), up[1].into()],
         gyro_bias: [bias[0].into(), bias[1].into()],
@@ -649,7 +717,6 @@ pub fn setup(
         rotations: [Matrix3::identity(); 2],
         warnings,
     };
-    let mut s = s0;
     if !quiet && p5.is_finite() {
         s.offset_deg = p5.clamp(-MAX_OFFSET_DEG, MAX_OFFSET_DEG);
     }
@@ -799,11 +866,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_zero_pose_is_the_stand_not_the_seat() {
-        let s1 = rot(Vector3::new(0.3, -1.0, 0.4), 15.0);
-        let s2 = rot(Vector3::new(-0.5, 0.2, 1.0), 12.0);
-        let (mut frames, _) = session(&s1, &s2, 0.0);
+    /// The usable frames of `frames` and their zero pose under the strict calm limits.
+    fn strict_pose(frames: &[SensorFrame]) -> (Vec<Usable>, Pose) {
         let usable: Vec<_> = frames
             .iter()
             .filter_map(|f| imu4(f).map(|v| (f.t_ns, v)))
@@ -815,6 +879,15 @@ mod tests {
             POSE_MAX_GRAVITY_DEVIATION_MPS2,
         )
         .expect("a pose");
+        (usable, p)
+    }
+
+    #[test]
+    fn the_zero_pose_is_the_stand_not_the_seat() {
+        let s1 = rot(Vector3::new(0.3, -1.0, 0.4), 15.0);
+        let s2 = rot(Vector3::new(-0.5, 0.2, 1.0), 12.0);
+        let (mut frames, _) = session(&s1, &s2, 0.0);
+        let (usable, p) = strict_pose(&frames);
         assert!(
             usable[p.range.1 - 1].0 < 3_000_000_000,
             "standing: {:?}",
@@ -825,17 +898,7 @@ mod tests {
         // but one whose readings differ by far more than a straight knee's.
         frames.truncate(850);
         frames.drain(..450);
-        let usable: Vec<_> = frames
-            .iter()
-            .filter_map(|f| imu4(f).map(|v| (f.t_ns, v)))
-            .collect();
-        let p = find_pose(
-            &usable,
-            9.81,
-            POSE_MAX_RATE_RAD_S,
-            POSE_MAX_GRAVITY_DEVIATION_MPS2,
-        )
-        .expect("a pose");
+        let (_, p) = strict_pose(&frames);
         assert!(p.alike_deg > MAX_POSE_ALIKE_DEG, "{}", p.alike_deg);
     }
 
