@@ -623,6 +623,25 @@ impl Checker {
             }
         }
     }
+
+    /// The Eq. 6 residual RMS over `nf` frames, checked against `max_residual_rms_mps2`.
+    fn residual(
+        &mut self,
+        fit: &AlphaFit,
+        nf: f64,
+        a: &AlignmentParams,
+    ) -> Result<f64, AlignmentError> {
+        let rms = (fit.f_min / nf).sqrt();
+        if rms > a.max_residual_rms_mps2 {
+            self.check(AlignmentError::ResidualTooLarge {
+                rms_mps2: rms,
+                max_mps2: a.max_residual_rms_mps2,
+                alpha1_deg: fit.alpha1.to_degrees(),
+                alpha2_deg: fit.alpha2.to_degrees(),
+            })?;
+        }
+        Ok(rms)
+    }
 }
 
 /// Both segments' static statistics and the tilts (Eq. 5) from their mean gravity.
@@ -977,15 +996,7 @@ pub fn two_step(
     }
     let fit = fit_alphas(&sums, a);
     let nf = sums.n as f64;
-    let rms = (fit.f_min / nf).sqrt();
-    if rms > a.max_residual_rms_mps2 {
-        checker.check(AlignmentError::ResidualTooLarge {
-            rms_mps2: rms,
-            max_mps2: a.max_residual_rms_mps2,
-            alpha1_deg: fit.alpha1.to_degrees(),
-            alpha2_deg: fit.alpha2.to_degrees(),
-        })?;
-    }
+    let rms = checker.residual(&fit, nf, a)?;
     let r1 = rx(fit.alpha1) * rs1;
     let r2 = rx(fit.alpha2) * rs2;
     let xy_fraction = xy_fraction(flexion_frames, &r1, &r2);

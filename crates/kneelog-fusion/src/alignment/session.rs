@@ -337,15 +337,7 @@ fn residual_and_plane_checks(
     a: &AlignmentParams,
     checker: &mut Checker,
 ) -> Result<(f64, Matrix3<f64>, Matrix3<f64>, f64), AlignmentError> {
-    let rms = (fit.f_min / nf).sqrt();
-    if rms > a.max_residual_rms_mps2 {
-        checker.check(AlignmentError::ResidualTooLarge {
-            rms_mps2: rms,
-            max_mps2: a.max_residual_rms_mps2,
-            alpha1_deg: fit.alpha1.to_degrees(),
-            alpha2_deg: fit.alpha2.to_degrees(),
-        })?;
-    }
+    let rms = checker.residual(fit, nf, a)?;
     let pre1 = r21(offset.to_radians()).transpose();
     let r1 = pre1 * rx(fit.alpha1) * tilts.rs1;
     let r2 = rx(fit.alpha2) * tilts.rs2;
