@@ -10,6 +10,7 @@ pub mod consistency;
 pub mod detect;
 pub mod forward;
 pub mod frame;
+pub mod gait;
 pub mod goniometer;
 pub mod gyro_rate;
 pub mod health;
