@@ -530,6 +530,36 @@ impl Simulator {
         self.leg.pose(t).theta.v.to_degrees()
     }
 
+    /// True initial contacts of the instrumented leg, ns since the Unix epoch: the instants
+    /// its gait phase passes a whole cycle while the walk's envelope is above 0.5,
+    /// interpolated between IMU ticks. These are the instants the heel-strike transients
+    /// start at (walks, stairs and running; not the keyframed landings and cuts).
+    pub fn initial_contacts_ns(&self) -> Vec<u64> {
+        let dt = 1.0 / self.cfg.rate_hz;
+        let mut prev: Option<(usize, f64)> = None;
+        let mut out = Vec::new();
+        for k in 0..self.n_ticks {
+            let t = (self.imu_time_ns(k) - EPOCH_NS) as f64 * 1e-9;
+            let idx = self.leg.phase_index(t);
+            let Some(gs) = self.leg.pose_in(idx, t).gait else {
+                prev = None;
+                continue;
+            };
+            if let Some((pidx, pphase)) = prev
+                && pidx == idx
+                && gs.phase_cycles.floor() > pphase.floor()
+                && gs.envelope > 0.5
+            {
+                let n = gs.phase_cycles.floor();
+                let frac = ((n - pphase) / (gs.phase_cycles - pphase)).clamp(0.0, 1.0);
+                let t0 = t - dt + frac * dt;
+                out.push(EPOCH_NS + (t0 * 1e9).round() as u64);
+            }
+            prev = Some((idx, gs.phase_cycles));
+        }
+        out
+    }
+
     /// Nominal goniometer calibration (Eq. 4) from the bench readings: (c1, c2) in
     /// deg/ohm and deg, so theta_g = c1 dR + c2.
     pub fn nominal_calibration(&self) -> (f64, f64) {
