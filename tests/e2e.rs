@@ -6,6 +6,7 @@ mod damage;
 mod demo_e2e;
 mod fuse_batch;
 mod fuse_e2e;
+mod gait_e2e;
 mod guard_e2e;
 mod ingest_e2e;
 mod joint_position_e2e;

@@ -262,7 +262,8 @@ fn heel_strike(acc: &AccSeries, a: f64, b: f64, p: &GaitParams) -> Option<f64> {
 
 /// Initial contacts after each swing peak: the knee's terminal-swing minimum within
 /// `contact_search` of the median stride time, moved to the accelerometer's heel-strike onset
-/// when one lies within `acc_window_s` of it. Returns (time s, placed by the accelerometer).
+/// when one lies within `acc_window_s` of it; and, with an accelerometer, the heel strike
+/// 0.55-0.9 strides before the first swing peak. Returns (time s, placed by the accelerometer).
 pub fn initial_contacts(
     knee: Series,
     acc: Option<&AccSeries>,
@@ -278,6 +279,14 @@ pub fn initial_contacts(
         .collect();
     let stride = median(&gaps);
     let mut out = Vec::new();
+    // The contact before the first swing peak has no swing before it; at gait initiation
+    // the knee is straight, so only a heel strike places it (about 72 % of a stride early).
+    let t_first = knee.t_s[peaks[0]];
+    if let Some(t) =
+        acc.and_then(|a| heel_strike(a, t_first - 0.9 * stride, t_first - 0.55 * stride, p))
+    {
+        out.push((t, true));
+    }
     for &i in peaks {
         let t0 = knee.t_s[i];
         let r = window(knee.t_s, t0, t0 + p.contact_search * stride);
@@ -581,8 +590,8 @@ mod tests {
     fn contacts_from_the_accelerometer_are_within_a_sample() {
         let w = walk(20, 1.05, 100.0, 0.2);
         let b = run(&w, true);
-        // 21 contacts give 20 strides; the last swing has no contact after it in the data.
-        assert_eq!(b.strides.len(), 19, "{:?}", b.strides.len());
+        // 21 contacts, 20 strides; the first contact is found by its heel strike alone.
+        assert_eq!(b.strides.len(), 20, "{:?}", b.strides.len());
         for s in &b.strides {
             assert!(s.ic_from_acc);
             let e = w

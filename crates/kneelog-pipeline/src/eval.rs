@@ -158,6 +158,8 @@ pub struct SessionEval {
     /// What was weak about the fusion (`warnings` of `kneelog.fusion`, one per line).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
+    /// Gait cycles of the walking trials (docs/report.md, "Gait cycles").
+    pub gait: Vec<crate::gait::GaitTrial>,
     /// Repairs the reader made to open the file (not part of the JSON: printed as warnings).
     #[serde(skip)]
     pub reader_notes: Vec<String>,
@@ -481,6 +483,7 @@ pub fn evaluate_session(path: &Path) -> Result<SessionEval> {
             derived::THETA_HY
         )));
     }
+    let gait = crate::gait::gait_session(path, &windows)?;
     let mut sums = TrialSums::new(windows);
     join_rows(&reader, &mut sums)?;
     let trials = sums.trials(has(kneelog_mcap::topics::TRUTH_KNEE_ANGLE));
@@ -501,6 +504,7 @@ pub fn evaluate_session(path: &Path) -> Result<SessionEval> {
         alignment_residual_rms: residual,
         quality,
         warnings,
+        gait,
         reader_notes: reader.notes().iter().map(|n| n.to_string()).collect(),
     })
 }

@@ -12,6 +12,7 @@ pub mod export;
 pub mod frames;
 pub mod fuse;
 pub mod fusion_record;
+pub mod gait;
 /// Event labels of the recording protocol (defined in kneelog-types).
 pub use kneelog_types::labels;
 pub mod merge;
