@@ -181,6 +181,22 @@ fn real_xsens_walking_has_strides_on_both_legs() {
             ch["peak_swing_pct"],
         );
         assert!(n >= 5, "{side}: {n} strides");
+        // The report's gait page: the curves, the table and the corridor's source.
+        let html = dir.path().join(format!("{side}.html"));
+        kneelog_ok(&["report", p(&fused), "-o", p(&html)]);
+        let html = std::fs::read_to_string(&html).expect("html");
+        let page = &html[html.find("<section id=\"gait\">").expect("gait section")..];
+        assert!(page.contains(&format!("id=\"gait-whole_session\" data-strides=\"{n}\"")));
+        for text in [
+            "θhy fused",
+            "θg goniometer",
+            "θr reference",
+            "fused − reference",
+            "Bovi G, Rabuffetti M",
+        ] {
+            assert!(page.contains(text), "{side}: gait page lacks {text}");
+        }
+        assert_eq!(page.matches("<svg").count(), 1, "{side}: one cycle plot");
         assert!((0.8..1.6).contains(&stride), "{side}: stride {stride:.2} s");
     }
 }

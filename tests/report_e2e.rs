@@ -124,7 +124,8 @@ fn report_sections_walking_figures_determinism_and_browser() {
         trials >= 6 && walking >= 4,
         "{trials} trials, {walking} walking"
     );
-    assert_eq!(html.matches("<svg").count(), 1 + 2 * trials);
+    // The overview, two plots per trial, one gait-cycle plot per walking trial.
+    assert_eq!(html.matches("<svg").count(), 1 + 2 * trials + walking);
 
     // An unfused file is refused with the missing-input exit code.
     let out = kneelog(&["report", p(&raw), "-o", p(&dir.path().join("x.html"))]);

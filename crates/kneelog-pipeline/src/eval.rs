@@ -483,7 +483,8 @@ pub fn evaluate_session(path: &Path) -> Result<SessionEval> {
             derived::THETA_HY
         )));
     }
-    let gait = crate::gait::gait_session(path, &windows)?;
+    let whole = windows.len() == 1 && windows[0].0 == WHOLE_SESSION;
+    let gait = crate::gait::gait_session(path, &windows, whole)?;
     let mut sums = TrialSums::new(windows);
     join_rows(&reader, &mut sums)?;
     let trials = sums.trials(has(kneelog_mcap::topics::TRUTH_KNEE_ANGLE));

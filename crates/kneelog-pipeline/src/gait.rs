@@ -92,15 +92,23 @@ impl Window {
     }
 }
 
-/// Gait cycles of every walking trial (name contains `walk`; a session without trials is
-/// one window) of a fused session; trials without strides are left out.
-pub fn gait_session(path: &Path, windows: &[(String, u64, u64)]) -> Result<Vec<GaitTrial>> {
+/// True for trials whose strides are counted (walking trials).
+pub fn is_walking(name: &str) -> bool {
+    name.to_ascii_lowercase().contains("walk")
+}
+
+/// Gait cycles of every walking trial of a fused session (every window when `whole`: a
+/// session without trials is one bout); windows without strides are left out.
+pub fn gait_session(
+    path: &Path,
+    windows: &[(String, u64, u64)],
+    whole: bool,
+) -> Result<Vec<GaitTrial>> {
     let reader =
         SessionReader::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let whole = windows.len() == 1 && windows[0].0 == crate::eval::WHOLE_SESSION;
     let mut ws: Vec<Window> = windows
         .iter()
-        .filter(|w| whole || crate::report::is_walking(&w.0))
+        .filter(|w| whole || is_walking(&w.0))
         .map(|(n, s, e)| Window {
             name: n.clone(),
             start_ns: *s,

@@ -322,10 +322,7 @@ pub fn cadence_steps_per_min(strides: u64, duration_s: f64) -> Option<f64> {
     (duration_s > 0.0).then(|| 2.0 * strides as f64 / duration_s * 60.0)
 }
 
-/// True for trials whose strides are counted (walking trials).
-pub fn is_walking(name: &str) -> bool {
-    name.to_ascii_lowercase().contains("walk")
-}
+pub use crate::gait::is_walking;
 
 /// Rotation angle of a misalignment mis_S (paper Eq. 7), degrees: `2 asin(mis / 2)`.
 pub fn mis_deg(mis: f64) -> f64 {

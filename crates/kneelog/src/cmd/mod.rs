@@ -15,7 +15,6 @@ pub mod record_udp;
 pub mod recover;
 pub mod replay;
 pub mod report;
-pub mod report_gait;
 pub mod shared;
 pub mod trim;
 pub mod view;

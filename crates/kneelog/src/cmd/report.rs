@@ -5,6 +5,8 @@
 //! them. Plots are inline SVG drawn with `plotters`; the page loads nothing else. Same file
 //! in, same bytes out: nothing depends on the clock or on map order.
 
+mod gait;
+
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -64,7 +66,7 @@ impl Args {
     }
 }
 
-pub(crate) fn esc(s: &str) -> String {
+fn esc(s: &str) -> String {
     let mut o = String::with_capacity(s.len());
     for c in s.chars() {
         match c {
@@ -237,7 +239,7 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
     }
     h.push_str("</section>\n");
     if let Some(e) = &data.eval {
-        super::report_gait::gait_section(&mut h, &e.gait)?;
+        gait::gait_section(&mut h, &e.gait)?;
     }
     let _ = writeln!(
         h,

@@ -26,7 +26,7 @@ pub fn gait_section(h: &mut String, gait: &[GaitTrial]) -> anyhow::Result<()> {
     let _ = writeln!(
         h,
         "<div class=\"note\">Strides run from one initial contact to the next of the same leg, found on θhy (swing peaks, the extension before each contact) and moved to the shank accelerometer's heel strike where one is seen; every curve is resampled to 0-100 % of each stride and averaged over the same strides. Toe-off is placed at the fastest knee flexion before the swing peak. Grey band: normative knee flexion, mean ± 1 SD, {}.</div></section>",
-        super::report::esc(BOVI2011_SOURCE)
+        super::esc(BOVI2011_SOURCE)
     );
     Ok(())
 }
@@ -44,7 +44,7 @@ fn gait_page(h: &mut String, g: &GaitTrial, corridor: &Corridor) -> anyhow::Resu
     let _ = writeln!(
         h,
         "<div class=\"trial gait\" id=\"gait-{id}\" data-strides=\"{n}\"><h3>{id}: gait cycle</h3><div class=\"stats\">{n} strides &middot; stride time {st:.2} s (CV {cv:.1} %) &middot; cadence {cad:.1} steps/min &middot; stance {stance:.1} % &middot; contacts from the heel strike {acc:.0} % &middot; stride-to-stride SD: peak swing {psd:.1}°, ROM {rsd:.1}°, curve {csd:.1}°{vs}</div>",
-        id = super::report::esc(&g.name),
+        id = super::esc(&g.name),
         n = g.strides,
         st = g.stride_s,
         cv = v.stride_time_cv_pct,
