@@ -434,3 +434,44 @@ fn the_module_cycle_check_sees_sibling_imports() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_viewer_is_an_optional_default_feature_of_the_binary() {
+    let dir = repo_root().join("crates/kneelog");
+    let manifest = std::fs::read_to_string(dir.join("Cargo.toml")).expect("manifest");
+    let dep = manifest
+        .lines()
+        .find(|l| l.trim_start().starts_with("kneelog-rerun"))
+        .expect("kneelog-rerun in crates/kneelog/Cargo.toml");
+    assert!(dep.contains("optional = true"), "{dep}");
+    let features: Vec<&str> = manifest
+        .lines()
+        .map(str::trim)
+        .filter(|l| l.starts_with("default =") || l.starts_with("viewer ="))
+        .collect();
+    assert_eq!(
+        features,
+        ["default = [\"viewer\"]", "viewer = [\"dep:kneelog-rerun\"]"],
+        "the `viewer` feature, on by default, is what pulls kneelog-rerun in"
+    );
+    // Rerun is named in one module only, which is compiled with the feature alone (the
+    // headless build swaps in cmd/headless.rs under the same name).
+    let users: Vec<String> = offending_lines(&dir, &["kneelog_rerun"])
+        .into_iter()
+        .filter(|l| !l.contains("src/cmd/viewer.rs:"))
+        .collect();
+    assert!(
+        users.is_empty(),
+        "kneelog_rerun outside cmd/viewer.rs: {users:?}"
+    );
+    let cmd = std::fs::read_to_string(dir.join("src/cmd/mod.rs")).expect("cmd/mod.rs");
+    assert!(
+        cmd.contains("#[cfg(feature = \"viewer\")]\npub mod viewer;"),
+        "cmd/viewer.rs is compiled only with the `viewer` feature"
+    );
+    assert!(
+        cmd.contains(
+            "#[cfg(not(feature = \"viewer\"))]\n#[path = \"headless.rs\"]\npub mod viewer;"
+        )
+    );
+}

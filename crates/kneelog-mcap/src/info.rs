@@ -5,8 +5,9 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 use crate::error::Result;
+use crate::parse::MESSAGE_HEADER_LEN;
 use crate::reader::messages::Filter;
-use crate::reader::{AttachmentInfo, ReadMode, SessionReader};
+use crate::reader::{AttachmentInfo, BlockCost, ReadMode, SessionReader};
 
 /// One channel's line in [`SessionInfo`].
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -38,6 +39,17 @@ pub struct ChannelSummary {
     pub max_interval_ns: Option<u64>,
     /// Intervals longer than 3x the median.
     pub gaps_over_3x_median: u64,
+    /// Bytes of the channel's message payloads, uncompressed.
+    pub payload_bytes: u64,
+    /// Bytes of the file the channel accounts for: its share of each chunk (the chunk's
+    /// stored size times the channel's share of its uncompressed message records, an
+    /// estimate: zstd does not say which bytes compressed how well) plus its message
+    /// indexes (exact).
+    pub stored_bytes: u64,
+    /// The part of `stored_bytes` that is message indexes (16 per message, 15 per chunk).
+    pub message_index_bytes: u64,
+    /// `stored_bytes / message_count`; `null` without messages.
+    pub bytes_per_message: Option<f64>,
 }
 
 /// One schema in [`SessionInfo`].
@@ -88,6 +100,11 @@ pub struct SessionInfo {
     pub duration_s: Option<f64>,
     /// Chunks.
     pub chunk_count: u64,
+    /// `file_size / message_count`: what a message costs, everything included; `null`
+    /// without messages.
+    pub bytes_per_message: Option<f64>,
+    /// Bytes of Message Index records (0 for a file written without them).
+    pub message_index_bytes: u64,
     /// Channels by id.
     pub channels: Vec<ChannelSummary>,
     /// Schemas by id.
@@ -172,12 +189,44 @@ struct ChanAcc {
     first: Option<u64>,
     last: Option<u64>,
     iv: Option<Intervals>,
+    payload: u64,
+    stored: f64,
+    index_bytes: u64,
+    /// The block of the channel's previous message: a new one starts a Message Index record.
+    last_block: Option<u64>,
+}
+
+/// Bytes of a Message Index record's opcode, length, channel id and array length.
+const MESSAGE_INDEX_RECORD_HEAD: u64 = 15;
+/// Bytes of one message-index entry (log time, offset).
+const MESSAGE_INDEX_ENTRY: u64 = 16;
+
+impl ChanAcc {
+    /// Counts the bytes of a message of `len` payload bytes in the block at `offset`.
+    fn add_bytes(&mut self, len: u64, offset: u64, cost: Option<&BlockCost>) {
+        self.payload += len;
+        let Some(c) = cost else {
+            return;
+        };
+        let record = (9 + MESSAGE_HEADER_LEN) as u64 + len;
+        if c.uncompressed > 0 {
+            self.stored += record as f64 * c.stored as f64 / c.uncompressed as f64;
+        }
+        if c.indexed {
+            self.index_bytes += MESSAGE_INDEX_ENTRY;
+            if self.last_block != Some(offset) {
+                self.index_bytes += MESSAGE_INDEX_RECORD_HEAD;
+            }
+        }
+        self.last_block = Some(offset);
+    }
 }
 
 impl SessionReader {
     /// Reads every message once (bounded memory) and summarises the file.
     pub fn info(&self) -> Result<SessionInfo> {
         let mut acc: BTreeMap<u16, ChanAcc> = BTreeMap::new();
+        let costs = self.block_costs();
         let mut total = 0u64;
         let (mut start, mut end) = (None::<u64>, None::<u64>);
         for m in self.messages(&Filter::default())? {
@@ -194,6 +243,7 @@ impl SessionReader {
             }
             a.first.get_or_insert(t);
             a.last = Some(t);
+            a.add_bytes(m.data.len() as u64, m.offset, costs.get(&m.offset));
         }
         let mut channels = Vec::new();
         for (id, schema_id, spec) in self.channel_ids() {
@@ -223,6 +273,11 @@ impl SessionReader {
                     (Some(iv), Some(m)) => iv.over(m.saturating_mul(3)),
                     _ => 0,
                 },
+                payload_bytes: a.payload,
+                stored_bytes: a.stored.round() as u64 + a.index_bytes,
+                message_index_bytes: a.index_bytes,
+                bytes_per_message: (a.count > 0)
+                    .then(|| (a.stored + a.index_bytes as f64) / a.count as f64),
             });
         }
         let schemas = self
@@ -265,6 +320,8 @@ impl SessionReader {
             end_ns: end,
             duration_s: start.zip(end).map(|(s, e)| (e - s) as f64 * 1e-9),
             chunk_count: self.chunk_count(),
+            bytes_per_message: (total > 0).then(|| self.file_len() as f64 / total as f64),
+            message_index_bytes: channels.iter().map(|c| c.message_index_bytes).sum(),
             channels,
             schemas,
             metadata,

@@ -63,6 +63,12 @@ pub struct WriterOptions {
     /// [`SessionWriter::create_background`](crate::SessionWriter::create_background) writes with `O_DIRECT` where the file system
     /// allows it (bypassing the page cache); off, through the page cache. Default on.
     pub direct_io: bool,
+    /// Write a Message Index record per channel after every chunk (16 bytes per message,
+    /// uncompressed: about a third of a raw recording). Off, chunk indexes (and so seeking
+    /// and time-window reads) stay, with an empty message-index map, as the MCAP
+    /// specification allows; Foxglove's indexed reader then refuses the file
+    /// (docs/format.md). Default on.
+    pub message_indexes: bool,
 }
 
 impl Default for WriterOptions {
@@ -75,9 +81,33 @@ impl Default for WriterOptions {
             profile: String::new(),
             background_compression: false,
             direct_io: true,
+            message_indexes: true,
         }
     }
 }
+
+impl WriterOptions {
+    /// A recording made faster than real time or after the fact (`record sim`, `record
+    /// import`): the defaults. For noisy samples in 1 s chunks every level from 1 to 12
+    /// gives the same size within 1.5 % (docs/format.md, "Defaults per kind of file").
+    pub fn recording() -> Self {
+        Self::default()
+    }
+
+    /// A live recorder (`record udp`): 100 Hz of samples leave the CPU idle between chunks,
+    /// so each second's chunk is compressed harder than a recording's (8 % smaller for
+    /// ~0.6 % of a core).
+    pub fn live() -> Self {
+        Self {
+            zstd_level: LIVE_ZSTD_LEVEL,
+            ..Self::default()
+        }
+    }
+}
+
+/// zstd level of [`WriterOptions::live`]: the knee of size against CPU (13 -> 14: -5 %;
+/// 14 -> 19: -0.3 % for twice the CPU).
+const LIVE_ZSTD_LEVEL: i32 = 14;
 
 /// A schema as registered: name, encoding, data.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -899,23 +929,29 @@ impl<W: Write> McapWriter<W> {
                 "too many message indexes for one file (over 4 G)".into(),
             ));
         };
-        let mut b = std::mem::take(&mut self.rec);
-        b.clear();
-        message_index_records(
-            &mut b,
-            base,
-            index,
-            &mut self.index_channels,
-            &mut self.index_positions,
-        );
-        let r = self.emit(&b);
-        let index_length = b.len() as u64;
-        self.rec = b;
-        if let Err(e) = r {
-            self.index_channels.truncate(first);
-            self.index_positions.truncate(first);
-            return Err(e);
-        }
+        let (index_length, count) = if self.opts.message_indexes {
+            let mut b = std::mem::take(&mut self.rec);
+            b.clear();
+            message_index_records(
+                &mut b,
+                base,
+                index,
+                &mut self.index_channels,
+                &mut self.index_positions,
+            );
+            let r = self.emit(&b);
+            let index_length = b.len() as u64;
+            self.rec = b;
+            if let Err(e) = r {
+                self.index_channels.truncate(first);
+                self.index_positions.truncate(first);
+                return Err(e);
+            }
+            (index_length, count)
+        } else {
+            // The chunk index's map stays empty: "no message indexing is available".
+            (0, 0)
+        };
         self.chunk_indexes.push(ChunkIndexRec {
             start: bounds.0,
             end: bounds.1,
@@ -934,7 +970,8 @@ impl<W: Write> McapWriter<W> {
     }
 
     /// Writes `chunk` (read from another file with [`crate::SessionReader::chunks`]) as is,
-    /// followed by message indexes computed from its decompressed messages; statistics are
+    /// followed by message indexes computed from its decompressed messages (when
+    /// [`WriterOptions::message_indexes`] is on, whatever the input had); statistics are
     /// updated from them. Every channel the chunk uses must be registered here under the
     /// same id with the same content ([`adopt_channels`](Self::adopt_channels)), else
     /// [`Error::ChannelConflict`]. The open chunk is left open: copies and normal writes may

@@ -1078,3 +1078,158 @@ mod props {
         }
     }
 }
+
+/// The same session written with and without message indexes.
+fn with_and_without_message_indexes(d: &Path, secs: u64) -> (PathBuf, PathBuf) {
+    let with = d.join("with.mcap");
+    let lean = d.join("lean.mcap");
+    write_file(&with, WriterOptions::default(), |w| session(w, secs));
+    let opts = WriterOptions {
+        message_indexes: false,
+        ..WriterOptions::default()
+    };
+    write_file(&lean, opts, |w| session(w, secs));
+    (with, lean)
+}
+
+#[test]
+fn a_file_without_message_indexes_reads_alike_in_every_mode() {
+    let d = tmp();
+    let (with, lean) = with_and_without_message_indexes(d.path(), 5);
+    let (wb, lb) = (
+        std::fs::read(&with).expect("read"),
+        std::fs::read(&lean).expect("read"),
+    );
+    // 16 bytes per message plus a record header per channel and chunk, and the summary's
+    // offsets map.
+    assert!(
+        lb.len() + 16 * 2502 < wb.len(),
+        "{} vs {}",
+        lb.len(),
+        wb.len()
+    );
+    let doc =
+        |b: &[u8]| kneelog_mcap::doctor::doctor_bytes(b, &Default::default()).expect("doctor");
+    let (dw, dl) = (doc(&wb), doc(&lb));
+    assert!(dw.structure.message_indexes > 0);
+    assert_eq!(dl.structure.message_indexes, 0);
+    assert_eq!(
+        (dl.errors, dl.warnings),
+        (dw.errors, dw.warnings),
+        "{:?}",
+        dl.issues
+    );
+    // The summary keeps the chunk indexes (seeking), with empty message-index maps.
+    let s = mcap::Summary::read(&lb).expect("summary").expect("summary");
+    assert_eq!(s.chunk_indexes.len(), 5);
+    assert!(
+        s.chunk_indexes
+            .iter()
+            .all(|c| c.message_index_offsets.is_empty() && c.message_index_length == 0)
+    );
+    // The `mcap` crate reads it.
+    let n = mcap::MessageStream::new(&lb).expect("stream").count();
+    assert_eq!(n, 2502);
+
+    let rw = SessionReader::open(&with).expect("open");
+    let rl = SessionReader::open(&lean).expect("open");
+    assert_eq!(rl.mode(), ReadMode::Indexed);
+    let filters = [
+        Filter::default(),
+        Filter::topics([topics::SHANK_ACCEL, topics::EVENTS]),
+        Filter::default().between(2_300 * MS, 3_700 * MS),
+        Filter::topics([topics::GONIOMETER]).between(1_990 * MS, 2_010 * MS),
+        Filter::topics(["/nope"]),
+    ];
+    let want: Vec<_> = filters.iter().map(|f| all_messages(&rw, f)).collect();
+    assert!(
+        want[2].len() > 600 && want[3].len() == 3,
+        "{}",
+        want[3].len()
+    );
+    for (f, w) in filters.iter().zip(&want) {
+        assert_eq!(&all_messages(&rl, f), w, "{f:?}");
+    }
+    assert_eq!(rl.start_ns().expect("start"), rw.start_ns().expect("start"));
+    let (iw, il) = (rw.info().expect("info"), rl.info().expect("info"));
+    for (a, b) in iw.channels.iter().zip(&il.channels) {
+        assert_eq!(
+            (a.message_count, a.payload_bytes),
+            (b.message_count, b.payload_bytes)
+        );
+        assert_eq!(
+            a.stored_bytes - a.message_index_bytes,
+            b.stored_bytes,
+            "{}",
+            a.topic
+        );
+    }
+    assert_eq!(il.message_index_bytes, 0);
+    assert!(il.channels.iter().all(|c| c.message_index_bytes == 0));
+    let sw = mcap::Summary::read(&wb).expect("summary").expect("summary");
+    let index_bytes: u64 = sw
+        .chunk_indexes
+        .iter()
+        .map(|c| c.message_index_length)
+        .sum();
+    assert_eq!(iw.message_index_bytes, index_bytes);
+    // Shares of the chunks add up to the chunks (rounding: under a byte per channel).
+    let chunk_bytes: u64 = s.chunk_indexes.iter().map(|c| c.chunk_length).sum();
+    let stored: u64 = il.channels.iter().map(|c| c.stored_bytes).sum();
+    assert!(
+        stored.abs_diff(chunk_bytes) <= il.channels.len() as u64,
+        "{stored} {chunk_bytes}"
+    );
+    let g = iw
+        .channels
+        .iter()
+        .find(|c| c.topic == topics::GONIOMETER)
+        .expect("gonio");
+    assert_eq!(
+        g.message_index_bytes,
+        16 * g.message_count + 15 * 5,
+        "{g:?}"
+    );
+    assert_eq!(
+        il.bytes_per_message,
+        Some(lb.len() as f64 / il.message_count as f64)
+    );
+    // Whole chunks (trim, fuse): the same messages, no stored index to compare against.
+    let chunks = |r: &SessionReader| -> Vec<_> {
+        r.chunks()
+            .map(|c| c.expect("chunk").message_index().clone())
+            .collect()
+    };
+    assert_eq!(chunks(&rl), chunks(&rw));
+    assert!(
+        rl.chunks()
+            .all(|c| c.expect("chunk").input_message_index().is_none())
+    );
+
+    // Scanned: summary cut off (a crashed recording), then a damaged summary.
+    let cut = d.path().join("cut.mcap");
+    std::fs::write(&cut, &lb[..footer_summary_start(&lb)]).expect("write");
+    let mut damaged = lb.clone();
+    let at = footer_summary_start(&lb) + 20;
+    damaged[at] ^= 0xff;
+    let bad = d.path().join("bad.mcap");
+    std::fs::write(&bad, &damaged).expect("write");
+    for p in [&cut, &bad] {
+        let r = SessionReader::open(p).expect("open");
+        assert_eq!(r.mode(), ReadMode::Scanned, "{}", p.display());
+        for (f, w) in filters.iter().zip(&want) {
+            assert_eq!(&all_messages(&r, f), w, "{} {f:?}", p.display());
+        }
+    }
+
+    // A copy (trim, recover) writes the indexes back unless told not to.
+    let mut cw = kneelog_mcap::copy::CopyWriter::new(Cursor::new(Vec::new())).expect("w");
+    cw.adopt_channels(&rl.channel_ids()).expect("adopt");
+    for c in rl.chunks() {
+        cw.copy_chunk(&c.expect("chunk")).expect("copy");
+    }
+    let (out, _) = cw.finish().expect("finish");
+    let back = doc(out.get_ref());
+    assert!(back.structure.message_indexes > 0);
+    assert_eq!(back.errors, 0, "{:?}", back.issues);
+}

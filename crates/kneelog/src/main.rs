@@ -75,7 +75,7 @@ fn main() -> ExitCode {
         Command::Merge(a) => cmd::merge::run(a),
         Command::Export(a) => cmd::export::run(a),
         Command::Replay(a) => cmd::replay::run(a),
-        Command::View(a) => cmd::view::run(a),
+        Command::View(a) => cmd::viewer::view(a),
         Command::Report(a) => cmd::report::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::BenchExec(a) => cmd::bench::run_exec(a),

@@ -182,6 +182,7 @@ impl SessionReader {
                     kind: BlockKind::Chunk,
                     channels: Some(ids),
                     index_len: 0,
+                    uncompressed: head.uncompressed_size,
                 });
             }
             Err(e) if self.opts.strict => return Err(e),
@@ -354,6 +355,7 @@ fn raw_message(
             kind: BlockKind::Raw,
             channels: Some(Vec::new()),
             index_len: 0,
+            uncompressed: 0,
         });
     }
     if let Some(r) = run.as_mut() {

@@ -86,6 +86,8 @@ impl SessionReader {
             .iter()
             .enumerate()
             .filter(|(_, b)| b.end_ns >= start && b.start_ns <= end)
+            // No channel carries a wanted topic: nothing to read, message indexes or not.
+            .filter(|_| wanted.as_ref().is_none_or(|w| !w.is_empty()))
             .filter(|(_, b)| match (&wanted, &b.channels) {
                 (Some(w), Some(chs)) => chs.iter().any(|c| w.contains(c)),
                 _ => true,

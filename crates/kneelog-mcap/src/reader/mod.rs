@@ -108,6 +108,20 @@ struct Block {
     channels: Option<Vec<u16>>,
     /// Bytes of Message Index records right after the chunk (0: none known).
     index_len: u64,
+    /// Bytes of the chunk's records once decompressed, as its header or index says (a raw
+    /// block: its length).
+    uncompressed: u64,
+}
+
+/// What a block costs in the file, for [`SessionReader::info`]'s bytes per channel.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BlockCost {
+    /// Bytes of the block's record (a chunk's compressed records and header) in the file.
+    pub(crate) stored: u64,
+    /// Bytes of its records uncompressed.
+    pub(crate) uncompressed: u64,
+    /// Message Index records follow it.
+    pub(crate) indexed: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -366,6 +380,27 @@ impl SessionReader {
             });
         }
         true
+    }
+
+    /// Every block's cost, by file offset (what [`RawMessage::offset`] names).
+    ///
+    /// [`RawMessage::offset`]: crate::RawMessage::offset
+    pub(crate) fn block_costs(&self) -> BTreeMap<u64, BlockCost> {
+        self.blocks
+            .iter()
+            .map(|b| {
+                let uncompressed = match b.kind {
+                    BlockKind::Chunk => b.uncompressed,
+                    BlockKind::Raw => b.length,
+                };
+                let cost = BlockCost {
+                    stored: b.length,
+                    uncompressed,
+                    indexed: b.index_len > 0,
+                };
+                (b.offset, cost)
+            })
+            .collect()
     }
 
     /// How the structure was found (indexed summary or linear scan).

@@ -91,6 +91,7 @@ impl SessionReader {
                         } else {
                             ci.message_index_length
                         },
+                        uncompressed: ci.uncompressed_size,
                     });
                 }
                 op::ATTACHMENT_INDEX => {

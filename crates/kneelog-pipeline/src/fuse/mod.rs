@@ -55,6 +55,13 @@ pub struct FuseOptions {
     /// Write the output with direct I/O where the file system allows it (the CLI's
     /// `KNEELOG_NO_DIRECT_IO` turns it off); the bytes written are the same either way.
     pub direct_io: bool,
+    /// Write message indexes after every chunk, the input's copied chunks included
+    /// ([`WriterOptions::message_indexes`]). Default on: a fused file is what people open in
+    /// Foxglove, and topic reads of the derived channels skip the input's chunks by them.
+    pub message_indexes: bool,
+    /// zstd level of the derived channels' chunks (the input's are copied as they are).
+    /// Default [`DERIVED_ZSTD_LEVEL`].
+    pub zstd_level: i32,
 }
 
 impl Default for FuseOptions {
@@ -67,6 +74,8 @@ impl Default for FuseOptions {
             strict: false,
             method: Method::default(),
             direct_io: true,
+            message_indexes: true,
+            zstd_level: DERIVED_ZSTD_LEVEL,
         }
     }
 }
@@ -393,7 +402,7 @@ fn fusion_record(
 }
 
 /// zstd level of the output's own (derived-channel) chunks: one of zstd's fast levels.
-const DERIVED_ZSTD_LEVEL: i32 = -4;
+pub const DERIVED_ZSTD_LEVEL: i32 = -4;
 
 /// Log-time span of the output's own (derived-channel) chunks, ns.
 const DERIVED_CHUNK_NS: u64 = 5_000_000_000;
@@ -413,8 +422,9 @@ fn create_output(output: &Path, opts: &FuseOptions) -> Result<Output> {
             // Derived data is mostly floats, which zstd hardly compresses (to ~80 %): its
             // fast level -4 makes a fused hour 3 % larger than level 1 (213.4 vs 207.5 MB) for
             // ~45 % fewer compression instructions (docs/performance.md).
-            zstd_level: DERIVED_ZSTD_LEVEL,
+            zstd_level: opts.zstd_level,
             direct_io: opts.direct_io,
+            message_indexes: opts.message_indexes,
             ..WriterOptions::default()
         },
     )

@@ -31,6 +31,10 @@ const SUBJECTS: u32 = 5;
 
 /// Runs `kneelog demo`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    if args.spawn {
+        // Refused before the work in a build without the viewer.
+        super::viewer::can_spawn()?;
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let pool = rayon::ThreadPoolBuilder::new()
@@ -59,6 +63,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                         no_calibration: false,
                         imu_errors: "basic".into(),
                         output: raw.clone(),
+                        write: Default::default(),
                     },
                     false,
                 )
@@ -106,12 +111,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .first()
         .ok_or_else(|| anyhow::anyhow!("no session was fused"))?;
     let rrd = args.out.join("S1.rrd");
-    kneelog_rerun::view_file(
-        first,
-        &kneelog_rerun::Sink::Save(rrd.clone()),
-        &kneelog_rerun::ViewOptions::default(),
-    )
-    .with_context(|| format!("writing {}", rrd.display()))?;
+    let rrd_written = super::viewer::save_rrd(first, &rrd)
+        .with_context(|| format!("writing {}", rrd.display()))?;
     bar.finish_and_clear();
 
     print!("{}", eval::render_table(&report));
@@ -120,21 +121,18 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         println!("  S{s}.raw.mcap  S{s}.fused.mcap  S{s}.report.html");
     }
     println!("  eval.json  (kneelog eval --json of the five fused sessions)");
-    println!(
-        "  S1.rrd     (S1 for the Rerun viewer: `rerun {}`)",
-        rrd.display()
-    );
+    if rrd_written {
+        println!(
+            "  S1.rrd     (S1 for the Rerun viewer: `rerun {}`)",
+            rrd.display()
+        );
+    }
     println!(
         "Next: kneelog info {0}/S1.fused.mcap; kneelog eval --against truth {0}/*.fused.mcap",
         args.out.display()
     );
     if args.spawn {
-        kneelog_rerun::view_file(
-            first,
-            &kneelog_rerun::Sink::Spawn,
-            &kneelog_rerun::ViewOptions::default(),
-        )
-        .map_err(|e| anyhow::anyhow!("{e}: {}", kneelog_rerun::INSTALL_HINT))?;
+        super::viewer::spawn(first)?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -56,6 +56,9 @@ pub struct Args {
     /// offline smoothing) or `tognetti2015` (the paper's filter, unchanged).
     #[arg(long, default_value = "kneelog")]
     pub method: Method,
+    /// How the output is written (`--zstd-level` is the derived channels' level).
+    #[command(flatten)]
+    pub write: super::shared::WriteArgs,
 }
 
 /// Parses `FROM..TO` (seconds) into a window.
@@ -95,6 +98,11 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         strict: args.strict,
         method: args.method,
         direct_io: direct_io(),
+        message_indexes: !args.write.no_message_indexes,
+        zstd_level: args
+            .write
+            .zstd_level
+            .unwrap_or(kneelog_pipeline::fuse::DERIVED_ZSTD_LEVEL),
     };
     if let Some(out_dir) = &args.out {
         let batch = BatchOptions {

@@ -43,6 +43,9 @@ pub struct Common {
     /// Seed of the synthetic goniometer's noise (default: the subject's own).
     #[arg(long)]
     pub synth_seed: Option<u64>,
+    /// How the file is written.
+    #[command(flatten)]
+    pub write: super::shared::WriteArgs,
 }
 
 /// Arguments of `kneelog record import csv`.
@@ -107,6 +110,9 @@ pub struct SensbiotkArgs {
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// How the file is written.
+    #[command(flatten)]
+    pub write: super::shared::WriteArgs,
 }
 
 /// `kneelog.session` fields given on the command line.
@@ -131,10 +137,11 @@ fn synth(c: &Common) -> anyhow::Result<Option<GonioSynth>> {
 fn write_session<T>(
     out: &Path,
     inputs: &[&Path],
+    write: &super::shared::WriteArgs,
     f: impl FnOnce(&mut SessionWriter<std::io::BufWriter<std::fs::File>>) -> anyhow::Result<T>,
 ) -> anyhow::Result<T> {
     let staged = kneelog_pipeline::output::Staged::new(out, inputs)?;
-    let mut w = SessionWriter::create(staged.path(), WriterOptions::default())
+    let mut w = SessionWriter::create(staged.path(), write.apply(WriterOptions::recording()))
         .with_context(|| format!("creating {}", out.display()))?;
     let v = f(&mut w)?;
     w.finish().context("finishing the MCAP file")?;
@@ -153,7 +160,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
                 synth: synth(&a.common)?,
             };
             let label = a.file.display().to_string();
-            let r = write_session(&a.common.output, &[&a.file], |w| {
+            let r = write_session(&a.common.output, &[&a.file], &a.common.write, |w| {
                 Ok(csv::import(BufReader::new(file), &label, w, opts)?)
             })?;
             eprintln!(
@@ -188,7 +195,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
                 goniometer,
                 synth: synth(&a.common)?,
             };
-            let r = write_session(&a.common.output, &inputs, |w| {
+            let r = write_session(&a.common.output, &inputs, &a.common.write, |w| {
                 Ok(xsens::import_files(&a.thigh, &a.shank, w, opts)?)
             })?;
             for l in r.lines() {
@@ -220,7 +227,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             let opts = SensbiotkOptions {
                 session: session_fields(&a.subject, &a.side, &a.protocol),
             };
-            let r = write_session(&a.output, &inputs, |w| {
+            let r = write_session(&a.output, &inputs, &a.write, |w| {
                 Ok(sensbiotk::import(&thigh, &shank, w, opts)?)
             })?;
             for l in r.lines() {

@@ -65,6 +65,14 @@ fn render(path: &std::path::Path, info: &SessionInfo) -> String {
         info.library, info.profile
     );
     let _ = writeln!(s, "messages:   {}", info.message_count);
+    if let Some(b) = info.bytes_per_message {
+        let _ = writeln!(
+            s,
+            "bytes:      {b:.1} per message; message indexes {} bytes ({:.1} % of the file)",
+            info.message_index_bytes,
+            100.0 * info.message_index_bytes as f64 / info.file_size.max(1) as f64
+        );
+    }
     let _ = writeln!(
         s,
         "time:       {} .. {} s (duration {})",
@@ -83,13 +91,13 @@ fn render(path: &std::path::Path, info: &SessionInfo) -> String {
         .max(5);
     let _ = writeln!(
         s,
-        "  {:>4}  {:<w$}  {:>9}  {:>9}  {:>10}  {:>10}  {:>6}  schema",
-        "id", "topic", "messages", "rate Hz", "median ms", "max gap ms", ">3x"
+        "  {:>4}  {:<w$}  {:>9}  {:>9}  {:>10}  {:>10}  {:>6}  {:>12}  {:>6}  schema",
+        "id", "topic", "messages", "rate Hz", "median ms", "max gap ms", ">3x", "bytes", "B/msg"
     );
     for c in &info.channels {
         let _ = writeln!(
             s,
-            "  {:>4}  {:<w$}  {:>9}  {:>9}  {:>10}  {:>10}  {:>6}  {}",
+            "  {:>4}  {:<w$}  {:>9}  {:>9}  {:>10}  {:>10}  {:>6}  {:>12}  {:>6}  {}",
             c.id,
             c.topic,
             c.message_count,
@@ -98,6 +106,9 @@ fn render(path: &std::path::Path, info: &SessionInfo) -> String {
             ms(c.median_interval_ns),
             ms(c.max_interval_ns),
             c.gaps_over_3x_median,
+            c.stored_bytes,
+            c.bytes_per_message
+                .map_or_else(|| "-".to_string(), |b| format!("{b:.1}")),
             c.schema.as_deref().unwrap_or("(schemaless)"),
         );
     }

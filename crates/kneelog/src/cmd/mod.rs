@@ -18,6 +18,12 @@ pub mod report;
 pub mod shared;
 pub mod trim;
 pub mod view;
+#[cfg(feature = "viewer")]
+pub mod viewer;
+// The same items without Rerun (`--no-default-features`).
+#[cfg(not(feature = "viewer"))]
+#[path = "headless.rs"]
+pub mod viewer;
 
 /// Prints the repairs the reader made to open `path` (a damaged summary read past by a
 /// linear scan, a damaged region stepped over): the file wants `kneelog recover`.

@@ -8,7 +8,7 @@ use anyhow::Context;
 use kneelog_mcap::{SampleExt, SessionWriter, WriterOptions};
 use kneelog_sim::{Protocol, SimConfig, Simulator};
 
-use super::shared::{LiveViewArgs, live_report, parse_duration_s};
+use super::shared::{LiveViewArgs, WriteArgs, parse_duration_s};
 use crate::progress;
 
 /// Sources a session can be recorded from.
@@ -62,6 +62,9 @@ pub struct SimArgs {
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// How the file is written.
+    #[command(flatten)]
+    pub write: WriteArgs,
 }
 
 /// A simulated sensor slip (`--slip`).
@@ -187,11 +190,11 @@ fn simulate(
     let total_s = sim.duration_s();
     // The viewer is opened (a missing one reported) before the file is created.
     let mut live = match live_args {
-        Some(l) => l.open(&a.output, &sim.metadata())?,
+        Some(l) => super::viewer::open_live(l, &a.output, &sim.metadata())?,
         None => None,
     };
     let staged = kneelog_pipeline::output::Staged::new(&a.output, &[])?;
-    let mut w = SessionWriter::create(staged.path(), WriterOptions::default())
+    let mut w = SessionWriter::create(staged.path(), a.write.apply(WriterOptions::recording()))
         .with_context(|| format!("creating {}", a.output.display()))?;
     for (name, fields) in sim.metadata() {
         w.write_metadata(&name, &fields)?;
@@ -237,7 +240,7 @@ fn simulate(
     w.finish().context("finishing the MCAP file")?;
     staged.commit()?;
     if let Some(v) = live {
-        live_report(&v.finish());
+        super::viewer::finish_live(v);
     }
     Ok((count, total_s))
 }

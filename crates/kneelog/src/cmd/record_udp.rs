@@ -27,6 +27,9 @@ pub struct Args {
     /// Live view while recording (`--view`, `--view-save`, `--view-connect`).
     #[command(flatten)]
     pub live: super::shared::LiveViewArgs,
+    /// How the file is written.
+    #[command(flatten)]
+    pub write: super::shared::WriteArgs,
     /// Subject identifier written into `kneelog.session`.
     #[arg(long, default_value = "unknown")]
     pub subject: String,
@@ -164,11 +167,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             kneelog_ingest::calibration_fields(t1, r1, t2, r2),
         ));
     }
-    let live = a
-        .live
-        .open(&a.output, &live_meta)?
-        .map(|v| Arc::new(Mutex::new(v)));
-    let writer = SessionWriter::create(&a.output, WriterOptions::default())
+    let live =
+        super::viewer::open_live(&a.live, &a.output, &live_meta)?.map(|v| Arc::new(Mutex::new(v)));
+    let writer = SessionWriter::create(&a.output, a.write.apply(WriterOptions::live()))
         .with_context(|| format!("creating {}", a.output.display()))?;
     let opts = RecorderOptions {
         reorder_window_ns: a.reorder_ms * 1_000_000,
@@ -224,7 +225,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     drop(live_tick);
     if let Some(v) = live {
         match Arc::try_unwrap(v).map(Mutex::into_inner) {
-            Ok(Ok(v)) => super::shared::live_report(&v.finish()),
+            Ok(Ok(v)) => super::viewer::finish_live(v),
             _ => eprintln!("kneelog: live view: could not be finished (still shared)"),
         }
     }

@@ -1,11 +1,34 @@
 //! Flags and helpers that several commands share (defined once, so they parse alike).
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use kneelog_rerun::{LiveOptions, LiveSummary, LiveViewer, Sink};
+use kneelog_mcap::WriterOptions;
 
-use crate::exit;
+/// How a command writes its output session (docs/format.md, "Writing"): the defaults are
+/// per kind of file; these flags override them.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct WriteArgs {
+    /// Leave out the message indexes (16 bytes per message, uncompressed: about a third of
+    /// a raw recording). kneelog, the Python `mcap` reader and Rerun read such a file;
+    /// Foxglove does not (`kneelog trim` without a window writes them back).
+    #[arg(long)]
+    pub no_message_indexes: bool,
+    /// zstd level of the chunks this command compresses (-7..=22; default per kind of file).
+    #[arg(long, allow_hyphen_values = true,
+          value_parser = clap::value_parser!(i32).range(-7..=22))]
+    pub zstd_level: Option<i32>,
+}
+
+impl WriteArgs {
+    /// `defaults` (the kind of file's) with these overrides.
+    pub fn apply(&self, defaults: WriterOptions) -> WriterOptions {
+        WriterOptions {
+            message_indexes: defaults.message_indexes && !self.no_message_indexes,
+            zstd_level: self.zstd_level.unwrap_or(defaults.zstd_level),
+            ..defaults
+        }
+    }
+}
 
 /// The live-view flags shared by `record sim` and `record udp` (docs/viewer.md, "Live").
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -20,64 +43,6 @@ pub struct LiveViewArgs {
     /// Stream the live view to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
     #[arg(long, value_name = "URL")]
     pub view_connect: Option<String>,
-}
-
-impl LiveViewArgs {
-    /// The sink asked for, if any; `--view` without `rerun` on PATH is an error (exit 4)
-    /// raised before anything is recorded.
-    pub fn sink(&self) -> anyhow::Result<Option<Sink>> {
-        if let Some(p) = &self.view_save {
-            return Ok(Some(Sink::Save(p.clone())));
-        }
-        if let Some(u) = &self.view_connect {
-            return Ok(Some(Sink::Connect(u.clone())));
-        }
-        if !self.view {
-            return Ok(None);
-        }
-        if kneelog_rerun::rerun_on_path(std::env::var_os("PATH").as_deref()).is_none() {
-            return Err(exit::coded(
-                exit::MISSING_INPUT,
-                format!(
-                    "--view: no `rerun` viewer on PATH: {}",
-                    kneelog_rerun::INSTALL_HINT
-                ),
-            ));
-        }
-        Ok(Some(Sink::Spawn))
-    }
-
-    /// Opens the live view (recording name `output`'s file name) when one was asked for.
-    pub fn open(
-        &self,
-        output: &Path,
-        metadata: &[(String, BTreeMap<String, String>)],
-    ) -> anyhow::Result<Option<LiveViewer>> {
-        let Some(sink) = self.sink()? else {
-            return Ok(None);
-        };
-        let name = output
-            .file_name()
-            .map_or_else(|| "live".to_owned(), |n| n.to_string_lossy().into_owned());
-        match LiveViewer::open(&sink, &name, metadata, LiveOptions::default()) {
-            Ok(v) => Ok(Some(v)),
-            Err(e) => Err(anyhow::Error::new(e).context("opening the live view")),
-        }
-    }
-}
-
-/// One line saying what the live view sent.
-pub fn live_report(sum: &LiveSummary) {
-    let status = match &sum.error {
-        Some(e) => format!(", stopped early: {e}"),
-        None => String::new(),
-    };
-    eprintln!(
-        "kneelog: live view: {} rows on {} entities in {} batches{status}",
-        sum.total_rows,
-        sum.rows.len(),
-        sum.flushes
-    );
 }
 
 /// Parses `90`, `90s`, `10m`, `1.5h` into seconds.

@@ -1,12 +1,7 @@
 //! `kneelog view`: show a session in the Rerun viewer (spawned, saved as .rrd, or streamed
 //! to a running viewer). See docs/viewer.md.
 
-use std::path::{Path, PathBuf};
-use std::process::ExitCode;
-
-use kneelog_rerun::{INSTALL_HINT, Layout, Sink, ViewError, ViewOptions};
-
-use crate::exit;
+use std::path::PathBuf;
 
 /// Arguments of `kneelog view`.
 #[derive(Debug, clap::Args)]
@@ -35,75 +30,4 @@ pub struct Args {
     /// Viewer layout.
     #[arg(long, default_value = "clinician", value_parser = ["clinician", "alignment"])]
     pub layout: String,
-}
-
-/// Runs `kneelog view`.
-pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let layout: Layout = args
-        .layout
-        .parse()
-        .map_err(|e: String| exit::coded(exit::USAGE, e))?;
-    let mut staged = None;
-    let sink = if let Some(p) = &args.save {
-        let s = kneelog_pipeline::output::Staged::new(p, &[&args.file])?;
-        let sink = Sink::Save(s.path().to_path_buf());
-        staged = Some(s);
-        sink
-    } else if let Some(url) = args.connect {
-        Sink::Connect(url)
-    } else if kneelog_rerun::rerun_on_path(std::env::var_os("PATH").as_deref()).is_some() {
-        Sink::Spawn
-    } else {
-        return Err(exit::coded(
-            exit::MISSING_INPUT,
-            format!("no `rerun` viewer on PATH: {INSTALL_HINT}"),
-        ));
-    };
-    let opts = ViewOptions {
-        layout,
-        trial: args.trial,
-        from_s: args.from,
-        to_s: args.to,
-        ..ViewOptions::default()
-    };
-    match kneelog_rerun::view_file(&args.file, &sink, &opts) {
-        Ok(summary) => {
-            if let Some(s) = staged {
-                s.commit()?;
-            }
-            let what = match &sink {
-                Sink::Save(_) => format!(
-                    "wrote {}",
-                    args.save.as_deref().unwrap_or(Path::new("")).display()
-                ),
-                Sink::Spawn => "sent to the Rerun viewer".to_owned(),
-                Sink::Connect(u) => format!("sent to {u}"),
-            };
-            let mode = if summary.decimated {
-                match summary.window {
-                    Some((a, b)) => format!(
-                        "full rate {:.1}-{:.1} s, min/max overview elsewhere",
-                        a as f64 * 1e-9,
-                        b as f64 * 1e-9
-                    ),
-                    None => {
-                        "min/max overview (use --trial or --from/--to for full rate)".to_owned()
-                    }
-                }
-            } else {
-                "full rate".to_owned()
-            };
-            eprintln!(
-                "{what}: {} rows on {} entities ({mode}), layout {}",
-                summary.total_rows,
-                summary.rows.len(),
-                layout.name()
-            );
-            Ok(ExitCode::SUCCESS)
-        }
-        Err(e @ (ViewError::NoSuchTrial { .. } | ViewError::BadWindow(_))) => {
-            Err(exit::coded(exit::USAGE, e.to_string()))
-        }
-        Err(e) => Err(e.into()),
-    }
 }

@@ -1,0 +1,162 @@
+//! The viewer's side of the commands (built with the `viewer` feature, the default): `view`,
+//! the live view of `record sim` / `record udp`, and the demo's .rrd. The build without it
+//! uses `headless.rs` instead, with the same items.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::ExitCode;
+
+use kneelog_rerun::{INSTALL_HINT, Layout, LiveOptions, Sink, ViewError, ViewOptions};
+
+use super::shared::LiveViewArgs;
+use super::view::Args;
+use crate::exit;
+
+pub use kneelog_rerun::LiveViewer;
+
+/// `kneelog view`.
+pub fn view(args: Args) -> anyhow::Result<ExitCode> {
+    let layout: Layout = args
+        .layout
+        .parse()
+        .map_err(|e: String| exit::coded(exit::USAGE, e))?;
+    let mut staged = None;
+    let sink = if let Some(p) = &args.save {
+        let s = kneelog_pipeline::output::Staged::new(p, &[&args.file])?;
+        let sink = Sink::Save(s.path().to_path_buf());
+        staged = Some(s);
+        sink
+    } else if let Some(url) = args.connect {
+        Sink::Connect(url)
+    } else if kneelog_rerun::rerun_on_path(std::env::var_os("PATH").as_deref()).is_some() {
+        Sink::Spawn
+    } else {
+        return Err(exit::coded(
+            exit::MISSING_INPUT,
+            format!("no `rerun` viewer on PATH: {INSTALL_HINT}"),
+        ));
+    };
+    let opts = ViewOptions {
+        layout,
+        trial: args.trial,
+        from_s: args.from,
+        to_s: args.to,
+        ..ViewOptions::default()
+    };
+    match kneelog_rerun::view_file(&args.file, &sink, &opts) {
+        Ok(summary) => {
+            if let Some(s) = staged {
+                s.commit()?;
+            }
+            let what = match &sink {
+                Sink::Save(_) => format!(
+                    "wrote {}",
+                    args.save.as_deref().unwrap_or(Path::new("")).display()
+                ),
+                Sink::Spawn => "sent to the Rerun viewer".to_owned(),
+                Sink::Connect(u) => format!("sent to {u}"),
+            };
+            let mode = if summary.decimated {
+                match summary.window {
+                    Some((a, b)) => format!(
+                        "full rate {:.1}-{:.1} s, min/max overview elsewhere",
+                        a as f64 * 1e-9,
+                        b as f64 * 1e-9
+                    ),
+                    None => {
+                        "min/max overview (use --trial or --from/--to for full rate)".to_owned()
+                    }
+                }
+            } else {
+                "full rate".to_owned()
+            };
+            eprintln!(
+                "{what}: {} rows on {} entities ({mode}), layout {}",
+                summary.total_rows,
+                summary.rows.len(),
+                layout.name()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e @ (ViewError::NoSuchTrial { .. } | ViewError::BadWindow(_))) => {
+            Err(exit::coded(exit::USAGE, e.to_string()))
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// The sink the live-view flags ask for, if any; `--view` without `rerun` on PATH is an
+/// error (exit 4) raised before anything is recorded.
+fn live_sink(args: &LiveViewArgs) -> anyhow::Result<Option<Sink>> {
+    if let Some(p) = &args.view_save {
+        return Ok(Some(Sink::Save(p.clone())));
+    }
+    if let Some(u) = &args.view_connect {
+        return Ok(Some(Sink::Connect(u.clone())));
+    }
+    if !args.view {
+        return Ok(None);
+    }
+    if kneelog_rerun::rerun_on_path(std::env::var_os("PATH").as_deref()).is_none() {
+        return Err(exit::coded(
+            exit::MISSING_INPUT,
+            format!("--view: no `rerun` viewer on PATH: {INSTALL_HINT}"),
+        ));
+    }
+    Ok(Some(Sink::Spawn))
+}
+
+/// Opens the live view (recording name `output`'s file name) when one was asked for.
+pub fn open_live(
+    args: &LiveViewArgs,
+    output: &Path,
+    metadata: &[(String, BTreeMap<String, String>)],
+) -> anyhow::Result<Option<LiveViewer>> {
+    let Some(sink) = live_sink(args)? else {
+        return Ok(None);
+    };
+    let name = output
+        .file_name()
+        .map_or_else(|| "live".to_owned(), |n| n.to_string_lossy().into_owned());
+    match LiveViewer::open(&sink, &name, metadata, LiveOptions::default()) {
+        Ok(v) => Ok(Some(v)),
+        Err(e) => Err(anyhow::Error::new(e).context("opening the live view")),
+    }
+}
+
+/// Finishes the live view and prints one line saying what it sent.
+pub fn finish_live(v: LiveViewer) {
+    let sum = v.finish();
+    let status = match &sum.error {
+        Some(e) => format!(", stopped early: {e}"),
+        None => String::new(),
+    };
+    eprintln!(
+        "kneelog: live view: {} rows on {} entities in {} batches{status}",
+        sum.total_rows,
+        sum.rows.len(),
+        sum.flushes
+    );
+}
+
+/// Writes the demo's viewer file of `session` to `rrd`; true when written (always, here).
+pub fn save_rrd(session: &Path, rrd: &Path) -> anyhow::Result<bool> {
+    kneelog_rerun::view_file(
+        session,
+        &Sink::Save(rrd.to_path_buf()),
+        &ViewOptions::default(),
+    )?;
+    Ok(true)
+}
+
+/// Shows `session` in a spawned viewer.
+pub fn spawn(session: &Path) -> anyhow::Result<()> {
+    kneelog_rerun::view_file(session, &Sink::Spawn, &ViewOptions::default())
+        .map_err(|e| anyhow::anyhow!("{e}: {INSTALL_HINT}"))?;
+    Ok(())
+}
+
+/// Whether a viewer can be spawned in this build (the demo asks before its work).
+pub fn can_spawn() -> anyhow::Result<()> {
+    Ok(())
+}
