@@ -9,6 +9,7 @@ mod fuse_e2e;
 mod guard_e2e;
 mod ingest_e2e;
 mod joint_position_e2e;
+mod lean_files;
 mod live_view;
 mod outputs;
 mod python_client;

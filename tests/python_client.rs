@@ -28,8 +28,8 @@ fn python() -> Option<PathBuf> {
     venv.exists().then_some(venv)
 }
 
-fn write_session(path: &Path) -> kneelog_mcap::WriteStats {
-    let mut w = SessionWriter::create(path, WriterOptions::default()).expect("create");
+fn write_session(path: &Path, opts: WriterOptions) -> kneelog_mcap::WriteStats {
+    let mut w = SessionWriter::create(path, opts).expect("create");
     let mut fields = BTreeMap::new();
     fields.insert("subject".to_string(), "py01".to_string());
     fields.insert("side".to_string(), "right".to_string());
@@ -222,19 +222,42 @@ fn same(a: &Value, b: &Value) -> bool {
 
 #[test]
 fn python_mcap_client_decodes_every_message_kneelog_wrote() {
+    check_with_python(WriterOptions::default());
+}
+
+#[test]
+fn python_mcap_client_reads_a_file_without_message_indexes() {
+    let lean = check_with_python(WriterOptions {
+        message_indexes: false,
+        ..WriterOptions::default()
+    });
+    // The same messages in fewer bytes: 16 per message fewer, at least.
+    if let (Some(lean), Some(with)) = (lean, check_with_python(WriterOptions::default())) {
+        assert!(lean + 16 * 8_000 < with, "{lean} vs {with}");
+    }
+}
+
+/// The window `check_with_python` asks the Python reader for, log time ns (inclusive).
+const WINDOW: (u64, u64) = (4_000 * MS, 6_500 * MS);
+
+/// Writes the session with `opts`, has the Python client decode it (and read a time window)
+/// and compares with what kneelog wrote; the file's size, or `None` when skipped.
+fn check_with_python(opts: WriterOptions) -> Option<u64> {
     let Some(py) = python() else {
         println!(
             "skipped: set KNEELOG_PYTHON or create tests/.venv (see tests/python/requirements.txt)"
         );
-        return;
+        return None;
     };
     let d = tempfile::tempdir().expect("tmp");
     let p = d.path().join("py.mcap");
-    let stats = write_session(&p);
+    let stats = write_session(&p, opts);
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_session.py");
     let out = Command::new(&py)
         .arg(&script)
         .arg(&p)
+        .arg(WINDOW.0.to_string())
+        .arg(WINDOW.1.to_string())
         .output()
         .expect("run python");
     assert!(
@@ -246,6 +269,17 @@ fn python_mcap_client_decodes_every_message_kneelog_wrote() {
 
     // What kneelog wrote, converted the same way from the file's own schema data.
     let r = SessionReader::open(&p).expect("open");
+    let mut want_window: BTreeMap<String, u64> = BTreeMap::new();
+    for m in r
+        .messages(&Filter::default().between(WINDOW.0, WINDOW.1))
+        .expect("iter")
+    {
+        *want_window
+            .entry(m.expect("msg").channel.topic.clone())
+            .or_insert(0) += 1;
+    }
+    assert!(want_window.values().sum::<u64>() > 1_000);
+    assert_eq!(got["window"], json!(want_window));
     let mut want: BTreeMap<String, Value> = BTreeMap::new();
     let mut pools: BTreeMap<String, DescriptorPool> = BTreeMap::new();
     for m in r.messages(&Filter::default()).expect("iter") {
@@ -316,4 +350,5 @@ fn python_mcap_client_decodes_every_message_kneelog_wrote() {
         stats.messages,
         want.len()
     );
+    Some(std::fs::metadata(&p).expect("size").len())
 }

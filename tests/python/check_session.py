@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Decode every message of an MCAP file with the official Python client and print a summary.
 
-Usage: check_session.py FILE.mcap
+Usage: check_session.py FILE.mcap [FROM_NS TO_NS]
 
 Uses `mcap` (indexed/seeking reader) and `mcap-protobuf-support` (protobuf decoding from
 the schema data kneelog embeds). Prints ONE JSON object on stdout:
@@ -9,7 +9,9 @@ the schema data kneelog embeds). Prints ONE JSON object on stdout:
   {"library": str, "profile": str, "message_count": N,
    "schemas": [names], "metadata": {name: {k: v}}, "attachments": [{name, media_type, size}],
    "topics": {topic: {"schema": name, "count": N, "first_log_time": ns, "last_log_time": ns,
-                      "first": {...}, "last": {...}}}}
+                      "first": {...}, "last": {...}}},
+   "window": {topic: N}}   (with FROM_NS TO_NS: messages per topic with FROM <= log time
+                            <= TO, read with the reader's time-window seek)
 
 Messages are converted to plain JSON generically from their descriptors: every field by name,
 google.protobuf.Timestamp as integer nanoseconds, unset fields with presence as null, enums
@@ -57,7 +59,16 @@ def value(f, v):
     return v
 
 
-def main(path):
+def window_counts(path, start, end):
+    counts = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _, channel, _ in reader.iter_messages(starting_at=start, ending_at=end):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+def main(path, window=None):
     topics = {}
     total = 0
     with open(path, "rb") as f:
@@ -93,11 +104,13 @@ def main(path):
         "attachments": attachments,
         "topics": topics,
     }
+    if window is not None:
+        out["window"] = window_counts(path, *window)
     json.dump(out, sys.stdout, sort_keys=True, allow_nan=False)
     sys.stdout.write("\n")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: check_session.py FILE.mcap")
-    main(sys.argv[1])
+    if len(sys.argv) not in (2, 4):
+        sys.exit("usage: check_session.py FILE.mcap [FROM_NS TO_NS]")
+    main(sys.argv[1], (int(sys.argv[2]), int(sys.argv[3])) if len(sys.argv) == 4 else None)
