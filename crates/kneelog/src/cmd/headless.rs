@@ -1,6 +1,6 @@
-//! The build without the viewer (`cargo install kneelog --no-default-features`, for servers
-//! and cluster nodes: no Rerun compiled in): the items of `viewer.rs`, refusing what needs
-//! the viewer with exit 4 and how to get it.
+//! The build without the viewer (`cargo install --path crates/kneelog
+//! --no-default-features`, for servers and cluster nodes: no Rerun compiled in): the items
+//! of `viewer.rs`, refusing what needs the viewer with exit 4 and how to get it.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -17,7 +17,7 @@ pub fn no_viewer(what: &str) -> anyhow::Error {
         format!(
             "{what} needs the Rerun viewer, which this kneelog was built without \
              (`--no-default-features`): install it with the default features \
-             (`cargo install kneelog`), or use `kneelog export` / `kneelog report` here"
+             (`cargo install --path crates/kneelog`), or use `kneelog export` / `kneelog report` here"
         ),
     )
 }
