@@ -10,6 +10,7 @@ mod gait_e2e;
 mod guard_e2e;
 mod ingest_e2e;
 mod joint_position_e2e;
+mod lean_files;
 mod live_view;
 mod outputs;
 mod python_client;
