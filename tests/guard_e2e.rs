@@ -101,3 +101,64 @@ fn a_wrong_alignment_falls_back_on_the_goniometer_and_the_weight_says_so() {
         .fold(f64::MIN, f64::max);
     assert!(worst > 10.0, "unguarded worst hy - g {worst:.2}");
 }
+
+/// Per trial (name, hy, g) against the simulator's truth: after a slip the reference
+/// orientations keep the pre-slip mounting, so `theta_r` is no longer the knee angle.
+fn trials_vs_truth(fused: &Path) -> Vec<(String, f64, f64)> {
+    let v: serde_json::Value =
+        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(fused)])).expect("eval json");
+    v["trials"]
+        .as_array()
+        .expect("trials")
+        .iter()
+        .map(|t| {
+            (
+                t["name"].as_str().expect("name").to_string(),
+                t["rmse_truth"]["hy"].as_f64().expect("hy"),
+                t["rmse_truth"]["g"].as_f64().expect("g"),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_sensor_turned_about_the_knee_axis_latches_and_the_angle_stays_with_the_goniometer() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("sport.raw.mcap");
+    // The thigh sensor turns by 10 deg about the knee axis mid-session: the hinge model stays
+    // consistent, the windowed figures let the filter take the step as a goniometer offset.
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "sport",
+        "--no-calibration",
+        "--subject",
+        "1",
+        "--slip",
+        "thigh:0,0,10@80",
+        "-o",
+        p(&raw),
+    ]);
+    let fused = dir.path().join("fused.mcap");
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&fused)]);
+    let t = trials_vs_truth(&fused);
+    assert_eq!(t.len(), 4);
+    for (name, hy, g) in &t {
+        assert!(*hy <= g + 0.1, "{name}: hy {hy:.2} vs g {g:.2}");
+    }
+    // Measured 2.39..2.50 vs 5.26..8.25 (unlatched: jumps 9.49 vs 5.26, running 10.42 vs
+    // 8.25). The trial before the slip keeps its accuracy.
+    let (name, hy, g) = &t[0];
+    assert!(*hy < 0.5 * g, "{name}: hy {hy:.2} vs g {g:.2}");
+    // Without the latch the step goes into the calibration.
+    let params = dir.path().join("nolatch.toml");
+    std::fs::write(&params, "[kneelog.guard]\nslip_latch = false\n").expect("params");
+    let off = dir.path().join("off.mcap");
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&off), "--params", p(&params)]);
+    let worst = trials_vs_truth(&off)
+        .iter()
+        .map(|(_, hy, g)| hy - g)
+        .fold(f64::MIN, f64::max);
+    assert!(worst > 1.0, "unlatched worst hy - g {worst:.2}");
+}

@@ -56,6 +56,26 @@ pub struct GuardParams {
     /// Below this weight the update is skipped (at lower weights R / w would only add
     /// round-off).
     pub min_weight: f64,
+    /// Watch the in-plane residual of still frames for a step (a sensor turned about the
+    /// knee axis, which the windowed figures let the filter absorb as a goniometer offset)
+    /// and stop trusting the accelerometers after one ([`SlipLatch`]).
+    pub slip_latch: bool,
+    /// Span of the still frames' window of the slip latch, s.
+    pub still_window_s: f64,
+    /// Least span of still frames in that window before it gives a verdict, s.
+    pub still_min_s: f64,
+    /// A still frame counts only once stillness has lasted this long without a break, s
+    /// (a quiet stand, not the instant of a gait cycle where the norm passes through g).
+    pub still_run_s: f64,
+    /// A still frame: `max_i | |eta_i| - g |` below this, m/s^2.
+    pub still_dynamic_mps2: f64,
+    /// A still frame: the larger segment rate and the goniometer's knee rate below this, rad/s.
+    pub still_rate_rad_s: f64,
+    /// Mean in-plane residual of the still window that is a slip, deg (plus `slip_sigma`
+    /// prior standard deviations of the angle).
+    pub slip_residual_deg: f64,
+    /// Prior standard deviations of the angle added to `slip_residual_deg`.
+    pub slip_sigma: f64,
 }
 
 impl Default for GuardParams {
@@ -74,6 +94,14 @@ impl Default for GuardParams {
             gyro_lo_rad_s: 10.0,
             gyro_hi_rad_s: 20.0,
             min_weight: 0.1,
+            slip_latch: true,
+            still_window_s: 2.0,
+            still_min_s: 1.0,
+            still_run_s: 0.5,
+            still_dynamic_mps2: 0.3,
+            still_rate_rad_s: 0.3,
+            slip_residual_deg: 4.0,
+            slip_sigma: 3.0,
         }
     }
 }
@@ -106,6 +134,19 @@ impl GuardParams {
                 self.gyro_hi_rad_s,
             ),
         ];
+        positive("kneelog.guard.still_window_s", self.still_window_s)?;
+        non_negative("kneelog.guard.still_min_s", self.still_min_s)?;
+        require(
+            self.still_min_s <= self.still_window_s,
+            "kneelog.guard.still_min_s",
+            self.still_min_s,
+            "must not exceed still_window_s",
+        )?;
+        non_negative("kneelog.guard.still_run_s", self.still_run_s)?;
+        positive("kneelog.guard.still_dynamic_mps2", self.still_dynamic_mps2)?;
+        positive("kneelog.guard.still_rate_rad_s", self.still_rate_rad_s)?;
+        positive("kneelog.guard.slip_residual_deg", self.slip_residual_deg)?;
+        non_negative("kneelog.guard.slip_sigma", self.slip_sigma)?;
         for (field, lo, hi) in pairs {
             require(
                 lo.is_finite() && lo >= 0.0 && hi.is_finite() && hi > lo,
@@ -283,6 +324,129 @@ impl ConsistencyGuard {
     }
 }
 
+/// What the slip latch made of one frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StillVerdict {
+    /// Not a still frame, or too few still frames in the window for a verdict.
+    NoVerdict,
+    /// The still window agrees with the prior: the state may be kept as the last good one.
+    Consistent,
+    /// The still window disagrees, but no consistent window came before (nothing to fall
+    /// back on: the windowed figures of [`ConsistencyGuard`] handle an alignment wrong from
+    /// the start).
+    Inconsistent,
+    /// A step after a consistent window: the accelerometers are untrusted from this frame
+    /// (the caller restores its last good state once, on the frame that latches).
+    Slipped {
+        /// True only on the frame that latched.
+        new: bool,
+    },
+}
+
+/// Watches still frames for a step in the in-plane residual `e = theta_acc - theta^-`.
+///
+/// On still frames the accelerometers give the knee angle within a degree or two, so a
+/// windowed mean `|mean(e)| > slip_residual_deg + slip_sigma sd(theta^-)` is a sensor that
+/// turned in its pocket (or a goniometer that jumped, which the random-walk model of c2 does
+/// not allow either), not a dynamic error. A slip about the knee axis keeps the hinge model
+/// consistent, so the NIS and out-of-plane figures of [`ConsistencyGuard`] see it only until
+/// the filter has absorbed it as an offset; this test sees it at the next still stretch.
+#[derive(Debug, Clone)]
+pub struct SlipLatch {
+    cfg: GuardParams,
+    /// (time, e in deg) of the still frames in the window.
+    window: VecDeque<(u64, f64)>,
+    sum: f64,
+    /// A consistent window was seen since the start (or the last reset).
+    had_good: bool,
+    /// Start of the current run of still frames.
+    run_start: Option<u64>,
+    latched: bool,
+}
+
+impl SlipLatch {
+    /// An empty latch with these settings.
+    pub fn new(cfg: &GuardParams) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            window: VecDeque::new(),
+            sum: 0.0,
+            had_good: false,
+            run_start: None,
+            latched: false,
+        }
+    }
+
+    /// Whether the accelerometers are untrusted since a slip.
+    pub fn latched(&self) -> bool {
+        self.latched
+    }
+
+    /// Forgets the window and the latch (a new alignment must show a consistent still
+    /// window before a later step can latch again).
+    pub fn reset(&mut self) {
+        *self = Self::new(&self.cfg);
+    }
+
+    /// Adds a frame: `still` (the caller's test of `still_dynamic_mps2`, `still_rate_rad_s`),
+    /// the in-plane residual `e_deg` and the prior's standard deviation of the angle.
+    pub fn observe(
+        &mut self,
+        t_ns: u64,
+        still: bool,
+        e_deg: f64,
+        prior_sd_deg: f64,
+    ) -> StillVerdict {
+        let c = &self.cfg;
+        if !c.enabled || !c.slip_latch {
+            return StillVerdict::NoVerdict;
+        }
+        if self.latched {
+            return StillVerdict::Slipped { new: false };
+        }
+        if !(still && e_deg.is_finite() && prior_sd_deg.is_finite()) {
+            self.run_start = None;
+            return StillVerdict::NoVerdict;
+        }
+        let run_start = *self.run_start.get_or_insert(t_ns);
+        if (t_ns.saturating_sub(run_start) as f64) < c.still_run_s * 1e9 {
+            return StillVerdict::NoVerdict;
+        }
+        self.window.push_back((t_ns, e_deg));
+        self.sum += e_deg;
+        let span_ns = (c.still_window_s * 1e9) as u64;
+        while let Some(&(t, e)) = self.window.front() {
+            if t_ns.saturating_sub(t) < span_ns && self.window.len() <= MAX_WINDOW_FRAMES {
+                break;
+            }
+            self.window.pop_front();
+            self.sum -= e;
+        }
+        if self.window.len() == 1 {
+            self.sum = e_deg;
+        }
+        let first = self.window.front().map_or(t_ns, |&(t, _)| t);
+        if (t_ns.saturating_sub(first) as f64) < c.still_min_s * 1e9 {
+            return StillVerdict::NoVerdict;
+        }
+        let mean = self.sum / self.window.len() as f64;
+        let threshold = c.slip_residual_deg + c.slip_sigma * prior_sd_deg;
+        if mean.abs() > threshold {
+            if self.had_good {
+                self.latched = true;
+                return StillVerdict::Slipped { new: true };
+            }
+            return StillVerdict::Inconsistent;
+        }
+        // The frame itself must agree too: the first frames after a step leave the mean low.
+        if mean.abs() <= 0.5 * threshold && e_deg.abs() <= threshold {
+            self.had_good = true;
+            return StillVerdict::Consistent;
+        }
+        StillVerdict::NoVerdict
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -365,5 +529,87 @@ mod tests {
         });
         assert!((f.weight - 0.25).abs() < 1e-12, "{f:?}");
         assert_eq!(f.model_weight, 1.0);
+    }
+
+    #[test]
+    fn a_step_after_a_consistent_still_window_latches_once_and_for_good() {
+        let cfg = GuardParams::default();
+        let mut l = SlipLatch::new(&cfg);
+        let ns = |i: u64| i * 10_000_000;
+        let mut consistent = 0;
+        for i in 0..300 {
+            // A moving frame breaks the run: the next 0.5 s of still frames do not count.
+            let still = i != 100;
+            let v = l.observe(ns(i), still, 0.5, 0.3);
+            assert_ne!(v, StillVerdict::Inconsistent, "{i}");
+            consistent += usize::from(v == StillVerdict::Consistent);
+        }
+        assert!(consistent > 100, "{consistent}");
+        let mut latched_at = None;
+        for i in 300..600 {
+            match l.observe(ns(i), true, 10.0, 0.3) {
+                StillVerdict::Slipped { new: true } => {
+                    assert!(latched_at.is_none(), "latched twice");
+                    latched_at = Some(i);
+                }
+                StillVerdict::Slipped { new: false } => assert!(latched_at.is_some()),
+                StillVerdict::Consistent => assert!(i < 302, "consistent at {i}"),
+                _ => {}
+            }
+        }
+        // The mean crosses 4 + 3 * 0.3 deg after about half the 2 s window.
+        let at = latched_at.expect("latches");
+        assert!((340..420).contains(&at), "latched at frame {at}");
+        assert!(l.latched());
+        // Even a consistent residual afterwards does not lift it; a reset does.
+        assert_eq!(
+            l.observe(ns(600), true, 0.0, 0.3),
+            StillVerdict::Slipped { new: false }
+        );
+        l.reset();
+        assert!(!l.latched());
+    }
+
+    #[test]
+    fn a_residual_wrong_from_the_start_or_within_the_prior_spread_does_not_latch() {
+        let cfg = GuardParams::default();
+        let mut l = SlipLatch::new(&cfg);
+        for i in 0..500u64 {
+            let v = l.observe(i * 10_000_000, true, 10.0, 0.3);
+            assert!(!matches!(v, StillVerdict::Slipped { .. }), "{i}");
+        }
+        // A prior spread of 3 deg puts the threshold at 13 deg.
+        let mut l = SlipLatch::new(&cfg);
+        for i in 0..500u64 {
+            let e = if i < 200 { 0.0 } else { 10.0 };
+            let v = l.observe(i * 10_000_000, true, e, 3.0);
+            assert!(!matches!(v, StillVerdict::Slipped { .. }), "{i}");
+        }
+        // Moving frames alone give no verdict, nor still runs shorter than 0.5 s; a disabled
+        // latch none at all.
+        let mut l = SlipLatch::new(&cfg);
+        for i in 0..1000u64 {
+            let e = if i < 500 { 0.0 } else { 10.0 };
+            let v = l.observe(i * 10_000_000, i % 40 != 0, e, 0.3);
+            assert_eq!(v, StillVerdict::NoVerdict, "{i}");
+        }
+        let mut l = SlipLatch::new(&cfg);
+        for i in 0..500u64 {
+            assert_eq!(
+                l.observe(i * 10_000_000, false, 30.0, 0.3),
+                StillVerdict::NoVerdict
+            );
+        }
+        let mut l = SlipLatch::new(&GuardParams {
+            slip_latch: false,
+            ..cfg
+        });
+        for i in 0..500u64 {
+            let e = if i < 200 { 0.0 } else { 10.0 };
+            assert_eq!(
+                l.observe(i * 10_000_000, true, e, 0.3),
+                StillVerdict::NoVerdict
+            );
+        }
     }
 }

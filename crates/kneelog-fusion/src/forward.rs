@@ -5,7 +5,7 @@
 
 use nalgebra::{Vector2, Vector3};
 
-use crate::consistency::{ConsistencyGuard, GuardInput};
+use crate::consistency::{ConsistencyGuard, GuardInput, SlipLatch, StillVerdict};
 use crate::gyro_rate::{GyroLag, rate_observation};
 use crate::hinge::r21;
 use crate::kalman::{FilterParams, GateReason, InnovationRecord};
@@ -59,6 +59,9 @@ pub(crate) struct ForwardStats {
     pub(crate) gyro_gated: u64,
     /// Accelerometer updates skipped or down-weighted by the consistency guard.
     pub(crate) guarded: u64,
+    /// Frame time at which the slip latch stopped trusting the accelerometers (the last
+    /// latch since the start or the last re-alignment).
+    pub(crate) slip_latched_ns: Option<u64>,
 }
 
 /// The forward filter's state, covariance and the per-frame memory its updates need.
@@ -85,6 +88,10 @@ pub(crate) struct ForwardFilter {
     guard: ConsistencyGuard,
     /// The guard's model weight at the latest accelerometer step (the gyro rate update's).
     model_weight: f64,
+    /// Step watch of the still frames' in-plane residual.
+    latch: SlipLatch,
+    /// State at the latest consistent still window: where a latched slip returns to.
+    good_x: Option<StateVector>,
     stats: ForwardStats,
 }
 
@@ -143,8 +150,19 @@ impl ForwardFilter {
             t_max: 0,
             guard: ConsistencyGuard::new(&k.guard),
             model_weight: 1.0,
+            latch: SlipLatch::new(&k.guard),
+            good_x: None,
             stats: ForwardStats::default(),
         }
+    }
+
+    /// A new alignment from the next frame: the guard's windows and the slip latch start
+    /// afresh, so the new alignment has to pass the guard's warm-up and show a consistent
+    /// still window before its corrections count and before a later step can latch.
+    pub(crate) fn realigned(&mut self) {
+        self.guard = ConsistencyGuard::new(&self.cfg.guard);
+        self.latch.reset();
+        self.good_x = None;
     }
 
     /// Random-walk rate of the state (per second).
@@ -369,8 +387,28 @@ impl ForwardFilter {
             dynamic_mps2: gdev,
             gyro_rad_s: gyro_peak,
         });
-        let weight = figures.weight;
-        self.model_weight = figures.model_weight;
+        let still = gdev < k.guard.still_dynamic_mps2
+            && d < k.guard.still_dynamic_mps2
+            && rate.abs() < k.guard.still_rate_rad_s
+            && gyro_peak.is_none_or(|g| g < k.guard.still_rate_rad_s);
+        // In-plane angle from R21(theta^-) eta1 to eta2: theta_acc - theta^- up to the sign.
+        let e_deg = (b.x * eta2.y - b.y * eta2.x).atan2(b.x * eta2.x + b.y * eta2.y) / DEG;
+        let prior_sd_deg = (phi.transpose() * self.p * phi)[(0, 0)].max(0.0).sqrt();
+        match self.latch.observe(t_ns, still, e_deg, prior_sd_deg) {
+            StillVerdict::Consistent => self.good_x = Some(self.x),
+            StillVerdict::Slipped { new: true } => {
+                // The updates since the last consistent still window have started to absorb
+                // the step into the calibration: undo them.
+                if let Some(x) = self.good_x {
+                    self.x = x;
+                }
+                self.stats.slip_latched_ns = Some(t_ns);
+            }
+            _ => {}
+        }
+        let latched = self.latch.latched();
+        let weight = if latched { 0.0 } else { figures.weight };
+        self.model_weight = if latched { 0.0 } else { figures.model_weight };
         let gate = if d > k.norm_difference_gate_mps2 {
             Some(GateReason::NormDifference)
         } else if gdev > k.gravity_deviation_gate_mps2 || a_rot > k.max_rot_accel_mps2 {

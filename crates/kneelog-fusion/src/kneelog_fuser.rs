@@ -53,6 +53,8 @@ pub struct KneelogStats {
     pub gyro_gated: u64,
     /// Accelerometer updates skipped or down-weighted by the consistency guard.
     pub guarded: u64,
+    /// Frame time at which the slip latch stopped trusting the accelerometers, ns.
+    pub slip_latched_ns: Option<u64>,
 }
 
 /// The local fits the method makes per frame, each keeping its own weights (reused while
@@ -141,6 +143,7 @@ impl KneelogFuser {
             gyro_updates: f.gyro_updates,
             gyro_gated: f.gyro_gated,
             guarded: f.guarded,
+            slip_latched_ns: f.slip_latched_ns,
         }
     }
 
@@ -157,7 +160,9 @@ impl KneelogFuser {
         thigh: Matrix3<f64>,
         shank: Matrix3<f64>,
     ) -> Result<(), FusionError> {
-        self.inner.set_alignment(thigh, shank)
+        self.inner.set_alignment(thigh, shank)?;
+        self.forward.realigned();
+        Ok(())
     }
 
     /// Regressor of the most recently filtered frame if its time is `t_ns` (diagnostics).
