@@ -309,3 +309,50 @@ fn fuse_without_a_goniometer_names_it_and_exits_4() {
     assert!(!o.exists());
     assert!(partials(d).is_empty(), "{:?}", partials(d));
 }
+
+#[test]
+fn export_writes_the_imu_only_angles_of_a_session_without_a_goniometer() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let raw = d.join("imu.raw.mcap");
+    kneelog_ok(&[
+        "trim",
+        s(&repo_root().join("samples/S1-45s.raw.mcap")),
+        "-o",
+        s(&raw),
+        "--topics",
+        "/thigh/accel,/shank/accel,/thigh/gyro,/shank/gyro,/events",
+    ]);
+    let fused = d.join("imu.fused.mcap");
+    kneelog_ok(&["fuse", s(&raw), "-o", s(&fused)]);
+    let csv = d.join("imu.csv");
+    kneelog_ok(&["export", s(&fused), "-o", s(&csv)]);
+    let text = std::fs::read_to_string(&csv).expect("csv");
+    let mut lines = text.lines().filter(|l| !l.starts_with('#'));
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|c| *c == name)
+            .unwrap_or_else(|| panic!("no {name} in {header:?}"))
+    };
+    let (gonio, hy, g) = (
+        col("gonio_delta_r"),
+        col("theta_hy_deg"),
+        col("theta_g_deg"),
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    // One row per thigh sample, each with its IMU-only angle (the fused frames' own clock).
+    assert_eq!(rows.len(), 4500);
+    let angles: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| r[hy].parse::<f64>().ok())
+        .collect();
+    assert!(angles.len() > 4400, "{} angles", angles.len());
+    assert!(rows.iter().all(|r| r[gonio].is_empty() && r[g].is_empty()));
+    // S1's protocol flexes the knee: the angle spans tens of degrees.
+    let (lo, hi) = angles
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+    assert!(hi - lo > 30.0, "range {lo:.1}..{hi:.1}");
+}

@@ -500,12 +500,21 @@ fn session_through_every_command() {
             .enumerate()
             .all(|(k, (t, r))| *t == k as u64 * 10_000_000 && *r == k as f64)
     );
+    // Without a goniometer: one row per thigh sample, the goniometer cell empty.
     let no_gonio = dir.path().join("imu.csv");
-    assert_eq!(
-        kneelog(&["export", is, "-o", no_gonio.to_str().expect("u")])
-            .status
-            .code(),
-        Some(4)
+    kneelog_ok(&["export", is, "-o", no_gonio.to_str().expect("u")]);
+    let text = std::fs::read_to_string(&no_gonio).expect("csv");
+    let data: Vec<Vec<&str>> = text
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    // The NaN thigh sample is no frame of the thigh clock.
+    assert!((1999..=2000).contains(&data.len()), "{}", data.len());
+    assert!(
+        data.iter()
+            .all(|r| r.len() == 8 && r[1].is_empty() && r[2].parse::<f64>().is_ok())
     );
 }
 

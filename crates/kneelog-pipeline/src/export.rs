@@ -1,13 +1,15 @@
 //! A session as CSV v1 (docs/format.md): one row per goniometer sample with every other
 //! stream aligned onto it (the same [`Aligner`] fusion uses), plus the fused angle columns
-//! when the session has them, so spreadsheet users can leave.
+//! when the session has them, so spreadsheet users can leave. A session without a goniometer
+//! (the IMU-only path of `fuse`) gets one row per thigh accelerometer sample, the frames its
+//! fused angles were computed on, with an empty `gonio_delta_r`.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
 use std::path::Path;
 
 use kneelog_mcap::{
-    AlignOptions, AlignReport, Aligner, EventKind, Filter, Frame, RawMessage, Sample,
+    AlignOptions, AlignReport, Aligner, Clock, EventKind, Filter, Frame, RawMessage, Sample,
     SessionReader, decode_sample, meta, topics,
 };
 use kneelog_schema::prost::Message as _;
@@ -20,6 +22,8 @@ const FUSED: [&str; 2] = [topics::FUSION_THETA_HY, topics::FUSION_FRAMES];
 
 /// Which optional column groups the CSV has (from the session's channels).
 struct Layout {
+    /// Rows on the goniometer's clock; without one, on the thigh accelerometer's.
+    goniometer: bool,
     gyro: bool,
     quat: bool,
     reference: bool,
@@ -89,12 +93,10 @@ fn row(
     fused: Option<&[Option<f64>; 4]>,
 ) -> String {
     let rel = f.t_ns.saturating_sub(t0);
-    let mut r = format!(
-        "{}.{:09},{:?}",
-        rel / 1_000_000_000,
-        rel % 1_000_000_000,
-        f.delta_r.unwrap_or(f64::NAN)
-    );
+    let mut r = format!("{}.{:09},", rel / 1_000_000_000, rel % 1_000_000_000);
+    if l.goniometer {
+        r.push_str(&format!("{:?}", f.delta_r.unwrap_or(f64::NAN)));
+    }
     push_vec(&mut r, f.thigh_acc.as_ref().map(|a| &a[..]), 3);
     push_vec(&mut r, f.shank_acc.as_ref().map(|a| &a[..]), 3);
     if l.gyro {
@@ -260,9 +262,9 @@ fn write_metadata_lines(reader: &SessionReader, out: &mut impl Write) -> Result<
 }
 
 /// Writes the session of `reader` (read from `path`, for messages) as CSV v1 to `out`.
-/// An error of kind missing input when the session lacks a channel CSV v1 needs.
+/// An error of kind missing input when the session lacks an accelerometer channel.
 pub fn export_csv(reader: &SessionReader, path: &Path, out: impl Write) -> Result<ExportSummary> {
-    for t in [topics::GONIOMETER, topics::THIGH_ACCEL, topics::SHANK_ACCEL] {
+    for t in [topics::THIGH_ACCEL, topics::SHANK_ACCEL] {
         if reader.channel(t).is_none() {
             return Err(Error::new(
                 ErrorKind::MissingInput,
@@ -272,6 +274,7 @@ pub fn export_csv(reader: &SessionReader, path: &Path, out: impl Write) -> Resul
     }
     let has = |t: &str| reader.channel(t).is_some();
     let layout = Layout {
+        goniometer: has(topics::GONIOMETER),
         gyro: has(topics::THIGH_GYRO) || has(topics::SHANK_GYRO),
         quat: has(topics::THIGH_ORIENTATION) || has(topics::SHANK_ORIENTATION),
         reference: has(topics::REFERENCE_KNEE_ANGLE),
@@ -280,10 +283,17 @@ pub fn export_csv(reader: &SessionReader, path: &Path, out: impl Write) -> Resul
     };
     let mut out = out;
     let rate = write_metadata_lines(reader, &mut out)?;
+    // Without a goniometer: the clock and options of `fuse`'s IMU-only path, so that each
+    // fused angle lands on its own row.
+    let aligner = if layout.goniometer {
+        Aligner::new(AlignOptions::for_rate_hz(rate))
+    } else {
+        Aligner::with_clock(AlignOptions::default(), Clock::ThighImu)
+    };
     let mut x = CsvExport {
         out,
         layout,
-        aligner: Aligner::new(AlignOptions::for_rate_hz(rate)),
+        aligner,
         fused: BTreeMap::new(),
         events: VecDeque::new(),
         pending: VecDeque::new(),
