@@ -582,3 +582,38 @@ fn tug_from_seated_without_calibration_fuses_with_defaults() {
     // Measured 0.74 / 3.30.
     assert!(shy <= 0.6 * sg, "mean hy {shy} vs g {sg}");
 }
+
+/// Timed Up and Go of subject 3 (band, no calibration): the knee is straight only between
+/// rising and walking off, so the static pose must be a short quiet stretch there (a 1 s
+/// one took in the end of the rise, the knee still flexed by ~2 deg, and the third rise
+/// fused worse than the goniometer: 2.74 vs 2.60 deg). Every part beats the goniometer.
+#[test]
+fn tug_without_a_stand_takes_the_straight_knee_between_rise_and_walk() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("tug3.raw.mcap");
+    let out = dir.path().join("tug3.fused.mcap");
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "tug",
+        "--subject",
+        "3",
+        "--placement",
+        "band",
+        "--no-calibration",
+        "-o",
+        p(&raw),
+    ]);
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&out)]);
+    let v: serde_json::Value =
+        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+    let trials = v["trials"].as_array().expect("trials");
+    assert_eq!(trials.len(), 9);
+    for t in trials {
+        let hy = t["rmse"]["hy"].as_f64().expect("hy");
+        let g = t["rmse"]["g"].as_f64().expect("g");
+        // Measured: worst margin tug3_stand_up 2.26 vs 2.60.
+        assert!(hy < g, "{}: hy {hy:.2} vs g {g:.2}", t["name"]);
+    }
+}

@@ -1,6 +1,6 @@
 //! Which stretches of a session calibrate the alignment: the operator's windows (flags or
 //! `/events`), else a static stand and slow flexions found in the data, else (degrading)
-//! the session's quietest second and all of its movement. Batch fuse's up-to-date check
+//! the session's quietest second (or half second) and all of its movement. Batch fuse's up-to-date check
 //! asks the same functions, so both sides pick windows one way.
 
 use kneelog_fusion::alignment::axis::axes_from_frames;
@@ -57,16 +57,21 @@ const AUTO_SEARCH_S: f64 = 1800.0;
 /// Label of the `/fusion/events` marks that say what is weak about a fusion.
 pub const FUSION_WARNING_LABEL: &str = "fusion_warning";
 
-/// Length of the quiet stretch [`fallback_windows`] takes as the static pose, s.
+/// Length of the quiet stretch [`fallback_windows`] takes as the static pose, s (at least
+/// `min_static_frames` frames).
 const FALLBACK_STATIC_S: f64 = 1.0;
+
+/// The shorter stretch [`fallback_windows`] takes when no [`FALLBACK_STATIC_S`] one is
+/// quiet (each accelerometer's spread within `detect.static_max_std_mps2`), s.
+const FALLBACK_SHORT_S: f64 = 0.5;
 
 /// At most this many frames go into Eq. 6 over a session's movement (evenly thinned), so
 /// the alignment's cost does not grow with the session.
 const FALLBACK_MAX_DYNAMIC_FRAMES: usize = 60_000;
 
 /// Windows for a session with neither recorded nor detectable calibration windows: the
-/// static pose from its quietest [`FALLBACK_STATIC_S`] (preferring a straight knee, since
-/// Eq. 5 assumes upright segments), and Eq. 6 over all of its movement in the first
+/// static pose from its quietest [`FALLBACK_STATIC_S`], else [`FALLBACK_SHORT_S`] when no
+/// longer stretch is quiet (preferring a straight knee, since Eq. 5 assumes upright segments), and Eq. 6 over all of its movement in the first
 /// [`AUTO_SEARCH_S`]. Says so in `warnings`. None when the session has too few frames with
 /// a goniometer reading and both accelerations.
 fn fallback_windows(
@@ -111,15 +116,91 @@ fn fallback_windows(
         row[12] += nominal.theta_deg(f.delta_r).abs();
         pre[k + 1] = row;
     }
-    let win_ns = (FALLBACK_STATIC_S * 1e9).round() as u64;
-    let g = params.gravity_mps2;
-    // (pose rank, score, start index, end index)
-    let mut best: Option<(u8, f64, usize, usize)> = None;
+    let times: Vec<u64> = frames.iter().map(|f| f.t_ns).collect();
+    let scan = |len_s: f64| quietest(&times, &pre, len_s, a, params.gravity_mps2);
+    // The longer window averages more, but only a quiet one is a pose: a session without
+    // a stand (a Timed Up and Go) holds the knee straight only between rising and walking
+    // off, and a second there takes in the end of the rise, the knee still flexed.
+    let long = scan(FALLBACK_STATIC_S);
+    let best = match long {
+        Some(q) if q.max_std <= params.detect.static_max_std_mps2 => long,
+        _ => match scan(FALLBACK_SHORT_S) {
+            Some(s) if long.is_none_or(|l| s.rank >= l.rank) => Some(s),
+            _ => long,
+        },
+    };
+    let Some(Quiet {
+        rank,
+        score,
+        i,
+        j,
+        len_s,
+        ..
+    }) = best
+    else {
+        return Ok(None);
+    };
+    let static_frames = frames[i..j].to_vec();
+    let static_w = (frames[i].t_ns, frames[j - 1].t_ns);
+    let step = frames.len().div_ceil(FALLBACK_MAX_DYNAMIC_FRAMES);
+    let flex_frames: Vec<SensorFrame> = frames.iter().step_by(step).copied().collect();
+    let flex_w = (frames[0].t_ns, frames[n - 1].t_ns);
+    let s = |t: u64| t.saturating_sub(t0) as f64 / 1e9;
+    warnings.push(format!(
+        "no calibration windows recorded or found (static stand then slow flexions): static pose from the quietest {len_s} s at {:.2}..{:.2} s (accelerometer spread {score:.3} m/s^2{}), robust Eq. 6 over the session's movement {:.2}..{:.2} s",
+        s(static_w.0),
+        s(static_w.1),
+        match rank {
+            2 => "",
+            1 => "; seated: no quiet stretch with a straight knee",
+            _ => "; no quiet stretch with a straight or seated knee and gravity-sized readings",
+        },
+        s(flex_w.0),
+        s(flex_w.1)
+    ));
+    Ok(Some(FoundWindows {
+        static_w,
+        flex_w,
+        static_frames,
+        flex_frames,
+        static_score: score,
+        flex_score: f64::NAN,
+        episodes: 0,
+        fallback: true,
+    }))
+}
+
+/// A candidate static pose of [`fallback_windows`]: frames `i..j`.
+#[derive(Debug, Clone, Copy)]
+struct Quiet {
+    /// Upright 2, seated 1, anything else 0.
+    rank: u8,
+    /// Sum of the two accelerometers' spreads, m/s^2.
+    score: f64,
+    /// The larger of the two spreads, m/s^2.
+    max_std: f64,
+    i: usize,
+    j: usize,
+    /// The window length asked for, s.
+    len_s: f64,
+}
+
+/// The best window of `len_s` (at least `min_static_frames`): the best pose rank, then the
+/// smallest spread. `pre` holds prefix sums per frame: each accelerometer's axes and their
+/// squares, then `|theta_g|`.
+fn quietest(
+    times: &[u64],
+    pre: &[[f64; 13]],
+    len_s: f64,
+    a: &kneelog_fusion::alignment::AlignmentParams,
+    g: f64,
+) -> Option<Quiet> {
+    let n = times.len();
+    let win_ns = (len_s * 1e9).round() as u64;
+    let mut best: Option<Quiet> = None;
     let mut j = 0usize;
     for i in 0..n {
-        while j < n && frames[j].t_ns < frames[i].t_ns.saturating_add(win_ns) {
-            j += 1;
-        }
+        j = window_end(times, i, j, win_ns, a.min_static_frames);
         let m = j - i;
         if m < a.min_static_frames {
             continue;
@@ -149,46 +230,32 @@ fn fallback_windows(
             true if knee > SEATED_MIN_DEG => 1,
             _ => 0,
         };
-        let cand = (rank, s1 + s2, i, j);
         let better = match best {
             None => true,
-            Some((br, bs, ..)) => rank > br || (rank == br && cand.1 < bs),
+            Some(b) => rank > b.rank || (rank == b.rank && s1 + s2 < b.score),
         };
         if better {
-            best = Some(cand);
+            best = Some(Quiet {
+                rank,
+                score: s1 + s2,
+                max_std: s1.max(s2),
+                i,
+                j,
+                len_s,
+            });
         }
     }
-    let Some((rank, score, i, j)) = best else {
-        return Ok(None);
-    };
-    let static_frames = frames[i..j].to_vec();
-    let static_w = (frames[i].t_ns, frames[j - 1].t_ns);
-    let step = frames.len().div_ceil(FALLBACK_MAX_DYNAMIC_FRAMES);
-    let flex_frames: Vec<SensorFrame> = frames.iter().step_by(step).copied().collect();
-    let flex_w = (frames[0].t_ns, frames[n - 1].t_ns);
-    let s = |t: u64| t.saturating_sub(t0) as f64 / 1e9;
-    warnings.push(format!(
-        "no calibration windows recorded or found (static stand then slow flexions): static pose from the quietest {FALLBACK_STATIC_S} s at {:.2}..{:.2} s (accelerometer spread {score:.3} m/s^2{}), robust Eq. 6 over the session's movement {:.2}..{:.2} s",
-        s(static_w.0),
-        s(static_w.1),
-        match rank {
-            2 => "",
-            1 => "; seated: no quiet stretch with a straight knee",
-            _ => "; no quiet stretch with a straight or seated knee and gravity-sized readings",
-        },
-        s(flex_w.0),
-        s(flex_w.1)
-    ));
-    Ok(Some(FoundWindows {
-        static_w,
-        flex_w,
-        static_frames,
-        flex_frames,
-        static_score: score,
-        flex_score: f64::NAN,
-        episodes: 0,
-        fallback: true,
-    }))
+    best
+}
+
+/// End (exclusive) of the window starting at `i`: it spans `win_ns` and at least `min_frames`
+/// frames where the session has them; `j` is the previous window's end (ends never move back).
+fn window_end(times: &[u64], i: usize, j: usize, win_ns: u64, min_frames: usize) -> usize {
+    let mut j = j.max(i);
+    while j < times.len() && (times[j] < times[i].saturating_add(win_ns) || j - i < min_frames) {
+        j += 1;
+    }
+    j
 }
 
 /// Windows found in the data by [`detect_windows`].
@@ -483,4 +550,21 @@ pub(crate) fn align_windows(
         checks,
         &fit,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::window_end;
+
+    #[test]
+    fn fallback_window_spans_its_length_and_the_minimum_frame_count() {
+        // 100 Hz: half a second is 50 frames.
+        let t100: Vec<u64> = (0..300).map(|k| k * 10_000_000).collect();
+        assert_eq!(window_end(&t100, 10, 0, 500_000_000, 50), 60);
+        // 40 Hz: half a second is 20 frames, so the frame count sets the length.
+        let t40: Vec<u64> = (0..300).map(|k| k * 25_000_000).collect();
+        assert_eq!(window_end(&t40, 10, 0, 500_000_000, 50), 60);
+        // Near the end the window stops at the last frame.
+        assert_eq!(window_end(&t100, 280, 0, 500_000_000, 50), 300);
+    }
 }
