@@ -1,6 +1,7 @@
 //! The end-to-end tests, one module per file beside this one, linked as one test binary.
 
 mod bench_e2e;
+mod cli_e2e;
 mod conformance;
 mod damage;
 mod demo_e2e;

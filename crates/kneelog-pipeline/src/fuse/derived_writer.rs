@@ -54,6 +54,9 @@ const BLOCK_SPAN_NS: u64 = 1_000_000_000;
 pub(super) struct DerivedWriter {
     s_thigh: Option<Matrix3<f64>>,
     block: schema::FusedFrames,
+    /// Time of the last frame written: the last, partial health window ends there, not at
+    /// its nominal end (which lies up to a window after the session's last sample).
+    last_frame_ns: Option<u64>,
 }
 
 impl DerivedWriter {
@@ -62,6 +65,7 @@ impl DerivedWriter {
         Self {
             s_thigh,
             block: schema::FusedFrames::default(),
+            last_frame_ns: None,
         }
     }
 
@@ -128,6 +132,7 @@ impl DerivedWriter {
         out: &FusedFrame,
     ) -> Result<()> {
         let t = out.t_ns;
+        self.last_frame_ns = Some(t);
         w.write(
             derived::THETA_HY,
             t,
@@ -187,14 +192,15 @@ impl DerivedWriter {
         Ok(())
     }
 
-    /// Writes a health report as `/fusion/misalignment`.
+    /// Writes a health report as `/fusion/misalignment`, stamped at the window's end or, for
+    /// the last window, at the last frame written when that comes first.
     pub fn health<W: std::io::Write>(
         &mut self,
         w: &mut SessionWriter<W>,
         h: &HealthReport,
     ) -> Result<()> {
         if let Some(f) = &h.figures {
-            let t = h.t_end_ns;
+            let t = self.last_frame_ns.map_or(h.t_end_ns, |l| h.t_end_ns.min(l));
             w.write(
                 derived::MISALIGNMENT,
                 t,

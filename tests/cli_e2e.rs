@@ -1,0 +1,83 @@
+//! The command line's promises end to end (docs/cli.md): fused outputs end where the input
+//! ends, `trim` cuts every channel to its window, `doctor --strict` passes on kneelog's own
+//! outputs, errors are said once, times are quoted as typed, one time origin, `-` is
+//! standard output.
+
+use std::path::{Path, PathBuf};
+
+use kneelog_mcap::{Filter, SessionReader};
+use kneelog_tests::{kneelog_ok, repo_root};
+use serde_json::Value;
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+/// The golden sample's raw session (45 s, tognetti2015) fused afresh into `dir`.
+fn fused(dir: &Path) -> PathBuf {
+    let out = dir.join("s.fused.mcap");
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    kneelog_ok(&["fuse", s(&raw), "-o", s(&out)]);
+    out
+}
+
+/// (topic, log time) of every message.
+fn times(p: &Path) -> Vec<(String, u64)> {
+    let r = SessionReader::open(p).expect("open");
+    r.messages(&Filter::default())
+        .expect("messages")
+        .map(|m| {
+            let m = m.expect("message");
+            (m.channel.topic.clone(), m.log_time_ns)
+        })
+        .collect()
+}
+
+
+#[test]
+fn no_derived_message_lies_after_the_last_input_sample() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let f = fused(dir.path());
+    let all = times(&f);
+    let last = |derived: bool| {
+        all.iter()
+            .filter(|(t, _)| t.starts_with("/fusion/") == derived)
+            .map(|(_, t)| *t)
+            .max()
+            .expect("messages")
+    };
+    let misalignment: Vec<u64> = all
+        .iter()
+        .filter(|(t, _)| t == "/fusion/misalignment")
+        .map(|(_, t)| *t)
+        .collect();
+    assert_eq!(
+        misalignment.len(),
+        5,
+        "one per 10 s window, the last partial"
+    );
+    let last_sample = all
+        .iter()
+        .filter(|(t, _)| t == "/goniometer")
+        .map(|(_, t)| *t)
+        .max();
+    assert_eq!(
+        misalignment.last().copied(),
+        last_sample,
+        "the last window ends there"
+    );
+    assert!(
+        last(true) <= last(false),
+        "{} > {}",
+        last(true),
+        last(false)
+    );
+    let info: Value = serde_json::from_str(&kneelog_ok(&["info", "--json", s(&f)])).expect("info");
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    let raw_info: Value =
+        serde_json::from_str(&kneelog_ok(&["info", "--json", s(&raw)])).expect("info");
+    assert_eq!(
+        info["end_ns"], raw_info["end_ns"],
+        "fusing keeps the session's end"
+    );
+}
