@@ -6,7 +6,9 @@
 use std::path::{Path, PathBuf};
 
 use kneelog_mcap::{Filter, SessionReader};
-use kneelog_tests::{kneelog_ok, repo_root};
+use kneelog_schema::FusedFrames;
+use kneelog_schema::prost::Message as _;
+use kneelog_tests::{kneelog, kneelog_ok, repo_root};
 use serde_json::Value;
 
 fn s(p: &Path) -> &str {
@@ -33,6 +35,21 @@ fn times(p: &Path) -> Vec<(String, u64)> {
         .collect()
 }
 
+/// Frame times of every `/fusion/frames` block, in order.
+fn frame_times(p: &Path) -> Vec<u64> {
+    let r = SessionReader::open(p).expect("open");
+    let mut out = Vec::new();
+    for m in r
+        .messages(&Filter::topics(["/fusion/frames"]))
+        .expect("messages")
+    {
+        let m = m.expect("message");
+        let b = FusedFrames::decode(m.data.as_slice()).expect("block");
+        assert_eq!(b.t_ns.first(), Some(&m.log_time_ns), "block log time");
+        out.extend(b.rows().expect("rows").map(|r| r.t_ns));
+    }
+    out
+}
 
 #[test]
 fn no_derived_message_lies_after_the_last_input_sample() {
@@ -79,5 +96,42 @@ fn no_derived_message_lies_after_the_last_input_sample() {
     assert_eq!(
         info["end_ns"], raw_info["end_ns"],
         "fusing keeps the session's end"
+    );
+}
+
+#[test]
+fn trim_cuts_the_frames_blocks_to_the_window() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let f = fused(dir.path());
+    let t = dir.path().join("t.mcap");
+    kneelog_ok(&[
+        "trim",
+        s(&f),
+        "-o",
+        s(&t),
+        "--from",
+        "10.5",
+        "--to",
+        "44.32",
+    ]);
+    let theta: Vec<u64> = times(&t)
+        .into_iter()
+        .filter(|(topic, _)| topic == "/fusion/theta_hy")
+        .map(|(_, t)| t)
+        .collect();
+    let frames = frame_times(&t);
+    assert_eq!(frames, theta, "one frame per fused angle, the same window");
+    assert!(frames.len() > 3000, "{}", frames.len());
+    // The untrimmed file's frames inside the window are all there.
+    let lo = theta[0];
+    let hi = *theta.last().expect("last");
+    let inside: Vec<u64> = frame_times(&f)
+        .into_iter()
+        .filter(|t| (lo..=hi).contains(t))
+        .collect();
+    assert_eq!(frames, inside);
+    assert_eq!(
+        kneelog(&["doctor", "--strict", s(&t)]).status.code(),
+        Some(0)
     );
 }

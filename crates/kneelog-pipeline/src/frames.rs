@@ -95,7 +95,75 @@ impl Iterator for FrameRows<'_> {
     }
 }
 
+/// A `/fusion/frames` block cut to its frames with `lo_ns <= t <= hi_ns`: `None` when no
+/// frame is inside, the payload unchanged when every frame is, else the frames inside
+/// re-encoded as a new block whose log time is its first frame's (the format's rule). A window
+/// cut from a fused file thus ends its frames where its other channels end.
+pub fn cut_block(data: &[u8], lo_ns: u64, hi_ns: u64) -> Result<Option<(u64, Vec<u8>)>> {
+    let block = FusedFrames::decode(data).context("decoding a /fusion/frames block")?;
+    let rows = block
+        .rows()
+        .map_err(|e| Error::msg(format!("{}: {e}", derived::FRAMES)))?;
+    let mut cut = FusedFrames::default();
+    let mut all = true;
+    for r in rows {
+        if (lo_ns..=hi_ns).contains(&r.t_ns) {
+            cut.push(&r);
+        } else {
+            all = false;
+        }
+    }
+    let Some(first) = cut.t_ns.first().copied() else {
+        return Ok(None);
+    };
+    Ok(Some((
+        first,
+        if all {
+            data.to_vec()
+        } else {
+            cut.encode_to_vec()
+        },
+    )))
+}
+
 /// A finite value, or `None` for NaN (what the columns use for "absent").
 pub fn finite(v: f64) -> Option<f64> {
     v.is_finite().then_some(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn block(times: &[u64]) -> Vec<u8> {
+        let mut b = FusedFrames::default();
+        for &t in times {
+            b.push(&FusedRow {
+                t_ns: t,
+                theta_hy_deg: t as f64,
+                ..FusedRow::default()
+            });
+        }
+        b.encode_to_vec()
+    }
+
+    #[test]
+    fn cut_block_keeps_the_frames_inside_the_window() {
+        let data = block(&[10, 20, 30, 40]);
+        assert_eq!(
+            cut_block(&data, 0, 100).expect("ok"),
+            Some((10, data.clone()))
+        );
+        assert_eq!(cut_block(&data, 41, 100).expect("ok"), None);
+        let (t, cut) = cut_block(&data, 15, 30).expect("ok").expect("some");
+        assert_eq!(t, 20);
+        let b = FusedFrames::decode(cut.as_slice()).expect("decode");
+        let kept: Vec<(u64, f64)> = b
+            .rows()
+            .expect("rows")
+            .map(|r| (r.t_ns, r.theta_hy_deg))
+            .collect();
+        assert_eq!(kept, vec![(20, 20.0), (30, 30.0)]);
+        assert!(cut_block(b"\xff\xff", 0, 1).is_err());
+    }
 }

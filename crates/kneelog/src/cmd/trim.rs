@@ -2,12 +2,14 @@
 //! a new file; messages keep their channel ids and sequence numbers, every metadata record is
 //! copied, attachments inside the window are copied.
 
+use std::borrow::Cow;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use kneelog_mcap::SessionReader;
 use kneelog_mcap::copy::CopyWriter;
+use kneelog_mcap::{Filter, SessionReader};
+use kneelog_pipeline::{derived, frames};
 
 use super::cat::{TimeArg, make_filter, parse_time};
 
@@ -36,6 +38,7 @@ pub struct Args {
 /// Runs `kneelog trim`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let staged = kneelog_pipeline::output::Staged::new(&args.output, &[&args.file])?;
+    super::shared::refuse_json_on_stdout(&staged, args.json)?;
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
     super::warn_reader_notes(&args.file, &reader);
@@ -72,16 +75,44 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             )?;
         }
     }
-    for m in reader.messages(&filter)? {
+    // A `/fusion/frames` block is stamped with its first frame and spans up to a second: the
+    // window's first frames may sit in a block that starts before it, its last block may run
+    // past it. Blocks are cut to the window, like every other channel.
+    let read = Filter {
+        start_ns: filter
+            .start_ns
+            .map(|s| s.saturating_sub(frames::BLOCK_LOOKBACK_NS)),
+        ..filter.clone()
+    };
+    for m in reader.messages(&read)? {
         let m = m.with_context(|| format!("cannot read {}", args.file.display()))?;
         let sid = schema_of.get(&m.channel_id).copied().unwrap_or(0);
+        let (log_time, publish_time, data) = if m.channel.topic == derived::FRAMES {
+            match frames::cut_block(&m.data, lo, hi)
+                .with_context(|| format!("{} at {} ns", derived::FRAMES, m.log_time_ns))?
+            {
+                None => continue,
+                Some((t, data)) => {
+                    let publish = if t == m.log_time_ns {
+                        m.publish_time_ns
+                    } else {
+                        t
+                    };
+                    (t, publish, Cow::Owned(data))
+                }
+            }
+        } else if m.log_time_ns < lo {
+            continue;
+        } else {
+            (m.log_time_ns, m.publish_time_ns, Cow::Borrowed(&m.data[..]))
+        };
         w.write(
             &m.channel,
             Some((m.channel_id, sid)),
             m.sequence,
-            m.log_time_ns,
-            m.publish_time_ns,
-            &m.data,
+            log_time,
+            publish_time,
+            &data,
         )?;
     }
     let (_, stats) = w.finish()?;
