@@ -135,3 +135,50 @@ fn trim_cuts_the_frames_blocks_to_the_window() {
         Some(0)
     );
 }
+
+#[test]
+fn doctor_strict_passes_on_fresh_outputs() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("d.raw.mcap");
+    let fused = dir.path().join("d.fused.mcap");
+    // The daily protocol: sparse events (a 35 s interval, 10 s median) and trial ends at the
+    // next trial's begin.
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "daily",
+        "--duration",
+        "90s",
+        "-o",
+        s(&raw),
+    ]);
+    kneelog_ok(&["fuse", s(&raw), "-o", s(&fused)]);
+    for p in [&raw, &fused] {
+        let out = kneelog(&["doctor", "--strict", s(p)]);
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "{}: {}",
+            p.display(),
+            String::from_utf8_lossy(&out.stdout)
+        );
+    }
+    let doc: Value =
+        serde_json::from_str(&kneelog_ok(&["doctor", "--json", s(&fused)])).expect("doctor");
+    let ch = |topic: &str| {
+        doc["channels"]
+            .as_array()
+            .expect("channels")
+            .iter()
+            .find(|c| c["topic"] == topic)
+            .expect("channel")
+            .clone()
+    };
+    let frames = ch("/fusion/frames");
+    assert_eq!(frames["non_finite_values"], 0);
+    assert!(frames["absent_values"].as_u64().expect("absent") > 0);
+    let events = ch("/events");
+    assert!(events["gaps_over_3x_median"].as_u64().expect("gaps") > 0);
+    assert_eq!(doc["warnings"], 0);
+}

@@ -74,8 +74,12 @@ pub struct ChannelHealth {
     pub non_monotonic: u64,
     /// Messages whose log time repeats the previous one.
     pub duplicates: u64,
-    /// NaN or infinite float values.
+    /// NaN or infinite float values (a warning), not counting `absent_values`.
     pub non_finite_values: u64,
+    /// NaN values by which kneelog's own derived schemas say "absent" (docs/format.md): every
+    /// value of `FusedFrames` and `Alignment`, the angle of a `KneeAngle` marked not valid.
+    /// Counted, never a warning: a fresh fused session has thousands.
+    pub absent_values: u64,
     /// Messages that do not decode with the channel's schema.
     pub undecodable: u64,
 }
@@ -175,6 +179,7 @@ struct Chan {
     non_monotonic: u64,
     duplicates: u64,
     non_finite: u64,
+    absent: u64,
     undecodable: u64,
 }
 
@@ -408,16 +413,22 @@ impl Doc {
         if self.opts.decode {
             let data = &b[parse::MESSAGE_HEADER_LEN..];
             let r = if is_protobuf(&spec) {
-                self.decoder
-                    .decode_message(&spec, data)
-                    .map(|m| count_non_finite(&m))
+                self.decoder.decode_message(&spec, data).map(|m| {
+                    let n = count_non_finite(&m);
+                    if nan_means_absent(&spec.schema_name, &m) {
+                        (0, n)
+                    } else {
+                        (n, 0)
+                    }
+                })
             } else {
-                self.decoder.decode(&spec, data).map(|_| 0)
+                self.decoder.decode(&spec, data).map(|_| (0, 0))
             };
             match r {
-                Ok(n) => {
+                Ok((n, absent)) => {
                     if let Some(c) = self.chans.get_mut(&h.channel_id) {
                         c.non_finite += n;
+                        c.absent += absent;
                     }
                 }
                 Err(e) => {
@@ -1215,6 +1226,22 @@ fn crc_range_bytes<S: ReadAt + ?Sized>(src: &S, start: u64, end: u64) -> Result<
     Ok(out)
 }
 
+/// The schema of `/events` and `/fusion/events`: marks, irregular by nature.
+const SESSION_EVENT_SCHEMA: &str = "kneelog.v1.SessionEvent";
+
+/// Whether the non-finite values of `m` are kneelog's documented "absent" marker
+/// (docs/format.md): the columns of `FusedFrames`, the figures of `Alignment` (no reference
+/// IMUs), the angle of a `KneeAngle` whose `valid` is false.
+fn nan_means_absent(schema: &str, m: &prost_reflect::DynamicMessage) -> bool {
+    match schema {
+        "kneelog.v1.FusedFrames" | "kneelog.v1.Alignment" => true,
+        "kneelog.v1.KneeAngle" => m
+            .get_field_by_name("valid")
+            .is_some_and(|v| v.as_bool() == Some(false)),
+        _ => false,
+    }
+}
+
 fn finish_meaning(d: &mut Doc) -> Vec<ChannelHealth> {
     for (id, n) in std::mem::take(&mut d.unknown_channel_msgs) {
         d.err(
@@ -1246,7 +1273,10 @@ fn finish_meaning(d: &mut Doc) -> Vec<ChannelHealth> {
                 format!("{} messages go back in log time", c.non_monotonic),
             );
         }
-        if c.duplicates > 0 {
+        // Event marks come when something happens, not at a rate: long intervals are normal,
+        // and so is a trial's end at the next one's begin.
+        let marks = spec.schema_name == SESSION_EVENT_SCHEMA;
+        if c.duplicates > 0 && !marks {
             d.issue(
                 Severity::Warning,
                 "duplicate_time",
@@ -1255,7 +1285,7 @@ fn finish_meaning(d: &mut Doc) -> Vec<ChannelHealth> {
                 format!("{} messages repeat the previous log time", c.duplicates),
             );
         }
-        if gaps > 0 {
+        if gaps > 0 && !marks {
             d.issue(
                 Severity::Warning,
                 "gap",
@@ -1298,6 +1328,7 @@ fn finish_meaning(d: &mut Doc) -> Vec<ChannelHealth> {
             non_monotonic: c.non_monotonic,
             duplicates: c.duplicates,
             non_finite_values: c.non_finite,
+            absent_values: c.absent,
             undecodable: c.undecodable,
         });
     }
