@@ -4,11 +4,12 @@
 //! standard output.
 
 use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use kneelog_mcap::{Filter, SessionReader};
 use kneelog_schema::FusedFrames;
 use kneelog_schema::prost::Message as _;
-use kneelog_tests::{kneelog, kneelog_ok, repo_root};
+use kneelog_tests::{kneelog, kneelog_bin, kneelog_ok, repo_root};
 use serde_json::Value;
 
 fn s(p: &Path) -> &str {
@@ -181,4 +182,114 @@ fn doctor_strict_passes_on_fresh_outputs() {
     let events = ch("/events");
     assert!(events["gaps_over_3x_median"].as_u64().expect("gaps") > 0);
     assert_eq!(doc["warnings"], 0);
+}
+
+#[test]
+fn errors_are_said_once_and_times_as_typed() {
+    let out = kneelog(&["info", "/nonexistent/kneelog-cli.mcap"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let o = dir.path().join("t.mcap");
+    let out = kneelog(&[
+        "trim",
+        s(&raw),
+        "-o",
+        s(&o),
+        "--from",
+        "20",
+        "--to",
+        "10.5s",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--from 20 s is after --to 10.5 s"), "{err}");
+}
+
+#[test]
+fn export_counts_t_s_from_the_session_start_as_cat_does() {
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    let csv = kneelog_ok(&["export", s(&raw), "-o", "-"]);
+    let start = times(&raw).first().expect("messages").1;
+    assert!(csv.contains(&format!("# t0_ns: {start}\n")));
+    let first_row = csv
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .nth(1)
+        .expect("row");
+    let cat = kneelog_ok(&["cat", "--topics", "/goniometer", "--to", "0.005", s(&raw)]);
+    let cat_t = cat.split(' ').next().expect("time");
+    assert_eq!(first_row.split(',').next(), Some(cat_t));
+    assert_ne!(
+        cat_t, "0.000000000",
+        "the goniometer starts after the session"
+    );
+}
+
+#[test]
+fn dash_is_standard_output_and_never_a_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    let run = |args: &[&str]| {
+        let out = Command::new(kneelog_bin())
+            .args(args)
+            .current_dir(d)
+            .output()
+            .expect("spawn");
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out.stdout
+    };
+    let file = d.join("t.mcap");
+    run(&["trim", s(&raw), "--to", "5", "-o", s(&file)]);
+    let piped = run(&["trim", s(&raw), "--to", "5", "-o", "-"]);
+    assert_eq!(piped, std::fs::read(&file).expect("read"));
+    let csv = d.join("e.csv");
+    run(&["export", s(&file), "-o", s(&csv)]);
+    assert_eq!(
+        run(&["export", s(&file), "-o", "-"]),
+        std::fs::read(&csv).expect("read")
+    );
+    assert!(!d.join("-").exists(), "`-` is standard output, not a file");
+    let leftovers: Vec<_> = std::fs::read_dir(d)
+        .expect("dir")
+        .flatten()
+        .map(|e| e.file_name())
+        .collect();
+    assert_eq!(leftovers.len(), 2, "{leftovers:?}");
+    let out = kneelog(&["trim", s(&raw), "-o", "-", "--json"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(out.stdout.is_empty());
+}
+
+#[test]
+fn cat_csv_gives_one_row_per_fused_frame() {
+    let csv = kneelog_ok(&[
+        "cat",
+        "--format",
+        "csv",
+        "--topics",
+        "/fusion/frames",
+        s(&repo_root().join("samples/S1-45s.fused.mcap")),
+    ]);
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let t_col = header
+        .iter()
+        .position(|c| *c == "t_ns")
+        .expect("t_ns column");
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 4500);
+    assert!(!csv.contains('['), "no JSON arrays in cells");
+    for r in &rows {
+        assert_eq!(r.len(), header.len());
+        assert_eq!(r[0], r[t_col], "log_time_ns is the frame's time");
+    }
 }

@@ -826,9 +826,21 @@ fn csv_written_by_export_imports_back() {
     };
     let (a, b) = (gonio(&src), gonio(&out));
     assert_eq!(a.len(), b.len());
-    // Export counts t_s from its first frame, so compare times from the first sample.
+    // Export counts t_s from the session start (the earliest log time, as cat and trim do).
+    let start = SessionReader::open(&src)
+        .unwrap()
+        .messages(&Filter::default())
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .log_time_ns;
     let (a0, b0) = (a[0].0, b[0].0);
-    assert_eq!(b0, 0);
+    assert!(
+        b0.abs_diff(a0 - start) <= 1_000,
+        "first t_s {b0} ns, session start + {} ns",
+        a0 - start
+    );
     for ((ta, ra), (tb, rb)) in a.iter().zip(&b) {
         let (ta, tb) = (ta - a0, tb - b0);
         assert!(ta.abs_diff(tb) <= 1_000, "time {ta} came back as {tb}");

@@ -29,6 +29,10 @@ pub enum CatFormat {
     None,
 }
 
+/// The columnar schema (`/fusion/frames`): each field is a column of one entry per frame, so
+/// CSV gets one row per frame instead of JSON arrays in cells.
+const COLUMNAR_SCHEMA: &str = "kneelog.v1.FusedFrames";
+
 /// One CSV cell of a decoded value.
 fn csv_cell(v: Option<&Value>) -> String {
     let s = match v {
@@ -195,6 +199,25 @@ impl Cat {
         })
     }
 
+    /// The CSV rows of a columnar block: one per frame, its log time the frame's `t_ns`, each
+    /// column's cell that frame's entry (a column with no entry for it is empty).
+    fn columnar_rows(&self, m: &RawMessage, value: &Value) -> Option<String> {
+        let column = |c: &str| value.get(c).and_then(Value::as_array);
+        let n = column("t_ns").map_or(0, Vec::len);
+        let topic = csv_escape(&m.channel.topic);
+        let mut rows = Vec::with_capacity(n);
+        for i in 0..n {
+            let t = column("t_ns").and_then(|a| a.get(i));
+            let mut line = format!("{},{topic}", csv_cell(t));
+            for c in &self.columns {
+                line.push(',');
+                line.push_str(&csv_cell(column(c).and_then(|a| a.get(i))));
+            }
+            rows.push(line);
+        }
+        (n > 0).then(|| rows.join("\n"))
+    }
+
     fn failed(&mut self, m: &RawMessage, e: &dyn std::fmt::Display) {
         self.failures += 1;
         if self.first_failure.is_none() {
@@ -264,6 +287,13 @@ impl Cat {
                     })
                     .to_string(),
                 )
+            }
+            CatFormat::Csv
+                if m.channel.schema_name == COLUMNAR_SCHEMA
+                    && is_protobuf(&m.channel)
+                    && decoded.is_ok() =>
+            {
+                self.columnar_rows(m, &value)
             }
             CatFormat::Csv => {
                 let mut line = format!("{},{}", m.log_time_ns, csv_escape(&m.channel.topic));

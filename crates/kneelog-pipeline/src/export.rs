@@ -147,7 +147,8 @@ struct CsvExport<W: Write> {
     fused: BTreeMap<u64, FusedCols>,
     events: VecDeque<(u64, String)>,
     pending: VecDeque<Frame>,
-    t0: Option<u64>,
+    /// The origin of `t_s`: the session start (earliest log time), as for `cat` and `trim`.
+    t0: u64,
     rows: u64,
     marks_skipped: u64,
 }
@@ -162,7 +163,7 @@ impl<W: Write> CsvExport<W> {
             let Some(f) = self.pending.pop_front() else {
                 break;
             };
-            let base = *self.t0.get_or_insert(f.t_ns);
+            let base = self.t0;
             if self.rows == 0 {
                 writeln!(self.out, "# t0_ns: {base}")?;
                 writeln!(self.out, "{}", header(&self.layout))?;
@@ -278,6 +279,14 @@ pub fn export_csv(reader: &SessionReader, path: &Path, out: impl Write) -> Resul
         events: has(topics::EVENTS),
         fused: FUSED.iter().any(|t| has(t)),
     };
+    // The earliest log time: the session start that `cat` and `trim` count seconds from.
+    let t0 = match reader.messages(&Filter::default())?.next() {
+        Some(m) => {
+            m.with_context(|| format!("cannot read {}", path.display()))?
+                .log_time_ns
+        }
+        None => 0,
+    };
     let mut out = out;
     let rate = write_metadata_lines(reader, &mut out)?;
     let mut x = CsvExport {
@@ -287,7 +296,7 @@ pub fn export_csv(reader: &SessionReader, path: &Path, out: impl Write) -> Resul
         fused: BTreeMap::new(),
         events: VecDeque::new(),
         pending: VecDeque::new(),
-        t0: None,
+        t0,
         rows: 0,
         marks_skipped: 0,
     };

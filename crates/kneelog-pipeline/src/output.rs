@@ -11,6 +11,9 @@
 //!   processes that no longer exist.
 //! - The files are not fsynced: the policy protects against a failed or killed command, not
 //!   against power loss.
+//! - `-` names standard output: the output is staged in the temporary directory and copied
+//!   to standard output when the command succeeded (a failed command prints nothing). A
+//!   binary output (MCAP, .rrd) is refused (exit 2) when standard output is a terminal.
 
 use std::path::{Path, PathBuf};
 
@@ -23,19 +26,58 @@ pub struct Staged {
     target: PathBuf,
     tmp: PathBuf,
     committed: bool,
+    stdout: bool,
+}
+
+/// Whether an output argument names standard output (`-`).
+pub fn is_stdout(target: &Path) -> bool {
+    target.as_os_str() == "-"
 }
 
 impl Staged {
     /// Refuses a `target` that is one of `inputs`, removes stale temporaries of `target`
-    /// left by killed runs, and returns where to write. Nothing is created yet.
+    /// left by killed runs, and returns where to write. Nothing is created yet. The output
+    /// is binary: `-` (standard output) is refused when that is a terminal.
     pub fn new(target: &Path, inputs: &[&Path]) -> Result<Self> {
+        Self::stage(target, inputs, true)
+    }
+
+    /// As [`Staged::new`] for a text output (CSV, HTML), which `-` prints to a terminal too.
+    pub fn new_text(target: &Path, inputs: &[&Path]) -> Result<Self> {
+        Self::stage(target, inputs, false)
+    }
+
+    fn stage(target: &Path, inputs: &[&Path], binary: bool) -> Result<Self> {
+        if is_stdout(target) {
+            use std::io::IsTerminal as _;
+            if binary && std::io::stdout().is_terminal() {
+                return Err(Error::new(
+                    ErrorKind::Usage,
+                    "`-o -` writes the output to standard output, which is a terminal: \
+                     refusing to print a binary file there; redirect it (`> out.mcap`, \
+                     `| ...`) or name a file",
+                ));
+            }
+            return Ok(Self {
+                target: target.to_path_buf(),
+                tmp: stdout_temp_path(),
+                committed: false,
+                stdout: true,
+            });
+        }
         refuse_input(target, inputs)?;
         clean_stale(target);
         Ok(Self {
             target: target.to_path_buf(),
             tmp: temp_path(target),
             committed: false,
+            stdout: false,
         })
+    }
+
+    /// Whether the output goes to standard output (`-`), which then carries nothing else.
+    pub fn is_stdout(&self) -> bool {
+        self.stdout
     }
 
     /// The path to write to (the temporary).
@@ -45,6 +87,24 @@ impl Staged {
 
     /// Renames the finished temporary to the target (replacing an older file of that name).
     pub fn commit(mut self) -> Result<()> {
+        if self.stdout {
+            let copied = std::fs::File::open(&self.tmp).and_then(|mut f| {
+                let mut out = std::io::stdout().lock();
+                std::io::copy(&mut f, &mut out)?;
+                std::io::Write::flush(&mut out)
+            });
+            match copied {
+                // A reader that stopped early (`| head`) is not a failure.
+                Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+                    return Err(Error::msg(format!(
+                        "cannot write the output to standard output: {e}"
+                    )));
+                }
+                _ => {}
+            }
+            // The temporary is removed by `Drop` (`committed` stays false).
+            return Ok(());
+        }
         std::fs::rename(&self.tmp, &self.target).map_err(|e| {
             Error::msg(format!(
                 "cannot rename {} to {}: {e}",
@@ -113,6 +173,18 @@ fn file_id(path: &Path) -> Option<(u64, u64)> {
 #[cfg(not(unix))]
 fn file_id(path: &Path) -> Option<PathBuf> {
     path.canonicalize().ok()
+}
+
+/// The temporary of an output to standard output: in the temporary directory, unique in
+/// this process.
+fn stdout_temp_path() -> PathBuf {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    std::env::temp_dir().join(format!(
+        ".kneelog-stdout.{}.{}.partial",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ))
 }
 
 /// The temporary name of `target` for this process: `.NAME.PID.partial` beside it.

@@ -37,9 +37,17 @@ pub fn code_of(kind: ErrorKind) -> u8 {
 /// Prints the error chain to stderr and returns its exit code: that of the first pipeline
 /// error in the chain (context added in the binary keeps it), else failure.
 pub fn report(e: &anyhow::Error) -> ExitCode {
-    eprintln!("kneelog: error: {e}");
+    let mut said = e.to_string();
+    eprintln!("kneelog: error: {said}");
     for cause in e.chain().skip(1) {
-        eprintln!("  caused by: {cause}");
+        let c = cause.to_string();
+        // Error types that put their source's message into their own (`path: os error`)
+        // would otherwise say the OS message twice.
+        if said.contains(&c) {
+            continue;
+        }
+        eprintln!("  caused by: {c}");
+        said = c;
     }
     let code = e
         .chain()

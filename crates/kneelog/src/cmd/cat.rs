@@ -51,6 +51,16 @@ pub enum TimeArg {
     Absolute(u64),
 }
 
+/// The time as the user typed it: seconds from the start, or absolute nanoseconds.
+impl std::fmt::Display for TimeArg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Relative(s) => write!(f, "{s} s"),
+            Self::Absolute(ns) => write!(f, "{ns}ns"),
+        }
+    }
+}
+
 /// Parses `12.5`, `12.5s` (seconds from the start) or `1700000000000000000ns` (absolute).
 pub fn parse_time(s: &str) -> Result<TimeArg, String> {
     let s = s.trim();
@@ -103,12 +113,12 @@ pub fn make_filter(
         start_ns: from.map(resolve),
         end_ns: to.map(resolve),
     };
-    if let (Some(a), Some(b)) = (f.start_ns, f.end_ns)
+    if let (Some(a), Some(b), Some(from), Some(to)) = (f.start_ns, f.end_ns, from, to)
         && a > b
     {
         return Err(crate::exit::coded(
             crate::exit::USAGE,
-            format!("--from ({a} ns) is after --to ({b} ns)"),
+            format!("--from {from} is after --to {to}"),
         ));
     }
     Ok(f)

@@ -12,14 +12,14 @@ use kneelog_pipeline::export::export_csv;
 pub struct Args {
     /// Session to export.
     pub file: PathBuf,
-    /// Output CSV file.
+    /// Output CSV file (`-`: standard output).
     #[arg(short, long)]
     pub output: PathBuf,
 }
 
 /// Runs `kneelog export`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let staged = kneelog_pipeline::output::Staged::new(&args.output, &[&args.file])?;
+    let staged = kneelog_pipeline::output::Staged::new_text(&args.output, &[&args.file])?;
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
     super::warn_reader_notes(&args.file, &reader);

@@ -35,6 +35,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let by_ns = (args.shift_b * 1e9).round() as i128;
     let staged = kneelog_pipeline::output::Staged::new(&args.output, &[&args.a, &args.b])?;
+    super::shared::refuse_json_on_stdout(&staged, args.json)?;
     let report = merge_sessions(&args.a, &args.b, staged.path(), by_ns)?;
     staged.commit()?;
     if args.json {

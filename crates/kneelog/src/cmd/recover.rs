@@ -29,6 +29,7 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     // Recover never writes over the damaged file.
     let staged = kneelog_pipeline::output::Staged::new(&args.output, &[&args.input])?;
+    super::shared::refuse_json_on_stdout(&staged, args.json)?;
     if !args.input.exists() {
         return Err(crate::exit::coded(
             crate::exit::MISSING_INPUT,
@@ -41,9 +42,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let r = recover(&args.input, staged.path(), &opts)
         .with_context(|| format!("cannot recover {}", args.input.display()))?;
+    let to_stdout = staged.is_stdout();
     staged.commit()?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);
+    } else if to_stdout {
+        // Standard output carries the recovered file.
+        eprint!("{}", render(&r));
     } else {
         print!("{}", render(&r));
     }

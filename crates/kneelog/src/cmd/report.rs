@@ -210,7 +210,7 @@ fn plot_svg(p: &Plot<'_>) -> anyhow::Result<String> {
 
 /// Runs `kneelog report`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let staged = kneelog_pipeline::output::Staged::new(&args.output, &[&args.file])?;
+    let staged = kneelog_pipeline::output::Staged::new_text(&args.output, &[&args.file])?;
     let html = render(&args.file, &args)?;
     std::fs::write(staged.path(), html.as_bytes())
         .with_context(|| format!("writing {}", args.output.display()))?;

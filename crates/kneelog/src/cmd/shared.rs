@@ -99,3 +99,17 @@ pub fn parse_duration_s(s: &str) -> Result<f64, String> {
     }
     Ok(v * mult)
 }
+
+/// Refuses `--json` with `-o -`: standard output then carries the output file alone.
+pub fn refuse_json_on_stdout(
+    staged: &kneelog_pipeline::output::Staged,
+    json: bool,
+) -> anyhow::Result<()> {
+    if json && staged.is_stdout() {
+        return Err(exit::coded(
+            exit::USAGE,
+            "--json and `-o -` both want standard output: name an output file",
+        ));
+    }
+    Ok(())
+}
