@@ -293,3 +293,87 @@ fn cat_csv_gives_one_row_per_fused_frame() {
         assert_eq!(r[0], r[t_col], "log_time_ns is the frame's time");
     }
 }
+
+#[test]
+fn version_names_the_commit() {
+    let v = kneelog_ok(&["--version"]);
+    let commit = v
+        .trim()
+        .strip_prefix(&format!("kneelog {} (commit ", env!("CARGO_PKG_VERSION")))
+        .and_then(|r| r.strip_suffix(')'))
+        .unwrap_or_else(|| panic!("{v}"));
+    assert!(
+        commit == "unknown"
+            || (commit.len() == 12 && commit.chars().all(|c| c.is_ascii_hexdigit())),
+        "{v}"
+    );
+}
+
+#[test]
+fn quiet_and_color_are_global_flags() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    let o = dir.path().join("t.mcap");
+    let loud = kneelog(&["trim", s(&raw), "--to", "2", "-o", s(&o)]);
+    assert!(String::from_utf8_lossy(&loud.stderr).contains("wrote"));
+    let quiet = kneelog(&["trim", s(&raw), "--to", "2", "-o", s(&o), "--quiet"]);
+    assert!(quiet.status.success());
+    assert!(
+        quiet.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&quiet.stderr)
+    );
+    let red = "\x1b[1;31merror";
+    let always = kneelog(&["--color", "always", "info", "/nonexistent/x.mcap"]);
+    assert!(String::from_utf8_lossy(&always.stderr).contains(red));
+    assert_eq!(always.status.code(), Some(1));
+    for plain in [
+        kneelog(&["--color=never", "info", "/nonexistent/x.mcap"]),
+        // The helper sets NO_COLOR and pipes stderr: auto means no colour.
+        kneelog(&["info", "/nonexistent/x.mcap"]),
+    ] {
+        assert!(!String::from_utf8_lossy(&plain.stderr).contains('\x1b'));
+    }
+    assert_eq!(
+        kneelog(&["--color", "sometimes", "info", "x"])
+            .status
+            .code(),
+        Some(2)
+    );
+}
+
+#[test]
+fn json_on_every_command_that_reports_results() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let json = |args: &[&str]| -> Value {
+        serde_json::from_str(&kneelog_ok(args)).unwrap_or_else(|e| panic!("{args:?}: {e}"))
+    };
+    let raw = d.join("r.mcap");
+    let rec = json(&[
+        "record",
+        "sim",
+        "--duration",
+        "20s",
+        "-o",
+        s(&raw),
+        "--json",
+    ]);
+    assert_eq!(rec["duration_s"], 20.0);
+    assert!(rec["messages"].as_u64().expect("messages") > 10_000);
+    let fused = d.join("f.mcap");
+    let fuse = json(&["fuse", s(&raw), "-o", s(&fused), "--json"]);
+    assert_eq!(fuse["frames"], 2000);
+    assert!(fuse["warnings"].is_array());
+    let batch = json(&["fuse", s(&raw), "--out", s(&d.join("batch")), "--json"]);
+    assert_eq!(batch["fused"], 1);
+    assert_eq!(batch["files"][0]["status"], "fused");
+    let csv = d.join("e.csv");
+    let export = json(&["export", s(&fused), "-o", s(&csv), "--json"]);
+    assert_eq!(export["rows"], 2000);
+    assert_eq!(export["fused"], true);
+    let html = d.join("r.html");
+    let report = json(&["report", s(&fused), "-o", s(&html), "--json"]);
+    let bytes = std::fs::metadata(&html).expect("html").len();
+    assert_eq!(report["bytes"], bytes);
+}

@@ -38,7 +38,7 @@ pub fn code_of(kind: ErrorKind) -> u8 {
 /// error in the chain (context added in the binary keeps it), else failure.
 pub fn report(e: &anyhow::Error) -> ExitCode {
     let mut said = e.to_string();
-    eprintln!("kneelog: error: {said}");
+    eprintln!("{} {said}", crate::ui::error_prefix());
     for cause in e.chain().skip(1) {
         let c = cause.to_string();
         // Error types that put their source's message into their own (`path: os error`)

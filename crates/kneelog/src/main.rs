@@ -5,16 +5,33 @@
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory as _, FromArgMatches as _, Parser, Subcommand};
 
 mod cmd;
 mod exit;
 mod progress;
+mod ui;
+
+/// The version with the commit it was built from (build.rs: `git rev-parse`, or
+/// `KNEELOG_COMMIT`, or `unknown` in a tarball build).
+const VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    " (commit ",
+    env!("KNEELOG_COMMIT"),
+    ")"
+);
 
 /// Wearable knee-band sessions: record, fuse, evaluate and inspect.
 #[derive(Debug, Parser)]
-#[command(name = "kneelog", version, about, long_about = None)]
-struct Cli {
+#[command(name = "kneelog", version = VERSION, about, long_about = None)]
+pub struct Cli {
+    /// No progress bars, summary lines or notes on stderr (warnings and errors still print).
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    /// Colour error and warning prefixes and help: auto (stderr a terminal, NO_COLOR unset),
+    /// always, never.
+    #[arg(long, global = true, value_enum, value_name = "WHEN", default_value_t = ui::ColorWhen::Auto)]
+    color: ui::ColorWhen,
     #[command(subcommand)]
     command: Command,
 }
@@ -61,7 +78,13 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let color = ui::ColorWhen::from_args(std::env::args_os());
+    let matches = Cli::command().color(color.clap()).get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
+    ui::init(cli.quiet, cli.color);
     let result = match cli.command {
         Command::Info(a) => cmd::info::run(a),
         Command::Record(c) => cmd::record::run(c),

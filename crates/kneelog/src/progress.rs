@@ -4,7 +4,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 /// A progress bar over `len` units, or a hidden one when `show` is false.
 pub fn bar(show: bool, len: u64, what: &str) -> ProgressBar {
-    if !show {
+    if !show || crate::ui::quiet() {
         return ProgressBar::hidden();
     }
     let pb = ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr());

@@ -184,7 +184,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         .collect::<Result<Vec<_>, _>>()?;
     for s in &sessions {
         for n in &s.reader_notes {
-            eprintln!("kneelog: warning: {}: {n}", s.file);
+            crate::ui::warning!("{}: {n}", s.file);
         }
     }
     if args.against == AgainstArg::Truth

@@ -15,11 +15,15 @@ pub struct Args {
     /// Output CSV file (`-`: standard output).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Print what was written as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Runs `kneelog export`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let staged = kneelog_pipeline::output::Staged::new_text(&args.output, &[&args.file])?;
+    super::shared::refuse_json_on_stdout(&staged, args.json)?;
     let reader = SessionReader::open(&args.file)
         .with_context(|| format!("cannot read {}", args.file.display()))?;
     super::warn_reader_notes(&args.file, &reader);
@@ -29,7 +33,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let s = export_csv(&reader, &args.file, out)?;
     staged.commit()?;
     super::warn_reader_skips(&args.file, &reader);
-    eprintln!(
+    crate::ui::say!(
         "wrote {} ({} rows{}{})",
         args.output.display(),
         s.rows,
@@ -50,6 +54,31 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 st.duplicates, st.non_monotonic, st.non_finite
             );
         }
+    }
+    if args.json {
+        let dropped: serde_json::Map<String, serde_json::Value> = s
+            .align
+            .streams
+            .iter()
+            .map(|(name, st)| {
+                let v = serde_json::json!({
+                    "duplicates": st.duplicates,
+                    "non_monotonic": st.non_monotonic,
+                    "non_finite": st.non_finite,
+                });
+                (name.to_string(), v)
+            })
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({
+                "output": args.output.display().to_string(),
+                "rows": s.rows,
+                "fused": s.fused,
+                "marks_skipped": s.marks_skipped,
+                "dropped": dropped,
+            })
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -56,6 +56,9 @@ pub struct Args {
     /// offline smoothing) or `tognetti2015` (the paper's filter, unchanged).
     #[arg(long, default_value = "kneelog")]
     pub method: Method,
+    /// Print what was fused as one JSON object on stdout (a batch: every file's result).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Parses `FROM..TO` (seconds) into a window.
@@ -102,7 +105,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             recursive: args.recursive,
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         };
-        return run_batch(&args.inputs, out_dir, &opts, &batch);
+        return run_batch(&args.inputs, out_dir, &opts, &batch, args.json);
     }
     let Some(output) = &args.output else {
         return Err(exit::coded(exit::USAGE, "give -o OUTPUT or --out DIR"));
@@ -126,10 +129,14 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         ));
     }
     let staged = kneelog_pipeline::output::Staged::new(output, &[input])?;
+    super::shared::refuse_json_on_stdout(&staged, args.json)?;
     let s = fuse_file(input, staged.path(), &opts)?;
     staged.commit()?;
     print_remarks(input, &s);
-    eprintln!(
+    if args.json {
+        println!("{}", summary_json(output, &s));
+    }
+    crate::ui::say!(
         "wrote {}: {} frames fused, {} messages copied, {} derived messages replaced, {} updates gated, {} re-alignments",
         output.display(),
         s.frames,
@@ -139,6 +146,36 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         s.realignments
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// The `--json` object of one fused file.
+fn summary_json(output: &Path, s: &FuseSummary) -> serde_json::Value {
+    serde_json::json!({
+        "output": output.display().to_string(),
+        "frames": s.frames,
+        "copied": s.copied,
+        "replaced": s.replaced,
+        "gated": s.gated,
+        "realignments": s.realignments,
+        "warnings": s.warnings,
+        "notes": s.notes,
+        "reader_notes": s.reader_notes,
+    })
+}
+
+/// The `--json` object of one batch file: `status` fused, skipped or failed.
+fn result_json(r: &FileResult) -> serde_json::Value {
+    let (status, detail) = match &r.outcome {
+        Outcome::Fused(s) => ("fused", summary_json(&r.output, s)),
+        Outcome::Skipped => ("skipped", serde_json::Value::Null),
+        Outcome::Failed(m) => ("failed", serde_json::Value::String(m.clone())),
+    };
+    serde_json::json!({
+        "input": r.input.display().to_string(),
+        "output": r.output.display().to_string(),
+        "status": status,
+        "result": detail,
+    })
 }
 
 /// What a batch prints about one file: its result, then what is weak about its fusion.
@@ -159,13 +196,13 @@ pub fn direct_io() -> bool {
 /// Prints what a fuse job wants the user to know: the reader's repairs, what is weak, notes.
 fn print_remarks(input: &Path, s: &FuseSummary) {
     for n in &s.reader_notes {
-        eprintln!("kneelog: warning: {}: {n}", input.display());
+        crate::ui::warning!("{}: {n}", input.display());
     }
     for w in &s.warnings {
-        eprintln!("kneelog: warning: {w}");
+        crate::ui::warning!("{w}");
     }
     for n in &s.notes {
-        eprintln!("kneelog: note: {n}");
+        crate::ui::say!("kneelog: note: {n}");
     }
 }
 
@@ -187,6 +224,7 @@ pub fn run_batch(
     out_dir: &Path,
     opts: &FuseOptions,
     batch: &BatchOptions,
+    json: bool,
 ) -> anyhow::Result<ExitCode> {
     if out_dir.exists() && !out_dir.is_dir() {
         return Err(exit::coded(
@@ -220,10 +258,17 @@ pub fn run_batch(
     let fused = count(|o| matches!(o, Outcome::Fused(_)));
     let skipped = count(|o| matches!(o, Outcome::Skipped));
     let failed = count(|o| matches!(o, Outcome::Failed(_)));
-    eprintln!(
+    crate::ui::say!(
         "{} files: {fused} fused, {skipped} skipped (up to date), {failed} failed",
         results.len()
     );
+    if json {
+        let files: Vec<serde_json::Value> = results.iter().map(result_json).collect();
+        println!(
+            "{}",
+            serde_json::json!({"files": files, "fused": fused, "skipped": skipped, "failed": failed})
+        );
+    }
     if failed > 0 {
         eprintln!("failed:");
         for r in &results {

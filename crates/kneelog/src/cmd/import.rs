@@ -156,7 +156,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             let r = write_session(&a.common.output, &[&a.file], |w| {
                 Ok(csv::import(BufReader::new(file), &label, w, opts)?)
             })?;
-            eprintln!(
+            crate::ui::say!(
                 "kneelog: wrote {} ({} rows, {} samples)",
                 a.common.output.display(),
                 r.rows,
@@ -195,11 +195,11 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
                 eprintln!("kneelog: {l}");
             }
             if no_goniometer {
-                eprintln!(
+                crate::ui::say!(
                     "kneelog: note: no --goniometer and no --synth-goniometer: the session has no /goniometer channel"
                 );
             }
-            eprintln!(
+            crate::ui::say!(
                 "kneelog: wrote {} ({} samples, {} reference angles, {} goniometer samples)",
                 a.common.output.display(),
                 r.samples,
@@ -226,7 +226,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             for l in r.lines() {
                 eprintln!("kneelog: {l}");
             }
-            eprintln!(
+            crate::ui::say!(
                 "kneelog: wrote {} ({} samples, no goniometer)",
                 a.output.display(),
                 r.samples

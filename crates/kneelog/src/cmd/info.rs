@@ -28,7 +28,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.json {
         // The text report lists the warnings; beside JSON they go to stderr.
         for w in &info.warnings {
-            eprintln!("kneelog: warning: {}: {w}", args.file.display());
+            crate::ui::warning!("{}: {w}", args.file.display());
         }
         println!("{}", serde_json::to_string(&info)?);
     } else {

@@ -41,7 +41,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        eprintln!(
+        crate::ui::say!(
             "wrote {} ({} messages: {} from A, {} from B; overlap {})",
             args.output.display(),
             report.messages,

@@ -23,7 +23,7 @@ pub mod view;
 /// linear scan, a damaged region stepped over): the file wants `kneelog recover`.
 pub fn warn_reader_notes(path: &std::path::Path, reader: &kneelog_mcap::SessionReader) {
     for n in reader.notes() {
-        eprintln!("kneelog: warning: {}: {n}", path.display());
+        crate::ui::warning!("{}: {n}", path.display());
     }
 }
 
@@ -31,6 +31,6 @@ pub fn warn_reader_notes(path: &std::path::Path, reader: &kneelog_mcap::SessionR
 /// lacks their messages.
 pub fn warn_reader_skips(path: &std::path::Path, reader: &kneelog_mcap::SessionReader) {
     for n in reader.skipped() {
-        eprintln!("kneelog: warning: {}: {n}", path.display());
+        crate::ui::warning!("{}: {n}", path.display());
     }
 }

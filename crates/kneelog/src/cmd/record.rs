@@ -116,14 +116,33 @@ pub struct SimCommand {
     /// Pace the simulation at wall-clock speed (for watching it live; the file is the same).
     #[arg(long)]
     pub realtime: bool,
+    /// Print what was written as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Runs `kneelog record ...`.
 pub fn run(cmd: RecordCommand) -> anyhow::Result<ExitCode> {
     match cmd {
         RecordCommand::Sim(c) => {
+            if c.json && kneelog_pipeline::output::is_stdout(&c.sim.output) {
+                return Err(crate::exit::coded(
+                    crate::exit::USAGE,
+                    "--json and `-o -` both want standard output: name an output file",
+                ));
+            }
             let stats = record_sim_live(&c, true)?;
-            eprintln!(
+            if c.json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "output": c.sim.output.display().to_string(),
+                        "messages": stats.0,
+                        "duration_s": stats.1,
+                    })
+                );
+            }
+            crate::ui::say!(
                 "wrote {} ({} messages, {:.1} s of data)",
                 c.sim.output.display(),
                 stats.0,

@@ -54,9 +54,6 @@ pub struct Args {
     /// Stop once nothing has arrived for this long, after the first packet (e.g. `3s`).
     #[arg(long, value_parser = super::shared::parse_duration_s)]
     pub idle_stop: Option<f64>,
-    /// No status line.
-    #[arg(long, short)]
-    pub quiet: bool,
     /// Replace an existing output file (by default an existing recording is never
     /// overwritten: it may be the one a crash left, which `kneelog recover` can save).
     #[arg(long)]
@@ -198,7 +195,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     };
     let tty = std::io::stderr().is_terminal();
     let out_path = a.output.clone();
-    let quiet = a.quiet;
+    let quiet = crate::ui::quiet();
     let live_tick = live.clone();
     let report = udp::record(socket, recorder, &stop, &loop_opts, |s| {
         // Also on wall-clock time, so a quiet spell does not hold the last rows back.

@@ -28,9 +28,12 @@ pub use kneelog_pipeline::report::{
 pub struct Args {
     /// Fused session (output of `kneelog fuse`).
     pub file: PathBuf,
-    /// HTML file to write.
+    /// HTML file to write (`-`: standard output).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Print what was written as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
     /// Health-monitor tilt above which a window is flagged, degrees.
     #[arg(long, default_value_t = DEFAULT_MAX_TILT_DEG)]
     pub max_tilt_deg: f64,
@@ -51,6 +54,7 @@ impl Args {
             max_tilt_deg: DEFAULT_MAX_TILT_DEG,
             max_gated_percent: DEFAULT_MAX_GATED_PERCENT,
             max_rmse_deg: DEFAULT_MAX_RMSE_DEG,
+            json: false,
         }
     }
 
@@ -211,11 +215,18 @@ fn plot_svg(p: &Plot<'_>) -> anyhow::Result<String> {
 /// Runs `kneelog report`.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let staged = kneelog_pipeline::output::Staged::new_text(&args.output, &[&args.file])?;
+    super::shared::refuse_json_on_stdout(&staged, args.json)?;
     let html = render(&args.file, &args)?;
     std::fs::write(staged.path(), html.as_bytes())
         .with_context(|| format!("writing {}", args.output.display()))?;
     staged.commit()?;
-    eprintln!("wrote {} ({} bytes)", args.output.display(), html.len());
+    crate::ui::say!("wrote {} ({} bytes)", args.output.display(), html.len());
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"output": args.output.display().to_string(), "bytes": html.len()})
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -66,7 +66,8 @@ impl LiveViewArgs {
     }
 }
 
-/// One line saying what the live view sent.
+/// One line saying what the live view sent (also with `--quiet`: it is the live view's
+/// result, and says when it stopped early).
 pub fn live_report(sum: &LiveSummary) {
     let status = match &sum.error {
         Some(e) => format!(", stopped early: {e}"),

@@ -121,7 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string(&stats)?);
     } else {
-        eprintln!(
+        crate::ui::say!(
             "wrote {} ({} messages, {} metadata records, {} attachments)",
             args.output.display(),
             stats.messages,
