@@ -377,3 +377,24 @@ fn json_on_every_command_that_reports_results() {
     let bytes = std::fs::metadata(&html).expect("html").len();
     assert_eq!(report["bytes"], bytes);
 }
+
+#[test]
+fn completions_and_man_pages_come_from_the_parser() {
+    let bash = kneelog_ok(&["completions", "bash"]);
+    assert!(bash.contains("_kneelog()") && bash.contains("--static-window"));
+    assert!(kneelog_ok(&["completions", "zsh"]).starts_with("#compdef kneelog"));
+    assert!(kneelog_ok(&["completions", "fish"]).contains("complete -c kneelog"));
+    let man = kneelog_ok(&["man"]);
+    assert!(man.contains(".TH kneelog 1"), "{}", &man[..200]);
+    assert!(man.contains("completions"));
+    let fuse = kneelog_ok(&["man", "fuse"]);
+    assert!(
+        fuse.contains(".TH kneelog\\-fuse 1") || fuse.contains(".TH kneelog-fuse 1"),
+        "{}",
+        &fuse[..200]
+    );
+    assert!(fuse.contains("static\\-window"));
+    assert!(kneelog_ok(&["man", "record", "sim"]).contains("protocol"));
+    assert_eq!(kneelog(&["man", "nope"]).status.code(), Some(2));
+    assert_eq!(kneelog(&["completions", "nosh"]).status.code(), Some(2));
+}

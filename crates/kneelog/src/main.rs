@@ -69,6 +69,10 @@ enum Command {
     Report(cmd::report::Args),
     /// Measure record/fuse/read passes on simulated sessions (docs/performance.md).
     Bench(cmd::bench::Args),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell) to stdout.
+    Completions(cmd::completions::Args),
+    /// Print the man page (roff) of kneelog, or of one command, to stdout.
+    Man(cmd::completions::ManArgs),
     /// Internal (bench): run a command, report its wall time and peak RSS.
     #[command(hide = true)]
     BenchExec(cmd::bench::ExecArgs),
@@ -101,6 +105,8 @@ fn main() -> ExitCode {
         Command::View(a) => cmd::view::run(a),
         Command::Report(a) => cmd::report::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Completions(a) => cmd::completions::run(a, Cli::command()),
+        Command::Man(a) => cmd::completions::man(a, Cli::command()),
         Command::BenchExec(a) => cmd::bench::run_exec(a),
         Command::BenchZstdFloor(a) => cmd::bench::run_zstd_floor(a),
     };
