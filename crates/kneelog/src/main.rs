@@ -5,16 +5,33 @@
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory as _, FromArgMatches as _, Parser, Subcommand};
 
 mod cmd;
 mod exit;
 mod progress;
+mod ui;
+
+/// The version with the commit it was built from (build.rs: `git rev-parse`, or
+/// `KNEELOG_COMMIT`, or `unknown` in a tarball build).
+const VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    " (commit ",
+    env!("KNEELOG_COMMIT"),
+    ")"
+);
 
 /// Wearable knee-band sessions: record, fuse, evaluate and inspect.
 #[derive(Debug, Parser)]
-#[command(name = "kneelog", version, about, long_about = None)]
-struct Cli {
+#[command(name = "kneelog", version = VERSION, about, long_about = None)]
+pub struct Cli {
+    /// No progress bars, summary lines or notes on stderr (warnings and errors still print).
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    /// Colour error and warning prefixes and help: auto (stderr a terminal, NO_COLOR unset),
+    /// always, never.
+    #[arg(long, global = true, value_enum, value_name = "WHEN", default_value_t = ui::ColorWhen::Auto)]
+    color: ui::ColorWhen,
     #[command(subcommand)]
     command: Command,
 }
@@ -52,6 +69,10 @@ enum Command {
     Report(cmd::report::Args),
     /// Measure record/fuse/read passes on simulated sessions (docs/performance.md).
     Bench(cmd::bench::Args),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell) to stdout.
+    Completions(cmd::completions::Args),
+    /// Print the man page (roff) of kneelog, or of one command, to stdout.
+    Man(cmd::completions::ManArgs),
     /// Internal (bench): run a command, report its wall time and peak RSS.
     #[command(hide = true)]
     BenchExec(cmd::bench::ExecArgs),
@@ -61,7 +82,13 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let color = ui::ColorWhen::from_args(std::env::args_os());
+    let matches = Cli::command().color(color.clap()).get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
+    ui::init(cli.quiet, cli.color);
     let result = match cli.command {
         Command::Info(a) => cmd::info::run(a),
         Command::Record(c) => cmd::record::run(c),
@@ -78,6 +105,8 @@ fn main() -> ExitCode {
         Command::View(a) => cmd::viewer::view(a),
         Command::Report(a) => cmd::report::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Completions(a) => cmd::completions::run(a, Cli::command()),
+        Command::Man(a) => cmd::completions::man(a, Cli::command()),
         Command::BenchExec(a) => cmd::bench::run_exec(a),
         Command::BenchZstdFloor(a) => cmd::bench::run_zstd_floor(a),
     };

@@ -35,12 +35,13 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let by_ns = (args.shift_b * 1e9).round() as i128;
     let staged = kneelog_pipeline::output::Staged::new(&args.output, &[&args.a, &args.b])?;
+    super::shared::refuse_json_on_stdout(&staged, args.json)?;
     let report = merge_sessions(&args.a, &args.b, staged.path(), by_ns)?;
     staged.commit()?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        eprintln!(
+        crate::ui::say!(
             "wrote {} ({} messages: {} from A, {} from B; overlap {})",
             args.output.display(),
             report.messages,

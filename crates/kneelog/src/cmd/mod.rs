@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod cat;
+pub mod completions;
 pub mod demo;
 pub mod doctor;
 pub mod eval;
@@ -29,7 +30,7 @@ pub mod viewer;
 /// linear scan, a damaged region stepped over): the file wants `kneelog recover`.
 pub fn warn_reader_notes(path: &std::path::Path, reader: &kneelog_mcap::SessionReader) {
     for n in reader.notes() {
-        eprintln!("kneelog: warning: {}: {n}", path.display());
+        crate::ui::warning!("{}: {n}", path.display());
     }
 }
 
@@ -37,6 +38,6 @@ pub fn warn_reader_notes(path: &std::path::Path, reader: &kneelog_mcap::SessionR
 /// lacks their messages.
 pub fn warn_reader_skips(path: &std::path::Path, reader: &kneelog_mcap::SessionReader) {
     for n in reader.skipped() {
-        eprintln!("kneelog: warning: {}: {n}", path.display());
+        crate::ui::warning!("{}: {n}", path.display());
     }
 }

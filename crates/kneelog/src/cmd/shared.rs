@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use kneelog_mcap::WriterOptions;
 
+use crate::exit;
+
 /// How a command writes its output session (docs/format.md, "Writing"): the defaults are
 /// per kind of file; these flags override them.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -63,4 +65,18 @@ pub fn parse_duration_s(s: &str) -> Result<f64, String> {
         return Err(format!("duration must be positive, got `{s}`"));
     }
     Ok(v * mult)
+}
+
+/// Refuses `--json` with `-o -`: standard output then carries the output file alone.
+pub fn refuse_json_on_stdout(
+    staged: &kneelog_pipeline::output::Staged,
+    json: bool,
+) -> anyhow::Result<()> {
+    if json && staged.is_stdout() {
+        return Err(exit::coded(
+            exit::USAGE,
+            "--json and `-o -` both want standard output: name an output file",
+        ));
+    }
+    Ok(())
 }
