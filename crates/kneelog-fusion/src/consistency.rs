@@ -362,6 +362,8 @@ pub struct SlipLatch {
     /// Start of the current run of still frames.
     run_start: Option<u64>,
     latched: bool,
+    /// False after a re-alignment: see [`SlipLatch::disarm`].
+    armed: bool,
 }
 
 impl SlipLatch {
@@ -374,6 +376,7 @@ impl SlipLatch {
             had_good: false,
             run_start: None,
             latched: false,
+            armed: true,
         }
     }
 
@@ -388,6 +391,14 @@ impl SlipLatch {
         *self = Self::new(&self.cfg);
     }
 
+    /// Lifts the latch and keeps it off: after a re-alignment the health monitor and the
+    /// re-aligner own later slips, and a static-only re-alignment keeps the old alpha, so the
+    /// still-frame residual then depends on the posture and would latch on a sit-down.
+    pub fn disarm(&mut self) {
+        self.reset();
+        self.armed = false;
+    }
+
     /// Adds a frame: `still` (the caller's test of `still_dynamic_mps2`, `still_rate_rad_s`),
     /// the in-plane residual `e_deg` and the prior's standard deviation of the angle.
     pub fn observe(
@@ -398,7 +409,7 @@ impl SlipLatch {
         prior_sd_deg: f64,
     ) -> StillVerdict {
         let c = &self.cfg;
-        if !c.enabled || !c.slip_latch {
+        if !c.enabled || !c.slip_latch || !self.armed {
             return StillVerdict::NoVerdict;
         }
         if self.latched {
@@ -568,6 +579,29 @@ mod tests {
         );
         l.reset();
         assert!(!l.latched());
+    }
+
+    #[test]
+    fn a_disarmed_latch_lifts_and_never_latches_again() {
+        let cfg = GuardParams::default();
+        let mut l = SlipLatch::new(&cfg);
+        let ns = |i: u64| i * 10_000_000;
+        let run = |l: &mut SlipLatch, from: u64| {
+            (from..from + 300).any(|i| l.observe(ns(i), true, 0.5, 0.3) == StillVerdict::Consistent)
+                && (from + 300..from + 600).any(|i| {
+                    matches!(
+                        l.observe(ns(i), true, 10.0, 0.3),
+                        StillVerdict::Slipped { .. }
+                    )
+                })
+        };
+        assert!(run(&mut l, 0), "an armed latch latches on the step");
+        l.disarm();
+        assert!(!l.latched());
+        assert!(
+            !run(&mut l, 600),
+            "a disarmed latch sees neither window nor step"
+        );
     }
 
     #[test]

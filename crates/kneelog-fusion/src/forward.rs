@@ -156,12 +156,12 @@ impl ForwardFilter {
         }
     }
 
-    /// A new alignment from the next frame: the guard's windows and the slip latch start
-    /// afresh, so the new alignment has to pass the guard's warm-up and show a consistent
-    /// still window before its corrections count and before a later step can latch.
+    /// A new alignment from the next frame: the guard's windows start afresh, so the new
+    /// alignment has to pass the guard's warm-up before its corrections count; the slip
+    /// latch is lifted and stays off ([`SlipLatch::disarm`]).
     pub(crate) fn realigned(&mut self) {
         self.guard = ConsistencyGuard::new(&self.cfg.guard);
-        self.latch.reset();
+        self.latch.disarm();
         self.good_x = None;
     }
 
