@@ -147,18 +147,79 @@ fn a_sensor_turned_about_the_knee_axis_latches_and_the_angle_stays_with_the_goni
     for (name, hy, g) in &t {
         assert!(*hy <= g + 0.1, "{name}: hy {hy:.2} vs g {g:.2}");
     }
-    // Measured 2.39..2.50 vs 5.26..8.25 (unlatched: jumps 9.49 vs 5.26, running 10.42 vs
-    // 8.25). The trial before the slip keeps its accuracy.
-    let (name, hy, g) = &t[0];
-    assert!(*hy < 0.5 * g, "{name}: hy {hy:.2} vs g {g:.2}");
-    // Without the latch the step goes into the calibration.
+    // Measured 2.39..2.50 vs 5.26..8.25: the latch keeps the pre-slip calibration, so every
+    // trial keeps the fusion's gain.
+    for (name, hy, g) in &t {
+        assert!(*hy < 0.6 * g, "{name}: hy {hy:.2} vs g {g:.2}");
+    }
+    // Without the latch the step goes into the calibration (jumps 9.49 vs 5.26, running 10.42
+    // vs 8.25) until the prior check returns the angle to the goniometer alone: the trials
+    // after the slip lose the gain.
     let params = dir.path().join("nolatch.toml");
     std::fs::write(&params, "[kneelog.guard]\nslip_latch = false\n").expect("params");
     let off = dir.path().join("off.mcap");
     kneelog_ok(&["fuse", p(&raw), "-o", p(&off), "--params", p(&params)]);
     let worst = trials_vs_truth(&off)
         .iter()
+        .map(|(_, hy, g)| hy / g)
+        .fold(f64::MIN, f64::max);
+    println!("unlatched worst hy / g {worst:.2}");
+    assert!(worst > 0.8, "unlatched worst hy / g {worst:.2}");
+}
+
+/// A wrong alignment that keeps the hinge model consistent (the static window on a jump
+/// landing, the flexions over a stand: the alignment turns about the knee axis) passes the
+/// windowed guard; the fused angle then leaves the goniometer's nominal calibration by many
+/// of its spreads, which the prior check catches: the angle returns to the goniometer.
+#[test]
+fn a_wrong_alignment_about_the_knee_axis_is_caught_by_the_prior_check() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("sport.raw.mcap");
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "sport",
+        "--placement",
+        "band",
+        "--no-calibration",
+        "--subject",
+        "2",
+        "-o",
+        p(&raw),
+    ]);
+    let fuse = |out: &Path, params: Option<&Path>| {
+        let mut a = vec![
+            "fuse",
+            p(&raw),
+            "-o",
+            p(out),
+            "--static-window",
+            "60..61",
+            "--flexion-window",
+            "5..25",
+            "--force",
+        ];
+        if let Some(x) = params {
+            a.extend(["--params", p(x)]);
+        }
+        kneelog_ok(&a);
+        trials_vs_truth(out)
+    };
+    let on = fuse(&dir.path().join("on.mcap"), None);
+    assert!(!on.is_empty());
+    for (name, hy, g) in &on {
+        // Measured: within 0.01 of the goniometer (33-38 deg worse without the check).
+        assert!(*hy <= g + 0.1, "{name}: hy {hy:.2} vs g {g:.2}");
+    }
+    let params = dir.path().join("noprior.toml");
+    std::fs::write(&params, "[kneelog.guard]\nprior_sigma = 0.0\n").expect("params");
+    let worst = fuse(&dir.path().join("off.mcap"), Some(&params))
+        .iter()
         .map(|(_, hy, g)| hy - g)
         .fold(f64::MIN, f64::max);
-    assert!(worst > 1.0, "unlatched worst hy - g {worst:.2}");
+    assert!(
+        worst > 10.0,
+        "without the prior check: worst hy - g {worst:.2}"
+    );
 }

@@ -76,6 +76,11 @@ pub struct GuardParams {
     pub slip_residual_deg: f64,
     /// Prior standard deviations of the angle added to `slip_residual_deg`.
     pub slip_sigma: f64,
+    /// Windowed mean of `|theta^- - theta_g| / sd0` (sd0: the spread of the nominal
+    /// calibration, `[filter] p0_*`) beyond which the fusion contradicts the goniometer's own
+    /// nominal model: the state returns to the nominal calibration and the accelerometers
+    /// are untrusted ([`PriorCheck`]); 0 disables.
+    pub prior_sigma: f64,
 }
 
 impl Default for GuardParams {
@@ -102,6 +107,7 @@ impl Default for GuardParams {
             still_rate_rad_s: 0.3,
             slip_residual_deg: 4.0,
             slip_sigma: 3.0,
+            prior_sigma: 2.0,
         }
     }
 }
@@ -147,6 +153,7 @@ impl GuardParams {
         positive("kneelog.guard.still_rate_rad_s", self.still_rate_rad_s)?;
         positive("kneelog.guard.slip_residual_deg", self.slip_residual_deg)?;
         non_negative("kneelog.guard.slip_sigma", self.slip_sigma)?;
+        non_negative("kneelog.guard.prior_sigma", self.prior_sigma)?;
         for (field, lo, hi) in pairs {
             require(
                 lo.is_finite() && lo >= 0.0 && hi.is_finite() && hi > lo,
@@ -458,6 +465,72 @@ impl SlipLatch {
     }
 }
 
+/// Watches how far the fused angle strays from the goniometer's nominal calibration.
+///
+/// The filter starts at the nominal `(c1, c2)` with the spreads of `[filter] p0_*`, so the
+/// angle it may reach is `theta_g +- sd0`, `sd0^2 = phi^T P0 phi`. Accelerometers whose
+/// alignment is wrong by a rotation about the knee axis (a static window on a seated pose)
+/// stay consistent with the hinge and drag the calibration tens of degrees away; a windowed
+/// mean of `|theta^- - theta_g| / sd0` above `prior_sigma` says the data contradict the prior,
+/// and the goniometer alone is then the better angle.
+#[derive(Debug, Clone)]
+pub struct PriorCheck {
+    cfg: GuardParams,
+    /// (time, |theta^- - theta_g| / sd0) over the last `still_window_s`.
+    window: VecDeque<(u64, f64)>,
+    sum: f64,
+    latched: bool,
+}
+
+impl PriorCheck {
+    /// An empty check with these settings.
+    pub fn new(cfg: &GuardParams) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            window: VecDeque::new(),
+            sum: 0.0,
+            latched: false,
+        }
+    }
+
+    /// Whether the fusion has been found to contradict the nominal calibration.
+    pub fn latched(&self) -> bool {
+        self.latched
+    }
+
+    /// Adds a frame's deviation from the nominal angle and the nominal spread (deg); true
+    /// on the frame that latches.
+    pub fn observe(&mut self, t_ns: u64, deviation_deg: f64, sd0_deg: f64) -> bool {
+        let c = &self.cfg;
+        if self.latched || !c.enabled || c.prior_sigma <= 0.0 {
+            return false;
+        }
+        let z = deviation_deg.abs() / sd0_deg;
+        if !z.is_finite() {
+            return false;
+        }
+        self.window.push_back((t_ns, z));
+        self.sum += z;
+        let span_ns = (c.still_window_s * 1e9) as u64;
+        while let Some(&(t, v)) = self.window.front() {
+            if t_ns.saturating_sub(t) < span_ns && self.window.len() <= MAX_WINDOW_FRAMES {
+                break;
+            }
+            self.window.pop_front();
+            self.sum -= v;
+        }
+        if self.window.len() == 1 {
+            self.sum = z;
+        }
+        let first = self.window.front().map_or(t_ns, |&(t, _)| t);
+        if (t_ns.saturating_sub(first) as f64) < c.still_min_s * 1e9 {
+            return false;
+        }
+        self.latched = self.sum / self.window.len() as f64 > c.prior_sigma;
+        self.latched
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -645,5 +718,35 @@ mod tests {
                 StillVerdict::NoVerdict
             );
         }
+    }
+
+    #[test]
+    fn a_lasting_departure_from_the_nominal_calibration_latches_a_brief_one_does_not() {
+        let cfg = GuardParams::default();
+        let mut c = PriorCheck::new(&cfg);
+        let ns = |i: u64| i * 10_000_000;
+        // 2 sd0 for 10 s, then 8 sd0 for 0.5 s in every 2 s: the mean over 2 s stays below 4.
+        for i in 0..1000 {
+            assert!(!c.observe(ns(i), 10.0, 5.0), "{i}");
+        }
+        for i in 1000..1600 {
+            let d = if i % 200 < 50 { 40.0 } else { 10.0 };
+            assert!(!c.observe(ns(i), d, 5.0), "{i}");
+        }
+        let mut at = None;
+        for i in 1600..2000 {
+            if c.observe(ns(i), -25.0, 5.0) {
+                assert!(at.is_none());
+                at = Some(i);
+            }
+        }
+        let at = at.expect("latches");
+        assert!((1600..1800).contains(&at), "{at}");
+        assert!(c.latched());
+        let mut off = PriorCheck::new(&GuardParams {
+            prior_sigma: 0.0,
+            ..cfg
+        });
+        assert!((0..500).all(|i| !off.observe(ns(i), 100.0, 5.0)));
     }
 }

@@ -5,7 +5,7 @@
 
 use nalgebra::{Vector2, Vector3};
 
-use crate::consistency::{ConsistencyGuard, GuardInput, SlipLatch, StillVerdict};
+use crate::consistency::{ConsistencyGuard, GuardInput, PriorCheck, SlipLatch, StillVerdict};
 use crate::gyro_rate::{GyroLag, rate_observation};
 use crate::hinge::r21;
 use crate::kalman::{FilterParams, GateReason, InnovationRecord};
@@ -92,6 +92,11 @@ pub(crate) struct ForwardFilter {
     latch: SlipLatch,
     /// State at the latest consistent still window: where a latched slip returns to.
     good_x: Option<StateVector>,
+    /// Departure of the angle from the nominal calibration.
+    prior_check: PriorCheck,
+    /// The initial (nominal) state and covariance, the prior the check measures against.
+    x0: StateVector,
+    p0: StateMatrix,
     stats: ForwardStats,
 }
 
@@ -152,6 +157,9 @@ impl ForwardFilter {
             model_weight: 1.0,
             latch: SlipLatch::new(&k.guard),
             good_x: None,
+            prior_check: PriorCheck::new(&k.guard),
+            x0: StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
+            p0: p,
             stats: ForwardStats::default(),
         }
     }
@@ -163,6 +171,7 @@ impl ForwardFilter {
         self.guard = ConsistencyGuard::new(&self.cfg.guard);
         self.latch.disarm();
         self.good_x = None;
+        self.prior_check = PriorCheck::new(&self.cfg.guard);
     }
 
     /// Random-walk rate of the state (per second).
@@ -406,7 +415,14 @@ impl ForwardFilter {
             }
             _ => {}
         }
-        let latched = self.latch.latched();
+        let deviation_deg = phi.dot(&(self.x - self.x0));
+        let sd0_deg = (phi.transpose() * self.p0 * phi)[(0, 0)].max(0.0).sqrt();
+        if self.prior_check.observe(t_ns, deviation_deg, sd0_deg) {
+            // The nominal calibration is the goniometer alone: back to it.
+            self.x = self.x0;
+            self.stats.slip_latched_ns.get_or_insert(t_ns);
+        }
+        let latched = self.latch.latched() || self.prior_check.latched();
         let weight = if latched { 0.0 } else { figures.weight };
         self.model_weight = if latched { 0.0 } else { figures.model_weight };
         let gate = if d > k.norm_difference_gate_mps2 {
