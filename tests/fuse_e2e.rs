@@ -378,7 +378,13 @@ fn a_slipped_sensor_is_realigned_and_the_event_logged() {
     let fused = dir.path().join("slip.fused.mcap");
     let frozen = dir.path().join("slip.frozen.mcap");
     let no_realign = dir.path().join("no-realign.toml");
-    std::fs::write(&no_realign, "[realign]\nenabled = false\n").expect("params");
+    // Nothing watching for slips: no re-alignment, no slip latch, no prior check (each of
+    // the latter two alone keeps the slip out of the angle).
+    std::fs::write(
+        &no_realign,
+        "[realign]\nenabled = false\n[kneelog.guard]\nslip_latch = false\nprior_sigma = 0.0\n",
+    )
+    .expect("params");
     kneelog_ok(&[
         "record",
         "sim",

@@ -361,9 +361,8 @@ pub enum StillVerdict {
 #[derive(Debug, Clone)]
 pub struct SlipLatch {
     cfg: GuardParams,
-    /// (time, e in deg) of the still frames in the window.
-    window: VecDeque<(u64, f64)>,
-    sum: f64,
+    /// e (deg) over the still frames of the window.
+    window: WindowedMean,
     /// A consistent window was seen since the start (or the last reset).
     had_good: bool,
     /// Start of the current run of still frames.
@@ -378,8 +377,7 @@ impl SlipLatch {
     pub fn new(cfg: &GuardParams) -> Self {
         Self {
             cfg: cfg.clone(),
-            window: VecDeque::new(),
-            sum: 0.0,
+            window: WindowedMean::default(),
             had_good: false,
             run_start: None,
             latched: false,
@@ -430,24 +428,12 @@ impl SlipLatch {
         if (t_ns.saturating_sub(run_start) as f64) < c.still_run_s * 1e9 {
             return StillVerdict::NoVerdict;
         }
-        self.window.push_back((t_ns, e_deg));
-        self.sum += e_deg;
-        let span_ns = (c.still_window_s * 1e9) as u64;
-        while let Some(&(t, e)) = self.window.front() {
-            if t_ns.saturating_sub(t) < span_ns && self.window.len() <= MAX_WINDOW_FRAMES {
-                break;
-            }
-            self.window.pop_front();
-            self.sum -= e;
-        }
-        if self.window.len() == 1 {
-            self.sum = e_deg;
-        }
-        let first = self.window.front().map_or(t_ns, |&(t, _)| t);
-        if (t_ns.saturating_sub(first) as f64) < c.still_min_s * 1e9 {
+        let Some(mean) = self
+            .window
+            .push(t_ns, e_deg, c.still_window_s, c.still_min_s)
+        else {
             return StillVerdict::NoVerdict;
-        }
-        let mean = self.sum / self.window.len() as f64;
+        };
         let threshold = c.slip_residual_deg + c.slip_sigma * prior_sd_deg;
         if mean.abs() > threshold {
             if self.had_good {
@@ -465,6 +451,40 @@ impl SlipLatch {
     }
 }
 
+/// Mean of a value over the frames of the last `span_s`: the window of the slip latch and of
+/// the prior check.
+#[derive(Debug, Clone, Default)]
+struct WindowedMean {
+    window: VecDeque<(u64, f64)>,
+    sum: f64,
+}
+
+impl WindowedMean {
+    /// Adds `v` at `t_ns` and drops the frames older than `span_s`; the mean once the window
+    /// spans at least `min_s`.
+    fn push(&mut self, t_ns: u64, v: f64, span_s: f64, min_s: f64) -> Option<f64> {
+        self.window.push_back((t_ns, v));
+        self.sum += v;
+        let span_ns = (span_s * 1e9) as u64;
+        while let Some(&(t, old)) = self.window.front() {
+            if t_ns.saturating_sub(t) < span_ns && self.window.len() <= MAX_WINDOW_FRAMES {
+                break;
+            }
+            self.window.pop_front();
+            self.sum -= old;
+        }
+        // A window down to this frame restarts the sum: round-off never accumulates.
+        if self.window.len() == 1 {
+            self.sum = v;
+        }
+        let first = self.window.front().map_or(t_ns, |&(t, _)| t);
+        if (t_ns.saturating_sub(first) as f64) < min_s * 1e9 {
+            return None;
+        }
+        Some(self.sum / self.window.len() as f64)
+    }
+}
+
 /// Watches how far the fused angle strays from the goniometer's nominal calibration.
 ///
 /// The filter starts at the nominal `(c1, c2)` with the spreads of `[filter] p0_*`, so the
@@ -476,9 +496,8 @@ impl SlipLatch {
 #[derive(Debug, Clone)]
 pub struct PriorCheck {
     cfg: GuardParams,
-    /// (time, |theta^- - theta_g| / sd0) over the last `still_window_s`.
-    window: VecDeque<(u64, f64)>,
-    sum: f64,
+    /// `|theta^- - theta_g| / sd0` over the last `still_window_s`.
+    window: WindowedMean,
     latched: bool,
 }
 
@@ -487,8 +506,7 @@ impl PriorCheck {
     pub fn new(cfg: &GuardParams) -> Self {
         Self {
             cfg: cfg.clone(),
-            window: VecDeque::new(),
-            sum: 0.0,
+            window: WindowedMean::default(),
             latched: false,
         }
     }
@@ -509,24 +527,10 @@ impl PriorCheck {
         if !z.is_finite() {
             return false;
         }
-        self.window.push_back((t_ns, z));
-        self.sum += z;
-        let span_ns = (c.still_window_s * 1e9) as u64;
-        while let Some(&(t, v)) = self.window.front() {
-            if t_ns.saturating_sub(t) < span_ns && self.window.len() <= MAX_WINDOW_FRAMES {
-                break;
-            }
-            self.window.pop_front();
-            self.sum -= v;
-        }
-        if self.window.len() == 1 {
-            self.sum = z;
-        }
-        let first = self.window.front().map_or(t_ns, |&(t, _)| t);
-        if (t_ns.saturating_sub(first) as f64) < c.still_min_s * 1e9 {
+        let Some(mean) = self.window.push(t_ns, z, c.still_window_s, c.still_min_s) else {
             return false;
-        }
-        self.latched = self.sum / self.window.len() as f64 > c.prior_sigma;
+        };
+        self.latched = mean > c.prior_sigma;
         self.latched
     }
 }
@@ -725,17 +729,19 @@ mod tests {
         let cfg = GuardParams::default();
         let mut c = PriorCheck::new(&cfg);
         let ns = |i: u64| i * 10_000_000;
-        // 2 sd0 for 10 s, then 8 sd0 for 0.5 s in every 2 s: the mean over 2 s stays below 4.
+        // Deviations in units of the threshold k = prior_sigma sd0 (sd0 = 5 deg): 0.5 k for
+        // 10 s, then 2 k for 0.5 s in every 2 s (mean over 2 s 0.875 k), then 1.25 k.
+        let k = cfg.prior_sigma * 5.0;
         for i in 0..1000 {
-            assert!(!c.observe(ns(i), 10.0, 5.0), "{i}");
+            assert!(!c.observe(ns(i), 0.5 * k, 5.0), "{i}");
         }
         for i in 1000..1600 {
-            let d = if i % 200 < 50 { 40.0 } else { 10.0 };
+            let d = if i % 200 < 50 { 2.0 * k } else { 0.5 * k };
             assert!(!c.observe(ns(i), d, 5.0), "{i}");
         }
         let mut at = None;
         for i in 1600..2000 {
-            if c.observe(ns(i), -25.0, 5.0) {
+            if c.observe(ns(i), -1.25 * k, 5.0) {
                 assert!(at.is_none());
                 at = Some(i);
             }
