@@ -398,3 +398,37 @@ fn completions_and_man_pages_come_from_the_parser() {
     assert_eq!(kneelog(&["man", "nope"]).status.code(), Some(2));
     assert_eq!(kneelog(&["completions", "nosh"]).status.code(), Some(2));
 }
+
+#[test]
+fn record_import_reports_json_and_record_udp_refuses_standard_output() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let x = repo_root().join("tests/data/xsens");
+    let out = d.join("x.mcap");
+    let v: Value = serde_json::from_str(&kneelog_ok(&[
+        "record",
+        "import",
+        "xsens",
+        "--thigh",
+        s(&x.join("MT_012005D6_009-001_00B4227C.txt")),
+        "--shank",
+        s(&x.join("MT_012005D6_009-001_00B4227D.txt")),
+        "--synth-goniometer",
+        "-o",
+        s(&out),
+        "--json",
+    ]))
+    .expect("json");
+    assert_eq!(v["output"], s(&out));
+    assert!(v["samples"].as_u64().expect("samples") > 1000, "{v}");
+    assert_eq!(v["goniometer_samples"], v["reference_angles"], "{v}");
+    // The recorder writes straight into its output: `-` is refused, and no file `-` appears.
+    let r = Command::new(kneelog_bin())
+        .current_dir(d)
+        .args(["record", "udp", "--bind", "127.0.0.1:0", "-o", "-"])
+        .output()
+        .expect("run kneelog");
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("standard output"));
+    assert!(!d.join("-").exists());
+}

@@ -29,6 +29,9 @@ pub struct Common {
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Print what was imported as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
     /// Goniometer two-point calibration `0:<dR at 0 deg>,90:<dR at 90 deg>` (overrides the
     /// file's).
     #[arg(long, value_parser = kneelog_ingest::parse_gonio_cal)]
@@ -110,9 +113,21 @@ pub struct SensbiotkArgs {
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Print what was imported as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
     /// How the file is written.
     #[command(flatten)]
     pub write: super::shared::WriteArgs,
+}
+
+/// The `--json` object of an import: the output file and its counts.
+fn print_json(output: &Path, counts: serde_json::Value) {
+    let mut v = serde_json::json!({ "output": output.display().to_string() });
+    if let (Some(o), serde_json::Value::Object(c)) = (v.as_object_mut(), counts) {
+        o.extend(c);
+    }
+    println!("{v}");
 }
 
 /// `kneelog.session` fields given on the command line.
@@ -153,6 +168,7 @@ fn write_session<T>(
 pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
     match cmd {
         ImportCommand::Csv(a) => {
+            super::shared::refuse_json_to_dash(a.common.json, &a.common.output)?;
             let file = std::fs::File::open(&a.file)
                 .with_context(|| format!("opening {}", a.file.display()))?;
             let opts = CsvOptions {
@@ -163,6 +179,12 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             let r = write_session(&a.common.output, &[&a.file], &a.common.write, |w| {
                 Ok(csv::import(BufReader::new(file), &label, w, opts)?)
             })?;
+            if a.common.json {
+                print_json(
+                    &a.common.output,
+                    serde_json::json!({ "rows": r.rows, "samples": r.samples }),
+                );
+            }
             crate::ui::say!(
                 "kneelog: wrote {} ({} rows, {} samples)",
                 a.common.output.display(),
@@ -171,6 +193,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             );
         }
         ImportCommand::Xsens(a) => {
+            super::shared::refuse_json_to_dash(a.common.json, &a.common.output)?;
             let mut inputs = vec![a.thigh.as_path(), a.shank.as_path()];
             inputs.extend(a.goniometer.as_deref());
             kneelog_pipeline::output::refuse_input(&a.common.output, &inputs)?;
@@ -206,6 +229,16 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
                     "kneelog: note: no --goniometer and no --synth-goniometer: the session has no /goniometer channel"
                 );
             }
+            if a.common.json {
+                print_json(
+                    &a.common.output,
+                    serde_json::json!({
+                        "samples": r.samples,
+                        "reference_angles": r.reference_angles,
+                        "goniometer_samples": r.goniometer_samples,
+                    }),
+                );
+            }
             crate::ui::say!(
                 "kneelog: wrote {} ({} samples, {} reference angles, {} goniometer samples)",
                 a.common.output.display(),
@@ -215,6 +248,7 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             );
         }
         ImportCommand::Sensbiotk(a) => {
+            super::shared::refuse_json_to_dash(a.json, &a.output)?;
             let (thigh_path, shank_path) = match (&a.trial, &a.thigh, &a.shank) {
                 (Some(dir), _, _) => sensbiotk::trial_files(dir, &a.side)?,
                 (None, Some(t), Some(s)) => (t.clone(), s.clone()),
@@ -232,6 +266,12 @@ pub fn run(cmd: ImportCommand) -> anyhow::Result<ExitCode> {
             })?;
             for l in r.lines() {
                 eprintln!("kneelog: {l}");
+            }
+            if a.json {
+                print_json(
+                    &a.output,
+                    serde_json::json!({ "samples": r.samples, "goniometer_samples": 0 }),
+                );
             }
             crate::ui::say!(
                 "kneelog: wrote {} ({} samples, no goniometer)",

@@ -128,12 +128,7 @@ pub struct SimCommand {
 pub fn run(cmd: RecordCommand) -> anyhow::Result<ExitCode> {
     match cmd {
         RecordCommand::Sim(c) => {
-            if c.json && kneelog_pipeline::output::is_stdout(&c.sim.output) {
-                return Err(crate::exit::coded(
-                    crate::exit::USAGE,
-                    "--json and `-o -` both want standard output: name an output file",
-                ));
-            }
+            super::shared::refuse_json_to_dash(c.json, &c.sim.output)?;
             let stats = record_sim_live(&c, true)?;
             if c.json {
                 println!(

@@ -138,8 +138,15 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     if !(a.rate_hz.is_finite() && a.rate_hz > 0.0) {
         anyhow::bail!("--rate-hz must be a positive number");
     }
-    // The recorder writes straight into its output (a crash leaves a recoverable file),
-    // so the one thing it must not do is start over an earlier recording.
+    // The recorder writes straight into its output (a crash leaves a recoverable file):
+    // standard output cannot be that file, and it must not start over an earlier recording.
+    if kneelog_pipeline::output::is_stdout(&a.output) {
+        return Err(crate::exit::coded(
+            crate::exit::USAGE,
+            "record udp writes straight into its output so that a crash leaves a file \
+             `kneelog recover` can save: `-o -` (standard output) cannot be that file; name one",
+        ));
+    }
     kneelog_pipeline::output::refuse_existing(
         &a.output,
         a.overwrite,

@@ -72,7 +72,17 @@ pub fn refuse_json_on_stdout(
     staged: &kneelog_pipeline::output::Staged,
     json: bool,
 ) -> anyhow::Result<()> {
-    if json && staged.is_stdout() {
+    refuse_json_with(json, staged.is_stdout())
+}
+
+/// [`refuse_json_on_stdout`] for a command that stages its output later: `output` is the
+/// path as given.
+pub fn refuse_json_to_dash(json: bool, output: &std::path::Path) -> anyhow::Result<()> {
+    refuse_json_with(json, kneelog_pipeline::output::is_stdout(output))
+}
+
+fn refuse_json_with(json: bool, stdout: bool) -> anyhow::Result<()> {
+    if json && stdout {
         return Err(exit::coded(
             exit::USAGE,
             "--json and `-o -` both want standard output: name an output file",
