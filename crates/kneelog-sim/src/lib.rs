@@ -545,14 +545,7 @@ impl Simulator {
                 prev = None;
                 continue;
             };
-            if let Some((pidx, pphase)) = prev
-                && pidx == idx
-                && gs.phase_cycles.floor() > pphase.floor()
-                && gs.envelope > 0.5
-            {
-                let n = gs.phase_cycles.floor();
-                let frac = ((n - pphase) / (gs.phase_cycles - pphase)).clamp(0.0, 1.0);
-                let t0 = t - dt + frac * dt;
+            if let Some(t0) = heel_strike_time(prev, idx, &gs, t, dt) {
                 out.push(EPOCH_NS + (t0 * 1e9).round() as u64);
             }
             prev = Some((idx, gs.phase_cycles));
@@ -738,14 +731,7 @@ impl Simulator {
             self.prev_gait = None;
             return;
         };
-        if let Some((pidx, pphase)) = self.prev_gait
-            && pidx == idx
-            && gs.phase_cycles.floor() > pphase.floor()
-            && gs.envelope > 0.5
-        {
-            let n = gs.phase_cycles.floor();
-            let frac = ((n - pphase) / (gs.phase_cycles - pphase)).clamp(0.0, 1.0);
-            let t0 = t - dt + frac * dt;
+        if let Some(t0) = heel_strike_time(self.prev_gait, idx, &gs, t, dt) {
             let r = &mut self.rng_shock;
             let axial = gs.shock_g * G * gs.envelope * r.range(0.85, 1.15);
             self.transients.push(Transient {
@@ -1018,4 +1004,23 @@ fn npose_reference_s(subject: &Subject, leg: &Leg) -> [math::M3; 2] {
         out[i] = math::mm(&noise, &math::mm(&tilt, mounts[i]));
     }
     out
+}
+
+/// Start of a heel strike between the tick before `t` and `t`: the instant the gait phase
+/// passes a whole cycle (interpolated) within one motion phase while the walk's envelope is
+/// above 0.5. One rule for the shock transients and the truth contacts.
+fn heel_strike_time(
+    prev: Option<(usize, f64)>,
+    idx: usize,
+    gs: &GaitState,
+    t: f64,
+    dt: f64,
+) -> Option<f64> {
+    let (pidx, pphase) = prev?;
+    if !(pidx == idx && gs.phase_cycles.floor() > pphase.floor() && gs.envelope > 0.5) {
+        return None;
+    }
+    let n = gs.phase_cycles.floor();
+    let frac = ((n - pphase) / (gs.phase_cycles - pphase)).clamp(0.0, 1.0);
+    Some(t - dt + frac * dt)
 }
