@@ -475,3 +475,33 @@ fn the_viewer_is_an_optional_default_feature_of_the_binary() {
         )
     );
 }
+
+/// Files named `-` anywhere in the checkout: what a command leaves when it takes the
+/// standard-output marker for a file name.
+fn dash_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let name = entry.file_name();
+        if name == "target" || name == ".git" || name.to_string_lossy().starts_with(".venv") {
+            continue;
+        }
+        if path.is_dir() {
+            dash_files(&path, out);
+        } else if name == "-" {
+            out.push(path);
+        }
+    }
+}
+
+#[test]
+fn no_file_in_the_checkout_is_named_dash() {
+    let mut found = Vec::new();
+    dash_files(&repo_root(), &mut found);
+    assert!(
+        found.is_empty(),
+        "`-` means standard output; these files took it for a name: {found:?}"
+    );
+}
