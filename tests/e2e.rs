@@ -12,6 +12,7 @@ mod guard_e2e;
 mod ingest_e2e;
 mod joint_position_e2e;
 mod lean_files;
+mod live_marks;
 mod live_view;
 mod outputs;
 mod python_client;

@@ -96,7 +96,11 @@ fn replay_at_100x_arrives_complete_and_bit_exact() {
         };
         udp::replay(&src, addr, &opts, None).unwrap()
     });
-    assert_eq!(sent.packets, 6000, "20 s x 100 Hz x (goniometer + 2 IMUs)");
+    assert_eq!(
+        sent.packets - sent.events,
+        6000,
+        "20 s x 100 Hz x (goniometer + 2 IMUs)"
+    );
     assert_eq!(rep.counts.datagrams, sent.datagrams_sent);
     assert_eq!(rep.counts.missing(), 0);
     assert_eq!(rep.counts.duplicates(), 0);
@@ -1067,6 +1071,7 @@ fn a_hostile_sender_neither_stalls_nor_bloats_the_recorder() {
                             gyro: None,
                             orientation: None,
                         },
+                        other => other,
                     };
                 }
                 // Malformed: garbage, a cut packet, a bad CRC.
@@ -1143,6 +1148,7 @@ fn a_hostile_sender_neither_stalls_nor_bloats_the_recorder() {
             .map(|s| match good(dev, s).payload {
                 Payload::Goniometer { delta_r } => (s, format!("{delta_r:?}")),
                 Payload::Imu { accel, .. } => (s, format!("{:?}", accel.unwrap())),
+                Payload::Event { label, .. } => (s, label),
             })
             .collect();
         let have = got.remove(name).unwrap_or_default();

@@ -106,6 +106,8 @@ pub struct DomainEstimate {
 pub struct ClockMap {
     master: Option<u32>,
     fits: BTreeMap<u32, LineFit>,
+    /// Per domain, (device time, host arrival) of its latest-stamped packet.
+    latest: BTreeMap<u32, (u64, u64)>,
 }
 
 impl ClockMap {
@@ -116,6 +118,10 @@ impl ClockMap {
 
     /// Records the arrival of a packet of `domain` stamped `t_dev_ns` at host time `host_ns`.
     pub fn observe(&mut self, domain: u32, t_dev_ns: u64, host_ns: u64) {
+        let latest = self.latest.entry(domain).or_insert((t_dev_ns, host_ns));
+        if t_dev_ns >= latest.0 {
+            *latest = (t_dev_ns, host_ns);
+        }
         self.fits
             .entry(domain)
             .and_modify(|f| f.add(t_dev_ns, host_ns))
@@ -180,6 +186,30 @@ impl ClockMap {
         Some(t.round() as u64)
     }
 
+    /// Session time at host time `host_ns`: the latest master sample's time, advanced by
+    /// the host time since it arrived at the master fit's rate (1 while it has none), so an
+    /// operator's mark lands on what was arriving then (a whole-session fit would carry a
+    /// sender's uneven start into every mark). `None` before any master packet.
+    pub fn session_time_at_host(&self, host_ns: u64) -> Option<u64> {
+        let m = self.master?;
+        let &(t_last, h_last) = self.latest.get(&m)?;
+        let bm = self
+            .fits
+            .get(&m)
+            .and_then(LineFit::line)
+            .map_or(1.0, |l| l.1);
+        let t = t_last as f64 + (host_ns as f64 - h_last as f64) / bm;
+        if !t.is_finite() || t < 0.0 {
+            return Some(0);
+        }
+        Some(t.round() as u64)
+    }
+
+    /// Host arrival time of the master's latest-stamped packet.
+    pub fn latest_host(&self) -> Option<u64> {
+        self.latest.get(&self.master?).map(|l| l.1)
+    }
+
     /// Offset and drift of every domain relative to the master, in domain order.
     pub fn estimates(&self) -> Vec<DomainEstimate> {
         let Some(m) = self.master else {
@@ -228,6 +258,29 @@ mod tests {
         x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
         x ^= x >> 32;
         (x >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    #[test]
+    fn host_time_maps_to_the_latest_master_sample() {
+        let mut c = ClockMap::new();
+        assert_eq!(c.session_time_at_host(5), None);
+        c.set_master(0);
+        // A sender at 20x real time that stalled for 1 s of host time after its first packet.
+        let t0 = 1_000_000_000_000u64;
+        c.observe(0, t0, 0);
+        for k in 1..=100u64 {
+            c.observe(0, t0 + k * 10_000_000, 1_000_000_000 + k * 500_000);
+        }
+        let t = c.session_time_at_host(1_050_000_000 + 1_000_000).unwrap();
+        // 1 ms after the last arrival is 20 ms of session time at 20x; the stall bends the
+        // fitted rate (to ~1/9), so 9 ms are added: 11 ms off, where the whole-session fit
+        // would put the mark 190 ms early.
+        let want = t0 + 1_000_000_000 + 20_000_000;
+        assert!(t.abs_diff(want) < 15_000_000, "{t} vs {want}");
+        assert_eq!(
+            c.session_time_at_host(1_050_000_000),
+            Some(t0 + 1_000_000_000)
+        );
     }
 
     #[test]

@@ -14,6 +14,7 @@
 pub mod clock;
 pub mod csv;
 pub mod gonio_synth;
+pub mod marks;
 pub mod protocol;
 pub mod recorder;
 pub mod reorder;

@@ -1,7 +1,7 @@
-//! The kneelog UDP datagram protocol, version 1 (docs/protocol.md): one sample per datagram,
-//! little-endian, CRC-32 trailer.
+//! The kneelog UDP datagram protocol, version 1 (docs/protocol.md): one sample or one
+//! session event per datagram, little-endian, CRC-32 trailer.
 
-use kneelog_mcap::Segment;
+use kneelog_mcap::{EventKind, Segment};
 
 /// First four bytes of every kneelog datagram; anything else is a foreign packet.
 pub const MAGIC: [u8; 4] = *b"KNLG";
@@ -11,13 +11,18 @@ pub const VERSION: u8 = 1;
 pub const HEADER_LEN: usize = 32;
 /// Size of the CRC-32 trailer, bytes.
 pub const CRC_LEN: usize = 4;
-/// Largest datagram the protocol produces (an IMU packet with every part), bytes.
-pub const MAX_DATAGRAM: usize = HEADER_LEN + 8 * 10 + CRC_LEN;
+/// Most bytes of label and detail together an event packet carries (the datagram then
+/// stays under 1472 bytes, one Ethernet frame).
+pub const MAX_EVENT_TEXT: usize = 1200;
+/// Largest datagram the protocol produces (an event packet with the longest text), bytes.
+pub const MAX_DATAGRAM: usize = HEADER_LEN + 4 + MAX_EVENT_TEXT + CRC_LEN;
 
 /// `kind` byte of a goniometer packet.
 pub const KIND_GONIOMETER: u8 = 1;
 /// `kind` byte of an IMU packet.
 pub const KIND_IMU: u8 = 2;
+/// `kind` byte of a session event (begin/end of a window, a free mark).
+pub const KIND_EVENT: u8 = 3;
 /// IMU `flags` bit: acceleration present.
 pub const FLAG_ACCEL: u8 = 1;
 /// IMU `flags` bit: angular velocity present.
@@ -43,6 +48,15 @@ pub enum Payload {
         gyro: Option<[f64; 3]>,
         /// Unit quaternion `[w, x, y, z]`, sensor to world.
         orientation: Option<[f64; 4]>,
+    },
+    /// A session event (`/events`): begin or end of a labelled window, or a free mark.
+    Event {
+        /// Begin, end or mark (`flags` byte 1, 2, 3).
+        kind: EventKind,
+        /// Window label (`static_stand`, `calibration_flexions`, `trial:<name>`, ...), UTF-8.
+        label: String,
+        /// Free detail, UTF-8 (may be empty).
+        detail: String,
     },
 }
 
@@ -84,6 +98,10 @@ pub enum DecodeError {
     /// Unknown kind byte.
     #[error("unknown packet kind {0}")]
     Kind(u8),
+    /// An event packet with a bad kind byte in `flags`, an empty label, text lengths that
+    /// contradict the datagram's, too much text, or text that is not UTF-8.
+    #[error("bad event packet ({0})")]
+    Event(&'static str),
     /// Unknown segment byte, or IMU flags with no part / unknown bits.
     #[error("bad IMU header (segment {segment}, flags {flags:#x})")]
     ImuHeader {
@@ -128,6 +146,7 @@ impl Packet {
         out.push(VERSION);
         let (kind, flags, segment) = match &self.payload {
             Payload::Goniometer { .. } => (KIND_GONIOMETER, 0, 0),
+            Payload::Event { kind, .. } => (KIND_EVENT, event_flag(*kind), 0),
             Payload::Imu {
                 segment,
                 accel,
@@ -177,6 +196,13 @@ impl Packet {
                     put(q);
                 }
             }
+            Payload::Event { label, detail, .. } => {
+                let (label, detail) = event_text(label, detail);
+                out.extend_from_slice(&(label.len() as u16).to_le_bytes());
+                out.extend_from_slice(&(detail.len() as u16).to_le_bytes());
+                out.extend_from_slice(label.as_bytes());
+                out.extend_from_slice(detail.as_bytes());
+            }
         }
         let crc = crc32fast::hash(out);
         out.extend_from_slice(&crc.to_le_bytes());
@@ -197,8 +223,11 @@ impl Packet {
             return Err(DecodeError::Version(b[4]));
         }
         let (kind, flags, seg) = (b[5], b[6], b[7]);
-        if kind != KIND_GONIOMETER && kind != KIND_IMU {
+        if kind != KIND_GONIOMETER && kind != KIND_IMU && kind != KIND_EVENT {
             return Err(DecodeError::Kind(kind));
+        }
+        if kind == KIND_EVENT {
+            return decode_event(b);
         }
         let expected = HEADER_LEN + payload_len(kind, flags) + CRC_LEN;
         if b.len() != expected {
@@ -267,6 +296,88 @@ impl Packet {
     }
 }
 
+/// `flags` byte of an event packet.
+fn event_flag(kind: EventKind) -> u8 {
+    match kind {
+        EventKind::Begin => 1,
+        EventKind::End => 2,
+        EventKind::Mark => 3,
+    }
+}
+
+/// The longest prefixes of `label` and `detail` (cut at character boundaries) that fit
+/// [`MAX_EVENT_TEXT`] together, the label first: what [`Packet::encode`] sends.
+pub fn event_text<'a>(label: &'a str, detail: &'a str) -> (&'a str, &'a str) {
+    let cut = |s: &'a str, n: usize| {
+        let mut n = n.min(s.len());
+        while !s.is_char_boundary(n) {
+            n -= 1;
+        }
+        &s[..n]
+    };
+    let label = cut(label, MAX_EVENT_TEXT);
+    (label, cut(detail, MAX_EVENT_TEXT - label.len()))
+}
+
+/// Decodes an event packet (magic, version and kind already checked).
+fn decode_event(b: &[u8]) -> Result<Packet, DecodeError> {
+    let min = HEADER_LEN + 4 + CRC_LEN;
+    if b.len() < min {
+        return Err(DecodeError::Length {
+            got: b.len(),
+            expected: min,
+        });
+    }
+    let label_len = u16::from_le_bytes(le(&b[32..34])) as usize;
+    let detail_len = u16::from_le_bytes(le(&b[34..36])) as usize;
+    let expected = min + label_len + detail_len;
+    if b.len() != expected {
+        return Err(DecodeError::Length {
+            got: b.len(),
+            expected,
+        });
+    }
+    let crc = u32::from_le_bytes(le(&b[b.len() - CRC_LEN..]));
+    if crc32fast::hash(&b[..b.len() - CRC_LEN]) != crc {
+        return Err(DecodeError::Crc);
+    }
+    let kind = match b[6] {
+        1 => EventKind::Begin,
+        2 => EventKind::End,
+        3 => EventKind::Mark,
+        _ => return Err(DecodeError::Event("event kind must be 1, 2 or 3")),
+    };
+    if b[7] != 0 {
+        return Err(DecodeError::Event("segment byte must be 0"));
+    }
+    if label_len + detail_len > MAX_EVENT_TEXT {
+        return Err(DecodeError::Event(
+            "label and detail longer than 1200 bytes",
+        ));
+    }
+    if label_len == 0 {
+        return Err(DecodeError::Event("empty label"));
+    }
+    let text = |r: std::ops::Range<usize>| {
+        std::str::from_utf8(&b[r])
+            .map(str::to_owned)
+            .map_err(|_| DecodeError::Event("text is not UTF-8"))
+    };
+    let label = text(36..36 + label_len)?;
+    let detail = text(36 + label_len..36 + label_len + detail_len)?;
+    Ok(Packet {
+        device_id: u32::from_le_bytes(le(&b[8..12])),
+        clock_domain: u32::from_le_bytes(le(&b[12..16])),
+        sequence: u64::from_le_bytes(le(&b[16..24])),
+        device_time_ns: u64::from_le_bytes(le(&b[24..32])),
+        payload: Payload::Event {
+            kind,
+            label,
+            detail,
+        },
+    })
+}
+
 /// Copies a slice of known length into an array (the caller has checked the bounds).
 fn le<const N: usize>(s: &[u8]) -> [u8; N] {
     let mut a = [0u8; N];
@@ -310,6 +421,89 @@ mod tests {
             assert!(buf.len() <= MAX_DATAGRAM);
             assert_eq!(Packet::decode(&buf).unwrap(), p);
         }
+    }
+
+    fn event(kind: EventKind, label: &str, detail: &str) -> Packet {
+        Packet {
+            device_id: 4,
+            clock_domain: 0,
+            sequence: 9,
+            device_time_ns: 1_500_000_000,
+            payload: Payload::Event {
+                kind,
+                label: label.into(),
+                detail: detail.into(),
+            },
+        }
+    }
+
+    #[test]
+    fn event_packets_round_trip_and_bad_ones_are_rejected() {
+        let mut buf = Vec::new();
+        for p in [
+            event(EventKind::Begin, "static_stand", ""),
+            event(EventKind::End, "trial:walking_1", "speed=1.2 m/s"),
+            event(EventKind::Mark, "mark", "genou gauche \u{e9}"),
+        ] {
+            p.encode(&mut buf);
+            assert_eq!(buf[5], KIND_EVENT);
+            assert_eq!(Packet::decode(&buf).unwrap(), p);
+            for i in 0..buf.len() {
+                for bit in 0..8 {
+                    let mut b = buf.clone();
+                    b[i] ^= 1 << bit;
+                    assert!(Packet::decode(&b).is_err(), "flip byte {i} bit {bit}");
+                }
+            }
+            for n in 0..buf.len() {
+                assert!(Packet::decode(&buf[..n]).is_err(), "truncated to {n}");
+            }
+        }
+        // Valid CRC but wrong contents: every one is an error, none a panic.
+        let reseal = |mut b: Vec<u8>| {
+            let n = b.len() - CRC_LEN;
+            let crc = crc32fast::hash(&b[..n]);
+            b[n..].copy_from_slice(&crc.to_le_bytes());
+            b
+        };
+        event(EventKind::Mark, "m", "ab").encode(&mut buf);
+        let mut bad_kind = buf.clone();
+        bad_kind[6] = 7;
+        let mut bad_seg = buf.clone();
+        bad_seg[7] = 1;
+        let mut bad_utf8 = buf.clone();
+        bad_utf8[37] = 0xff;
+        let mut no_label = buf.clone();
+        no_label[32..34].copy_from_slice(&0u16.to_le_bytes());
+        no_label[34..36].copy_from_slice(&3u16.to_le_bytes());
+        for b in [bad_kind, bad_seg, bad_utf8, no_label] {
+            assert!(matches!(
+                Packet::decode(&reseal(b)),
+                Err(DecodeError::Event(_))
+            ));
+        }
+        let mut lying = buf.clone();
+        lying[34..36].copy_from_slice(&u16::MAX.to_le_bytes());
+        assert!(matches!(
+            Packet::decode(&reseal(lying)),
+            Err(DecodeError::Length { .. })
+        ));
+    }
+
+    #[test]
+    fn long_event_text_is_cut_at_a_character_boundary() {
+        let label = "é".repeat(700);
+        let mut buf = Vec::new();
+        event(EventKind::Mark, &label, "detail").encode(&mut buf);
+        assert!(buf.len() <= MAX_DATAGRAM);
+        let Payload::Event {
+            label: l, detail, ..
+        } = Packet::decode(&buf).unwrap().payload
+        else {
+            panic!("not an event");
+        };
+        assert_eq!(l, "é".repeat(600));
+        assert_eq!(detail, "");
     }
 
     #[test]

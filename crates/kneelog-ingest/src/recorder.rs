@@ -104,6 +104,8 @@ pub struct IngestCounts {
     /// Packets written before their reorder window or clock fit was done, because the
     /// waiting packets of all devices reached `max_pending_total`.
     pub forced_early: u64,
+    /// Operator marks typed at the recorder (written to `/events`).
+    pub operator_marks: u64,
     /// Per device id.
     pub devices: BTreeMap<u32, DeviceCounts>,
 }
@@ -137,6 +139,7 @@ impl IngestCounts {
         );
         m.insert("receive_overflow".into(), self.receive_overflow.to_string());
         m.insert("forced_early".into(), self.forced_early.to_string());
+        m.insert("operator_marks".into(), self.operator_marks.to_string());
         for (id, d) in &self.devices {
             let mut put = |k: &str, v: String| {
                 m.insert(format!("device.{id}.{k}"), v);
@@ -239,6 +242,7 @@ pub struct Recorder<W: Write + Seek> {
     last_t_ns: u64,
     scratch: Vec<Release<Packet>>,
     tap: Option<SampleTap>,
+    marks: Option<std::sync::mpsc::Receiver<crate::marks::OperatorMark>>,
 }
 
 /// Sees every sample right after it is written (a live viewer); it must not block.
@@ -274,12 +278,47 @@ impl<W: Write + Seek> Recorder<W> {
             last_t_ns: 0,
             scratch: Vec::new(),
             tap: None,
+            marks: None,
         })
     }
 
     /// Hands every sample written from now on to `tap` too (in file order).
     pub fn set_tap(&mut self, tap: SampleTap) {
         self.tap = Some(tap);
+    }
+
+    /// Takes operator marks from `rx` at every [`Recorder::poll`] (so within a poll
+    /// interval of the key press) and writes them to `/events`.
+    pub fn set_marks(&mut self, rx: std::sync::mpsc::Receiver<crate::marks::OperatorMark>) {
+        self.marks = Some(rx);
+    }
+
+    /// Writes an operator mark made at host time `host_ns`, stamped with the session time
+    /// of the master sample arriving then (the latest written time before any came).
+    pub fn mark(&mut self, m: crate::marks::OperatorMark, host_ns: u64) -> Result<(), Error> {
+        let t_ns = self
+            .clock
+            .session_time_at_host(host_ns)
+            .unwrap_or(self.last_t_ns);
+        self.counts.operator_marks += 1;
+        self.put(&Sample::Event {
+            t_ns,
+            kind: m.kind,
+            label: m.label,
+            detail: m.detail,
+        })
+    }
+
+    fn take_marks(&mut self, host_ns: u64) -> Result<(), Error> {
+        let marks: Vec<_> = self
+            .marks
+            .as_ref()
+            .map(|rx| rx.try_iter().collect())
+            .unwrap_or_default();
+        for m in marks {
+            self.mark(m, host_ns)?;
+        }
+        Ok(())
     }
 
     /// Writes `s` and shows it to the tap.
@@ -358,6 +397,7 @@ impl<W: Write + Seek> Recorder<W> {
         let (kind, segment) = match &p.payload {
             Payload::Goniometer { .. } => (crate::protocol::KIND_GONIOMETER, None),
             Payload::Imu { segment, .. } => (crate::protocol::KIND_IMU, Some(*segment)),
+            Payload::Event { .. } => (crate::protocol::KIND_EVENT, None),
         };
         let opts = &self.opts;
         let dev = self.devices.entry(p.device_id).or_insert_with(|| Device {
@@ -371,10 +411,10 @@ impl<W: Write + Seek> Recorder<W> {
             .devices
             .entry(p.device_id)
             .or_insert_with(|| DeviceCounts {
-                kind: if kind == crate::protocol::KIND_GONIOMETER {
-                    "goniometer"
-                } else {
-                    "imu"
+                kind: match kind {
+                    crate::protocol::KIND_GONIOMETER => "goniometer",
+                    crate::protocol::KIND_EVENT => "event",
+                    _ => "imu",
                 },
                 clock_domain: p.clock_domain,
                 ..DeviceCounts::default()
@@ -446,6 +486,10 @@ impl<W: Write + Seek> Recorder<W> {
 
     /// Releases what has waited long enough; call it regularly even when nothing arrives.
     pub fn poll(&mut self, host_ns: u64) -> Result<(), Error> {
+        // Marks wait for the first master packet: before it there is no session time.
+        if self.clock.session_time_at_host(host_ns).is_some() {
+            self.take_marks(host_ns)?;
+        }
         if self.clock.master().is_none()
             && let Some(first) = self.first_host_ns
             && host_ns.saturating_sub(first) >= self.opts.master_wait_ns
@@ -481,6 +525,9 @@ impl<W: Write + Seek> Recorder<W> {
             self.route(id, &mut out)?;
         }
         self.drain_held(true)?;
+        // Marks typed before any packet came, at the last time there is.
+        let last_host = self.clock.latest_host().unwrap_or(0);
+        self.take_marks(last_host)?;
         let counts = self.counts.clone();
         let summary = Sample::Event {
             t_ns: self.last_t_ns,
@@ -677,6 +724,19 @@ impl<W: Write + Seek> Recorder<W> {
                     n += 1;
                 }
             }
+            Payload::Event {
+                kind,
+                label,
+                detail,
+            } => {
+                // An event is no sample: counted per device (`written`), not in samples.
+                self.put(&Sample::Event {
+                    t_ns,
+                    kind,
+                    label,
+                    detail,
+                })?;
+            }
         }
         self.last_t_ns = self.last_t_ns.max(t_ns);
         self.counts.samples_written += n;
@@ -689,6 +749,7 @@ impl<W: Write + Seek> Recorder<W> {
 
 fn payload_finite(p: &Payload) -> bool {
     match p {
+        Payload::Event { .. } => true,
         Payload::Goniometer { delta_r } => delta_r.is_finite(),
         Payload::Imu {
             accel,

@@ -231,6 +231,8 @@ pub struct DeviceIds {
     pub goniometer_domain: u32,
     /// Clock domain of both IMUs.
     pub imu_domain: u32,
+    /// Device id of the session's `/events` (sent in the goniometer's clock domain).
+    pub events: u32,
 }
 
 impl Default for DeviceIds {
@@ -241,6 +243,7 @@ impl Default for DeviceIds {
             shank: 3,
             goniometer_domain: 0,
             imu_domain: 0,
+            events: 4,
         }
     }
 }
@@ -270,6 +273,10 @@ pub struct PacketSource<'r> {
     done: bool,
     /// Packets whose source sequence did not increase and were renumbered.
     pub renumbered: u64,
+    /// Event packets made (one per `/events` entry).
+    pub events: u64,
+    /// Events whose label and detail were cut to fit a datagram (docs/protocol.md).
+    pub events_cut: u64,
 }
 
 impl<'r> PacketSource<'r> {
@@ -279,12 +286,7 @@ impl<'r> PacketSource<'r> {
         ids: DeviceIds,
         skew: Option<ClockSkew>,
     ) -> Result<Self, Error> {
-        let filter = Filter::topics(
-            crate::recorder::RECORDED_TOPICS
-                .iter()
-                .filter(|t| **t != kneelog_mcap::topics::EVENTS)
-                .copied(),
-        );
+        let filter = Filter::topics(crate::recorder::RECORDED_TOPICS.iter().copied());
         Ok(Self {
             samples: reader.samples(&filter)?,
             ids,
@@ -295,6 +297,8 @@ impl<'r> PacketSource<'r> {
             last_seq: BTreeMap::new(),
             done: false,
             renumbered: 0,
+            events: 0,
+            events_cut: 0,
         })
     }
 
@@ -395,6 +399,30 @@ impl<'r> PacketSource<'r> {
     }
 }
 
+impl PacketSource<'_> {
+    /// One event packet, numbered in its own sequence, after the IMU packets of earlier
+    /// instants (so packets stay in time order).
+    fn add_event(&mut self, t_ns: u64, kind: kneelog_mcap::EventKind, label: &str, detail: &str) {
+        for seg in [Segment::Thigh, Segment::Shank] {
+            if self.pending.get(&seg).is_some_and(|p| p.0 < t_ns) {
+                self.flush_segment(seg);
+            }
+        }
+        let (l, d) = crate::protocol::event_text(label, detail);
+        if (l.len(), d.len()) != (label.len(), detail.len()) {
+            self.events_cut += 1;
+        }
+        let payload = Payload::Event {
+            kind,
+            label: l.to_string(),
+            detail: d.to_string(),
+        };
+        let (dev, dom, seq) = (self.ids.events, self.ids.goniometer_domain, self.events);
+        self.events += 1;
+        self.emit(dev, dom, t_ns, Some(seq), payload);
+    }
+}
+
 enum ImuPart {
     Accel([f64; 3]),
     Gyro([f64; 3]),
@@ -457,6 +485,12 @@ impl Iterator for PacketSource<'_> {
                     Sample::Orientation { segment, t_ns, q } => {
                         self.add_imu(segment, t_ns, ImuPart::Orientation(q), None)
                     }
+                    Sample::Event {
+                        t_ns,
+                        kind,
+                        label,
+                        detail,
+                    } => self.add_event(t_ns, kind, &label, &detail),
                     _ => {}
                 },
             }
@@ -514,6 +548,10 @@ pub struct ReplayReport {
     pub foreign: u64,
     /// Packets whose source sequence did not increase and were renumbered.
     pub renumbered: u64,
+    /// Event packets among `packets` (the session's `/events`).
+    pub events: u64,
+    /// Events whose text was cut to fit a datagram.
+    pub events_cut: u64,
     /// First and last sequence sent intact, per device.
     pub sent_range: BTreeMap<u32, (u64, u64)>,
     /// Session time span replayed, s.
@@ -663,6 +701,8 @@ pub fn replay(
         send(&b, &mut report)?;
     }
     report.renumbered = src.renumbered;
+    report.events = src.events;
+    report.events_cut = src.events_cut;
     report.session_s = t_first.map_or(0.0, |t0| (t_last - t0) as f64 * 1e-9);
     report.wall_s = start.elapsed().as_secs_f64();
     Ok(report)

@@ -11,6 +11,7 @@
 
 pub mod blueprint;
 pub mod live;
+pub mod live_fusion;
 mod load;
 pub mod log;
 pub mod model;

@@ -43,6 +43,8 @@ pub struct LiveOptions {
     pub max_buffered_rows: usize,
     /// Scale of the accelerometer arrows, m per m/s^2 (as the file view).
     pub arrow_scale: f64,
+    /// Parameters of the live fused angle (`kneelog fuse`'s defaults).
+    pub fusion_params: kneelog_fusion::params::Params,
 }
 
 impl Default for LiveOptions {
@@ -53,6 +55,7 @@ impl Default for LiveOptions {
             pose_hz: 20.0,
             max_buffered_rows: 20_000,
             arrow_scale: 0.02,
+            fusion_params: kneelog_fusion::params::Params::default(),
         }
     }
 }
@@ -183,6 +186,9 @@ pub struct LiveViewer {
     reference_deg: Option<f64>,
     /// Last 20 Hz bin each pose entity was sent in.
     pose_bins: BTreeMap<&'static str, i64>,
+    /// The fused angle once the calibration windows are marked (needs a calibration).
+    fusion: Option<crate::live_fusion::LiveFusion>,
+    fused: Vec<(u64, f64)>,
     summary: LiveSummary,
 }
 
@@ -199,15 +205,18 @@ impl std::fmt::Debug for LiveViewer {
 /// Nominal goniometer coefficients from a `kneelog.goniometer_calibration` record (paper
 /// Eq. 4, computed by kneelog-fusion); `None` when absent, non-finite or degenerate.
 pub fn nominal_coefficients(fields: &BTreeMap<String, String>) -> Option<Coefficients> {
+    two_point(fields)?.coefficients().ok()
+}
+
+/// The two-point calibration of a `kneelog.goniometer_calibration` record.
+fn two_point(fields: &BTreeMap<String, String>) -> Option<TwoPointCalibration> {
     let c = meta::GoniometerCalibration::from_fields(fields).ok()?;
-    TwoPointCalibration {
+    Some(TwoPointCalibration {
         theta1_deg: c.theta1_deg,
         delta_r1: c.delta_r1,
         theta2_deg: c.theta2_deg,
         delta_r2: c.delta_r2,
-    }
-    .coefficients()
-    .ok()
+    })
 }
 
 /// The accelerometer-only knee angle of docs/fusion.md (kneelog-fusion's `theta_acc`),
@@ -265,6 +274,11 @@ impl LiveViewer {
         let gonio = record(meta::GONIOMETER_CALIBRATION)
             .as_ref()
             .and_then(nominal_coefficients);
+        let fusion = record(meta::GONIOMETER_CALIBRATION)
+            .as_ref()
+            .and_then(two_point)
+            .filter(|c| c.coefficients().is_ok())
+            .map(|c| crate::live_fusion::LiveFusion::new(c, opts.fusion_params.clone()));
         let s_thigh = record(meta::REFERENCE_ALIGNMENT)
             .and_then(|f| meta::ReferenceAlignment::from_fields(&f).ok())
             .map(|r| r.thigh_s)
@@ -307,6 +321,8 @@ impl LiveViewer {
             thigh_orientation: None,
             reference_deg: None,
             pose_bins: BTreeMap::new(),
+            fusion,
+            fused: Vec::new(),
             summary: LiveSummary::default(),
         })
     }
@@ -343,6 +359,7 @@ impl LiveViewer {
             self.fail(e);
             return;
         }
+        self.fuse(s, origin);
         self.summary.peak_buffered_rows = self.summary.peak_buffered_rows.max(self.buffered_rows);
         if self.clock.full(self.buffered_rows) {
             self.flush();
@@ -500,6 +517,56 @@ impl LiveViewer {
             Sample::Orientation { .. } | Sample::Gyro { .. } | Sample::TruthAngle { .. } => {}
         }
         Ok(())
+    }
+
+    /// Runs the live fusion on `s` and buffers the fused angles it gives.
+    fn fuse(&mut self, s: &Sample, origin: u64) {
+        let Some(fusion) = self.fusion.as_mut() else {
+            return;
+        };
+        let mut fused = std::mem::take(&mut self.fused);
+        let note = fusion.push(s, &mut fused);
+        let rel = |t: u64| ns_i64(t).saturating_sub(ns_i64(origin));
+        for &(t, theta) in &fused {
+            self.row(
+                paths::ANGLE_FUSED,
+                Kind::Scalars,
+                rel(t),
+                ns_i64(t),
+                &[theta],
+            );
+        }
+        fused.clear();
+        self.fused = fused;
+        let (t, text, level) = match note {
+            None => return,
+            Some(crate::live_fusion::FusionNote::Started { from_ns, alpha_deg }) => (
+                from_ns,
+                format!(
+                    "fused angle (tognetti2015) from here: aligned on the marked windows, alpha thigh {:.1} deg, shank {:.1} deg",
+                    alpha_deg.0, alpha_deg.1
+                ),
+                TextLogLevel::INFO,
+            ),
+            Some(crate::live_fusion::FusionNote::Failed { at_ns, reason }) => (
+                at_ns,
+                format!(
+                    "no live fused angle: alignment on the marked windows failed ({reason}); mark them again"
+                ),
+                TextLogLevel::WARN,
+            ),
+        };
+        let pre = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            "\r\x1b[K"
+        } else {
+            ""
+        };
+        eprintln!("{pre}kneelog: live view: {text}");
+        let path = crate::live_fusion::NOTE_ENTITY;
+        self.row(path, Kind::Text, rel(t), ns_i64(t), &[]);
+        if let Some(b) = self.buffers.get_mut(path) {
+            b.texts.push((text, level));
+        }
     }
 
     fn buffer_event(

@@ -12,6 +12,7 @@ pub mod import;
 pub mod info;
 pub mod merge;
 pub mod record;
+pub mod record_marks;
 pub mod record_udp;
 pub mod recover;
 pub mod replay;

@@ -1,5 +1,6 @@
 //! `kneelog record udp`: record live devices speaking the datagram protocol of
 //! docs/protocol.md into a session file. Ctrl-C or SIGTERM finishes the file properly.
+//! Operator marks come from standard input (`record_marks`).
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -17,6 +18,7 @@ use kneelog_mcap::{SessionWriter, WriterOptions, meta};
 
 /// Arguments of `kneelog record udp`.
 #[derive(Debug, clap::Args)]
+#[command(after_help = kneelog_ingest::marks::KEY_HELP)]
 pub struct Args {
     /// Address to listen on; loopback unless another address is given explicitly.
     #[arg(long, default_value = "127.0.0.1:7447")]
@@ -61,6 +63,10 @@ pub struct Args {
     /// overwritten: it may be the one a crash left, which `kneelog recover` can save).
     #[arg(long)]
     pub overwrite: bool,
+    /// Do not read operator marks from standard input (keys at a terminal, else lines; see
+    /// below).
+    #[arg(long)]
+    pub no_marks: bool,
 }
 
 /// The `kneelog.session` record of a UDP recording.
@@ -191,6 +197,12 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             }
         }));
     }
+    // Restores the terminal when dropped, whichever way this function returns.
+    let _terminal = (!a.no_marks).then(|| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        recorder.set_marks(rx);
+        super::record_marks::start(tx)
+    });
     // Tests and scripts read this line to learn the port when binding port 0.
     eprintln!(
         "kneelog: recording on {local} (receive buffer {granted} bytes) into {}",

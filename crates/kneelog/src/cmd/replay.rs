@@ -1,5 +1,6 @@
 //! `kneelog replay`: send a session over UDP as its devices would (docs/protocol.md): the
-//! protocol's reference sender and the load generator of the recorder's tests.
+//! protocol's reference sender and the load generator of the recorder's tests. The
+//! session's `/events` go as event packets at their times.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -94,9 +95,17 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     }
     let r = replay(&a.file, a.to, &opts, Some(&stop))
         .with_context(|| format!("replaying {}", a.file.display()))?;
+    if r.events_cut > 0 {
+        eprintln!(
+            "kneelog: {} event(s) had a label and detail longer than {} bytes: sent cut at a character boundary",
+            r.events_cut,
+            kneelog_ingest::protocol::MAX_EVENT_TEXT
+        );
+    }
     eprintln!(
-        "kneelog: sent {} packets ({} datagrams) of {:.1} s in {:.2} s ({:.0} packets/s); faults: {} dropped, {} duplicated, {} reordered, {} corrupted, {} foreign",
+        "kneelog: sent {} packets ({} events, {} datagrams) of {:.1} s in {:.2} s ({:.0} packets/s); faults: {} dropped, {} duplicated, {} reordered, {} corrupted, {} foreign",
         r.packets,
+        r.events,
         r.datagrams_sent,
         r.session_s,
         r.wall_s,
