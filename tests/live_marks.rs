@@ -206,8 +206,9 @@ fn rerun_cli() -> Option<PathBuf> {
 }
 
 /// `(sensor time ns, value)` of every row of a scalar entity of an .rrd, from
-/// `rerun rrd print -vvv` (chunk header lines, then one table row per line:
-/// `row_... ┆ PT<sensor s>S ┆ PT<session s>S ┆ [value]`).
+/// `rerun rrd print -vvv`: per chunk a header line, a column header row (`RowId ┆ sensor ┆
+/// session ┆ Scalars:scalars`; chunks without those columns, e.g. the style, are skipped),
+/// then one table row per line (`row_... ┆ PT<sensor s>S ┆ PT<session s>S ┆ [value]`).
 fn rrd_scalar_rows(cli: &Path, rrd: &Path, entity: &str) -> Vec<(u64, f64)> {
     let o = Command::new(cli)
         .args(["rrd", "print", "-vvv"])
@@ -219,21 +220,37 @@ fn rrd_scalar_rows(cli: &Path, rrd: &Path, entity: &str) -> Vec<(u64, f64)> {
     let text = String::from_utf8_lossy(&o.stdout);
     let header = format!(" - {entity} - ");
     let mut inside = false;
+    let mut cols: Option<(usize, usize)> = None;
     let mut rows = Vec::new();
+    let cells = |line: &str| -> Vec<String> {
+        line.split('┆')
+            .map(|c| {
+                c.trim_matches(|ch: char| ch == '│' || ch.is_whitespace())
+                    .to_owned()
+            })
+            .collect()
+    };
     for line in text.lines() {
         if line.starts_with("Chunk(") {
             inside = line.contains(&header);
+            cols = None;
             continue;
         }
-        if !inside || !line.contains("row_") {
+        if !inside {
             continue;
         }
-        let cells: Vec<&str> = line.split('┆').map(str::trim).collect();
-        let secs = cells[1].trim_start_matches("PT").trim_end_matches('S');
-        let value = cells[3]
-            .trim_end_matches(['│', ' '])
-            .trim_start_matches('[')
-            .trim_end_matches(']');
+        let c = cells(line);
+        if c.first().is_some_and(|c| c == "RowId") {
+            let at = |name: &str| c.iter().position(|x| x == name);
+            cols = at("sensor").zip(at("Scalars:scalars"));
+            continue;
+        }
+        let Some((ti, vi)) = cols else { continue };
+        if !c.first().is_some_and(|c| c.starts_with("row_")) {
+            continue;
+        }
+        let secs = c[ti].trim_start_matches("PT").trim_end_matches('S');
+        let value = c[vi].trim_start_matches('[').trim_end_matches(']');
         // Seconds with up to 9 decimals: exact in integer ns.
         let (whole, frac) = secs.split_once('.').unwrap_or((secs, ""));
         let ns = whole.parse::<u64>().unwrap() * 1_000_000_000
