@@ -26,6 +26,7 @@ mod jet;
 pub mod math;
 mod motion;
 mod protocol;
+pub mod quant;
 mod rng;
 mod sport;
 mod subject;
@@ -283,6 +284,9 @@ pub struct Simulator {
     extra_errors: bool,
     rng_drift: [Rng; 2],
     gyro_drift: [GaussMarkov3; 2],
+    /// Each IMU's accelerometer and gyroscope converters (16 bits over the rated range).
+    adc_accel: [quant::Adc; 2],
+    adc_gyro: [quant::Adc; 2],
 }
 
 fn kv_map<const N: usize>(entries: [(&str, String); N]) -> BTreeMap<String, String> {
@@ -391,6 +395,9 @@ impl Simulator {
         events.sort_by_key(|e| (e.k, e.kind != EventKind::End));
         let gonio = TextileGoniometer::new(subject.gonio.clone(), seed);
         let extra_errors = cfg.imu_errors != ImuErrorModel::basic();
+        let imus = [&subject.thigh_imu, &subject.shank_imu];
+        let adc_accel = imus.map(|i| quant::Adc::new(quant::IMU_ADC_BITS, i.accel_range_m_s2));
+        let adc_gyro = imus.map(|i| quant::Adc::new(quant::IMU_ADC_BITS, i.gyro_range_rad_s));
         Ok(Self {
             cfg,
             seed,
@@ -419,6 +426,8 @@ impl Simulator {
             extra_errors,
             rng_drift: [Rng::new(seed, 21), Rng::new(seed, 22)],
             gyro_drift: [GaussMarkov3::default(); 2],
+            adc_accel,
+            adc_gyro,
         })
     }
 
@@ -723,7 +732,7 @@ impl Simulator {
     }
 
     fn gonio_sample(&mut self, t: f64, theta_deg: f64, dt: f64) -> f64 {
-        self.gonio.sample(t, theta_deg, dt)
+        quant::gonio_adc().quantise(self.gonio.sample(t, theta_deg, dt))
     }
 
     fn detect_heel_strike(&mut self, idx: usize, t: f64, gs: Option<GaitState>, dt: f64) {
@@ -874,9 +883,9 @@ impl Simulator {
                 let a = imu.accel_scale[ax] * f[ax]
                     + imu.accel_bias[ax]
                     + sa * self.rng_accel[i].normal();
-                accel[i][ax] = a.clamp(-ar, ar);
+                accel[i][ax] = self.adc_accel[i].quantise(a.clamp(-ar, ar));
                 let g = w[ax] + imu.gyro_bias[ax] + sg * self.rng_gyro[i].normal();
-                gyro[i][ax] = g.clamp(-gr, gr);
+                gyro[i][ax] = self.adc_gyro[i].quantise(g.clamp(-gr, gr));
             }
             let m = motion::intensity(sk);
             let ind_sigma = re.independent_static_deg + m * re.independent_dynamic_deg;
@@ -885,7 +894,8 @@ impl Simulator {
                     (re.common_static_deg[ax] + m * re.common_dynamic_deg) * self.ref_common.x[ax];
                 (common + ind_sigma * self.ref_ind[i].x[ax]).to_radians()
             });
-            quat[i] = quat_from_matrix(&mm(&exp_so3(&e), &sk.sensor_orientation));
+            quat[i] =
+                quat_from_matrix(&mm(&exp_so3(&e), &sk.sensor_orientation)).map(quant::to_f32);
         }
         for (i, (seg, _)) in segs.iter().enumerate() {
             self.queue.push_back(Sample::Accel {

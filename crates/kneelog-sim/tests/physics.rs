@@ -108,7 +108,8 @@ fn stream_is_time_ordered_and_complete() {
             Sample::Gyro { .. } => gyr += 1,
             Sample::Orientation { q, .. } => {
                 let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
-                assert!((n - 1.0).abs() < 1e-9 && q[0] >= 0.0);
+                // float32 components: unit to within a few float32 ulps.
+                assert!((n - 1.0).abs() < 1e-6 && q[0] >= 0.0);
                 ori += 1;
             }
             Sample::TruthAngle { .. } => tru += 1,
@@ -598,7 +599,7 @@ fn golden_stream_hash() {
     assert_eq!(h, GOLDEN);
 }
 
-const GOLDEN: u64 = 0xf913_bcb1_3bf5_d87a;
+const GOLDEN: u64 = 0x7fed_792a_2f42_2428;
 
 /// Sign conventions of docs/fusion.md seen from the sensors: in a monopodalic flexion the
 /// foot goes back, and the shank gyro (aligned) reads +theta_dot about z_2 in flexion.
@@ -763,4 +764,51 @@ fn sensor_slip_changes_the_mounting_from_its_time_on() {
         started.with_sensor_slip(Segment::Thigh, 10.0, [1.0, 0.0, 0.0]),
         Err(SimError::InvalidSlip(_))
     ));
+}
+
+/// Every raw sample is what the hardware could deliver: a whole number of converter steps
+/// (accelerometers and gyros 16 bits over the rated range, goniometer 12 bits over +-512
+/// ohm) or a float32 (reference orientations), and the goniometer's converter clips nothing
+/// even in the sport protocol's deep flexions (docs/simulator.md, "Output resolution").
+#[test]
+fn raw_channels_are_quantised() {
+    use kneelog_sim::quant::{Adc, GONIO_ADC_BITS, GONIO_RANGE_OHM, IMU_ADC_BITS};
+    let accel = Adc::new(IMU_ADC_BITS, 16.0 * kneelog_sim::G).step();
+    let gyro = Adc::new(IMU_ADC_BITS, 2000f64.to_radians()).step();
+    let gonio = Adc::new(GONIO_ADC_BITS, GONIO_RANGE_OHM).step();
+    let whole = |v: f64, step: f64| (v / step).round() * step == v;
+    for subject in 1..=5 {
+        let s = Simulator::new(SimConfig {
+            protocol: Protocol::Sport,
+            subject,
+            ..SimConfig::default()
+        })
+        .expect("sim");
+        let (mut n, mut max_r, mut codes) = (0u64, 0f64, std::collections::BTreeSet::new());
+        for r in s {
+            match r {
+                Sample::Accel { v, .. } => {
+                    assert!(v.iter().all(|&x| whole(x, accel)), "accel {v:?}");
+                    codes.insert((v[0] / accel) as i64);
+                }
+                Sample::Gyro { v, .. } => {
+                    assert!(v.iter().all(|&x| whole(x, gyro)), "gyro {v:?}")
+                }
+                Sample::Goniometer { delta_r, .. } => {
+                    assert!(whole(delta_r, gonio), "delta_r {delta_r}");
+                    max_r = max_r.max(delta_r.abs());
+                }
+                Sample::Orientation { q, .. } => {
+                    assert!(q.iter().all(|&x| f64::from(x as f32) == x), "q {q:?}")
+                }
+                _ => continue,
+            }
+            n += 1;
+        }
+        assert!(n > 100_000 && codes.len() > 1000, "S{subject}: {n} samples");
+        assert!(
+            max_r < 0.75 * GONIO_RANGE_OHM,
+            "S{subject}: |delta_r| up to {max_r}"
+        );
+    }
 }

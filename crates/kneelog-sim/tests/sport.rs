@@ -1,5 +1,6 @@
 //! The sport protocol: labelled trials, knee ranges, free fall, impacts and the rated range.
 
+use kneelog_sim::quant::{Adc, IMU_ADC_BITS};
 use kneelog_sim::{
     EPOCH_NS, EventKind, ImuErrorModel, Protocol, Sample, Segment, SimConfig, Simulator,
 };
@@ -187,6 +188,11 @@ fn readings_clip_at_the_rated_range() {
         ..ImuErrorModel::basic()
     };
     let limits = (8.0 * G, 300.0_f64.to_radians());
+    // A clipped reading is one of the 16-bit converter's end codes: -range or range - step.
+    let steps = (
+        Adc::new(IMU_ADC_BITS, limits.0).step(),
+        Adc::new(IMU_ADC_BITS, limits.1).step(),
+    );
     let mut max = [(0.0_f64, 0.0_f64); 2];
     let mut at_limit = [(0, 0); 2];
     for (k, model) in [ImuErrorModel::basic(), narrow].into_iter().enumerate() {
@@ -198,13 +204,21 @@ fn readings_clip_at_the_rated_range() {
             };
             max[k].0 = max[k].0.max(a);
             max[k].1 = max[k].1.max(w);
-            at_limit[k].0 += usize::from(a == limits.0);
-            at_limit[k].1 += usize::from(w == limits.1);
+            at_limit[k].0 += usize::from(a >= limits.0 - steps.0);
+            at_limit[k].1 += usize::from(w >= limits.1 - steps.1);
         }
     }
     assert!(max[0].0 > limits.0 && max[0].1 > limits.1, "{:?}", max[0]);
-    assert_eq!(max[1].0, limits.0);
-    assert_eq!(max[1].1, limits.1);
+    assert!(
+        max[1].0 <= limits.0 && max[1].0 >= limits.0 - steps.0,
+        "{:?}",
+        max[1]
+    );
+    assert!(
+        max[1].1 <= limits.1 && max[1].1 >= limits.1 - steps.1,
+        "{:?}",
+        max[1]
+    );
     assert!(at_limit[1].0 > 0 && at_limit[1].1 > 10, "{:?}", at_limit[1]);
 }
 
