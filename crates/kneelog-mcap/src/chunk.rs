@@ -181,6 +181,10 @@ pub(crate) fn inflate(
         }
         "zstd" => {
             let wlog = (64 - cap.max(1 << 10).leading_zeros()).clamp(10, 27);
+            if inflate_zstd_reused(src, wlog, limit, out) {
+                return Ok(());
+            }
+            out.clear();
             let mut d = zstd::stream::read::Decoder::with_buffer(src).map_err(dec_err)?;
             d.window_log_max(wlog).map_err(dec_err)?;
             read_capped(d, limit, out).map_err(dec_err)?;
@@ -197,6 +201,52 @@ pub(crate) fn inflate(
         }
     }
     Ok(())
+}
+
+thread_local! {
+    /// One zstd decompression context per thread, kept between chunks: creating one per
+    /// chunk (and the streaming decoder's 64 KiB staging buffer) was ~3 % of a fuse.
+    static ZSTD_DCTX: std::cell::RefCell<Option<zstd::bulk::Decompressor<'static>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Largest compression ratio the one-shot path reserves room for; data that expands more
+/// (or a damaged chunk) takes the streaming path, which grows its buffer as it goes.
+const ONE_SHOT_RATIO: u64 = 64;
+
+/// The fast path of zstd inflation: the whole chunk in one call into `out`, on this
+/// thread's reused context. Returns false (leaving `out` to be cleared) when that does not
+/// work (an error, damaged data, or more than the room reserved), so the streaming path
+/// then gives exactly its own result, errors and partial data included. On success `out`
+/// holds what the streaming path would: the data, cut at `limit` bytes.
+fn inflate_zstd_reused(src: &[u8], wlog: u32, limit: u64, out: &mut Vec<u8>) -> bool {
+    let room = (src.len() as u64).saturating_mul(ONE_SHOT_RATIO).min(limit);
+    let Ok(room) = usize::try_from(room) else {
+        return false;
+    };
+    out.clear();
+    out.reserve(room);
+    ZSTD_DCTX.with(|cell| {
+        let mut cell = cell.borrow_mut();
+        if cell.is_none() {
+            *cell = zstd::bulk::Decompressor::new().ok();
+        }
+        let Some(d) = cell.as_mut() else {
+            return false;
+        };
+        if d.set_parameter(zstd::zstd_safe::DParameter::WindowLogMax(wlog))
+            .is_err()
+        {
+            return false;
+        }
+        match d.decompress_to_buffer(src, out) {
+            Ok(_) => {
+                out.truncate(usize::try_from(limit).unwrap_or(usize::MAX));
+                true
+            }
+            Err(_) => false,
+        }
+    })
 }
 
 /// Reads `r` to its end or to `limit` bytes into `out`, growing `out` by doubling but never
@@ -219,4 +269,68 @@ fn read_capped<R: Read>(mut r: R, limit: u64, out: &mut Vec<u8>) -> std::io::Res
         out.extend_from_slice(&piece[..n]);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Inflates `src` through the streaming decoder alone (the path before the reused
+    /// context), for comparison.
+    fn streamed(src: &[u8], cap: u64, limit: u64) -> std::io::Result<Vec<u8>> {
+        let wlog = (64 - cap.max(1 << 10).leading_zeros()).clamp(10, 27);
+        let mut d = zstd::stream::read::Decoder::with_buffer(src)?;
+        d.window_log_max(wlog)?;
+        let mut out = Vec::new();
+        read_capped(d, limit, &mut out)?;
+        Ok(out)
+    }
+
+    #[test]
+    fn reused_context_inflates_like_the_streaming_decoder() {
+        // Noise-like bytes (6 bits of an LCG): about the ratio of a recording's chunks.
+        let mut x = 12345u64;
+        let data: Vec<u8> = (0..800_000)
+            .map(|_| {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (x >> 58) as u8
+            })
+            .collect();
+        let z = zstd::bulk::compress(&data, 3).expect("compress");
+        let cap: u64 = 1 << 26;
+        let wlog = (64 - cap.leading_zeros()).clamp(10, 27);
+        for limit in [data.len() as u64 + 1, data.len() as u64, 1000] {
+            let mut out = Vec::new();
+            // A limit below the data (a header that understates it) leaves no room.
+            let fits = limit >= data.len() as u64;
+            assert_eq!(inflate_zstd_reused(&z, wlog, limit, &mut out), fits);
+            let mut via = Vec::new();
+            inflate(&z, "zstd", cap, limit, 0, &mut via).expect("inflates");
+            assert_eq!(
+                via,
+                streamed(&z, cap, limit).expect("streams"),
+                "limit {limit}"
+            );
+            if fits {
+                assert_eq!(out, via);
+            }
+        }
+        // Damaged data and expansion past the reserved room are left to the streaming path.
+        let mut bad = z.clone();
+        bad.truncate(z.len() / 2);
+        assert!(!inflate_zstd_reused(&bad, wlog, cap, &mut Vec::new()));
+        let zeros = zstd::bulk::compress(&vec![0u8; 1 << 20], 3).expect("compress");
+        assert!((1u64 << 20) > zeros.len() as u64 * ONE_SHOT_RATIO);
+        assert!(!inflate_zstd_reused(
+            &zeros,
+            wlog,
+            cap,
+            &mut Vec::with_capacity(0)
+        ));
+        let mut out = Vec::new();
+        inflate(&zeros, "zstd", cap, cap, 0, &mut out).expect("inflates");
+        assert_eq!(out.len(), 1 << 20);
+    }
 }
