@@ -2,8 +2,8 @@
 
 use rerun::blueprint::components::{PanelState, PlayState};
 use rerun::blueprint::{
-    Blueprint, BlueprintPanel, Horizontal, SelectionPanel, Spatial3DView, TextLogView, TimePanel,
-    TimeSeriesView, Vertical,
+    Blueprint, BlueprintPanel, Horizontal, SelectionPanel, Spatial2DView, Spatial3DView,
+    TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 use rerun::time::TimeInt;
 
@@ -57,8 +57,14 @@ fn leg_view(name: &str) -> Spatial3DView {
 
 /// The blueprint of `layout`; `window` (session ns) becomes the time panel's selection.
 pub fn blueprint(layout: Layout, window: Option<(i64, i64)>) -> Blueprint {
+    blueprint_with_gait(layout, window, false)
+}
+
+/// [`blueprint`], with the gait-cycle plot in the clinician layout when `gait` (the session
+/// has strides: see [`crate::gait::cycles`]).
+pub fn blueprint_with_gait(layout: Layout, window: Option<(i64, i64)>, gait: bool) -> Blueprint {
     let root = match layout {
-        Layout::Clinician => rerun::blueprint::ContainerLike::from(clinician()),
+        Layout::Clinician => rerun::blueprint::ContainerLike::from(clinician(gait)),
         Layout::Alignment => alignment().into(),
     };
     let mut time = TimePanel::new()
@@ -84,8 +90,16 @@ fn angles_view() -> TimeSeriesView {
         .with_contents([below("angles")])
 }
 
-fn clinician() -> Vertical {
-    let top = Horizontal::new([
+fn gait_view() -> Spatial2DView {
+    Spatial2DView::new(
+        "Gait cycles (0-100 %): fused strides, mean ± SD, goniometer, reference; grey: Bovi 2011",
+    )
+    .with_origin(exact(crate::gait::GAIT))
+    .with_contents([below(crate::gait::GAIT)])
+}
+
+fn clinician(gait: bool) -> Vertical {
+    let mut columns: Vec<rerun::blueprint::ContainerLike> = vec![
         leg_view("Leg (blue shank: fused angle; grey: reference)")
             .with_contents([below(paths::WORLD)])
             .into(),
@@ -97,8 +111,13 @@ fn clinician() -> Vertical {
         ])
         .with_row_shares([3.0, 1.0])
         .into(),
-    ])
-    .with_column_shares([2.0, 3.0]);
+    ];
+    let mut shares: Vec<f32> = vec![2.0, 3.0];
+    if gait {
+        columns.push(gait_view().into());
+        shares = vec![1.6, 2.6, 2.2];
+    }
+    let top = Horizontal::new(columns).with_column_shares(shares);
     let bottom = Horizontal::new([
         TimeSeriesView::new("Accelerations (m/s², sensor frames)")
             .with_origin("/raw")
@@ -121,10 +140,10 @@ fn alignment() -> Horizontal {
             .with_contents([below(paths::WORLD)])
             .into(),
         Horizontal::new([
-            Spatial3DView::new("Thigh accelerometer")
+            Spatial3DView::new("Thigh accelerometer: gold = measured a, long axes = segment")
                 .with_origin(exact(paths::THIGH_ACCEL))
                 .into(),
-            Spatial3DView::new("Shank accelerometer")
+            Spatial3DView::new("Shank accelerometer: gold = measured a, long axes = segment")
                 .with_origin(exact(paths::SHANK_ACCEL))
                 .into(),
         ])
@@ -144,8 +163,14 @@ fn alignment() -> Horizontal {
             .with_origin("/innovation")
             .with_contents([exact(paths::ACC_WEIGHT)])
             .into(),
-        TimeSeriesView::new("Misalignment (RMS z / g) and tilt (deg)")
+        // Two views: the RMS (~0.005) would lie flat on an axis scaled for the tilt in degrees.
+        TimeSeriesView::new("Misalignment (RMS z / g)")
             .with_origin("/misalignment")
+            .with_contents([exact(paths::MISALIGNMENT)])
+            .into(),
+        TimeSeriesView::new("Misalignment tilt off the knee axis (deg)")
+            .with_origin("/misalignment")
+            .with_contents([exact(paths::MISALIGNMENT_TILT)])
             .into(),
         TimeSeriesView::new("Calibration windows (1 = inside)")
             .with_origin(exact(paths::WINDOWS))

@@ -10,6 +10,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))] // tests may unwrap
 
 pub mod blueprint;
+pub mod gait;
 pub mod live;
 mod load;
 pub mod log;
@@ -200,7 +201,7 @@ pub fn view_file(path: &Path, sink: &Sink, opts: &ViewOptions) -> Result<LogSumm
         sink,
         "kneelog",
         &name,
-        blueprint::blueprint(opts.layout, window),
+        blueprint::blueprint_with_gait(opts.layout, window, !gait::cycles(&data).is_empty()),
     )?;
     let mut log_opts = opts.log.clone();
     log_opts.window = window;

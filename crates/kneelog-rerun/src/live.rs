@@ -638,7 +638,7 @@ impl LiveViewer {
                 &SeriesLines::new()
                     .with_names(st.names.iter().map(|n| n.to_string()))
                     .with_colors(st.colors.iter().map(|c| color(*c)))
-                    .with_widths(std::iter::repeat_n(2.0_f32, st.names.len())),
+                    .with_widths(std::iter::repeat_n(series::width(path), st.names.len())),
             )?;
         } else if path == paths::MARKERS {
             rec.log_static(

@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 
 use glam::{DMat3, DQuat, DVec3, Vec3};
 use rerun::{
-    Arrows3D, Boxes3D, Capsules3D, Color, LineStrips3D, RecordingStream, Scalars, SeriesLines,
-    SeriesPoints, TextLog, TimeColumn, Transform3D, TransformAxes3D, ViewCoordinates,
+    Arrows3D, Boxes3D, Capsules3D, Color, LineStrips3D, Points3D, RecordingStream, Scalars,
+    SeriesLines, SeriesPoints, TextLog, TimeColumn, Transform3D, TransformAxes3D, ViewCoordinates,
     components::MarkerShape,
 };
 
@@ -26,6 +26,8 @@ pub mod paths {
     pub const WORLD: &str = "world";
     /// Gravity arrow.
     pub const GRAVITY: &str = "world/gravity";
+    /// The world's x, y, z axes, labelled.
+    pub const WORLD_AXES: &str = "world/axes";
     /// Floor grid.
     pub const FLOOR: &str = "world/floor";
     /// Thigh segment frame (origin at the hip); its transform places the leg.
@@ -34,6 +36,8 @@ pub mod paths {
     pub const THIGH_BODY: &str = "world/leg/thigh/body";
     /// Knee flexion axis arrow.
     pub const KNEE_AXIS: &str = "world/leg/thigh/knee_axis";
+    /// The knee axis's name, at its tip.
+    pub const KNEE_AXIS_LABEL: &str = "world/leg/thigh/knee_axis/label";
     /// Shank segment frame (origin at the knee), rotated by theta_hy.
     pub const SHANK: &str = "world/leg/thigh/shank";
     /// Shank capsule.
@@ -110,12 +114,24 @@ pub mod colors {
     pub const GRAVITY: [u8; 3] = [200, 60, 200];
     /// Gated updates and warnings.
     pub const WARN: [u8; 3] = [230, 40, 40];
-    /// The x, y and z columns of a raw accelerometer.
+    /// The x, y and z columns of the thigh accelerometer: saturated red, green, blue.
     pub const XYZ: [[u8; 3]; 3] = [[230, 60, 60], [60, 200, 60], [70, 110, 255]];
+    /// The x, y and z columns of the shank accelerometer: pale pink, mint and sky, so the two
+    /// sensors differ in lightness while each axis keeps its hue.
+    pub const XYZ_SHANK: [[u8; 3]; 3] = [[255, 175, 200], [170, 255, 190], [170, 225, 255]];
     /// Event markers on the angle plot.
     pub const EVENTS: [u8; 3] = [255, 255, 255];
-    /// Calibration and trial windows (0/1 steps).
-    pub const WINDOW: [u8; 3] = [120, 200, 255];
+    /// Calibration and trial windows (0/1 steps), one colour per label in turn.
+    pub const WINDOWS: [[u8; 3]; 6] = [
+        [120, 200, 255],
+        [255, 190, 80],
+        [180, 130, 255],
+        [90, 220, 160],
+        [255, 120, 160],
+        [220, 220, 90],
+    ];
+    /// The first window colour (the live view's windows).
+    pub const WINDOW: [u8; 3] = WINDOWS[0];
     /// The measured acceleration arrows of the 3D model.
     pub const ACCEL_VECTOR: [u8; 3] = [255, 215, 0];
 }
@@ -157,10 +173,20 @@ pub mod series {
             paths::MISALIGNMENT_TILT => (&["tilt off knee axis (deg)"], &[[255, 105, 180]]),
             paths::DELTA_R => (&["ΔR (Ω)"], &[colors::GONIOMETER]),
             paths::RAW_THIGH_ACCEL => (&["thigh x", "thigh y", "thigh z"], &colors::XYZ),
-            paths::RAW_SHANK_ACCEL => (&["shank x", "shank y", "shank z"], &colors::XYZ),
+            paths::RAW_SHANK_ACCEL => (&["shank x", "shank y", "shank z"], &colors::XYZ_SHANK),
             _ => return None,
         };
         Some(Style { names, colors })
+    }
+
+    /// Line width of the scalar entity at `path`, points: the fused angle (the clinical
+    /// output) widest, the reference thin so that it never covers the fused line.
+    pub fn width(path: &str) -> f32 {
+        match path {
+            paths::ANGLE_FUSED => 3.0,
+            paths::ANGLE_REFERENCE => 1.25,
+            _ => 2.0,
+        }
     }
 }
 
@@ -212,7 +238,7 @@ impl LogSummary {
         self.total_rows += rows;
     }
 
-    fn add_static(&mut self, path: &str) {
+    pub(crate) fn add_static(&mut self, path: &str) {
         self.static_entities.insert(path.to_owned());
     }
 }
@@ -256,7 +282,7 @@ fn send_scalars(
         &SeriesLines::new()
             .with_names(names.iter().map(|n| n.to_string()))
             .with_colors(colors.iter().map(|c| color(*c)))
-            .with_widths(std::iter::repeat_n(2.0_f32, names.len())),
+            .with_widths(std::iter::repeat_n(series::width(path), names.len())),
     )?;
     let mut flat = Vec::with_capacity(s.len() * cols.len());
     for i in 0..s.len() {
@@ -365,6 +391,7 @@ pub fn log_session(
     log_model(rec, data, opts, &red, &mut sum)?;
     log_time_series(rec, data, &red, &mut sum)?;
     log_events(rec, data, &mut sum)?;
+    crate::gait::log_gait(rec, &crate::gait::cycles(data), &mut sum)?;
     Ok(sum)
 }
 
@@ -376,8 +403,22 @@ pub(crate) fn log_static_scene(
     let a = data.anthropometrics();
     let (l1, l2) = (a.thigh_length_m, a.shank_length_m);
     let (r1, r2) = (0.075_f64, 0.055_f64);
-    rec.log_static(paths::WORLD, &ViewCoordinates::RIGHT_HAND_Z_UP())?;
+    // x forward, y left, z up (docs/fusion.md): the viewer's camera and axes follow.
+    rec.log_static(paths::WORLD, &ViewCoordinates::FLU())?;
     sum.add_static(paths::WORLD);
+    // World axes at the floor's corner, named, so front and back can be read.
+    rec.log_static(
+        paths::WORLD_AXES,
+        &Arrows3D::from_vectors([
+            Vec3::new(0.25, 0.0, 0.0),
+            Vec3::new(0.0, 0.25, 0.0),
+            Vec3::new(0.0, 0.0, 0.25),
+        ])
+        .with_origins([Vec3::new(-0.5, -0.5, 0.0); 3])
+        .with_colors(colors::XYZ.map(color))
+        .with_labels(["x forward", "y left", "z up"]),
+    )?;
+    sum.add_static(paths::WORLD_AXES);
 
     let hip_z = l1 + l2;
     rec.log_static(
@@ -419,10 +460,19 @@ pub(crate) fn log_static_scene(
         paths::KNEE_AXIS,
         &Arrows3D::from_vectors([Vec3::new(0.0, 0.0, 0.22)])
             .with_origins([Vec3::new(-l1 as f32, 0.0, -0.11)])
+            .with_colors([faint([255, 255, 255], 160)]),
+    )?;
+    sum.add_static(paths::KNEE_AXIS);
+    // The axis is named at its tip, beside the knee: at the joint the name would cover the
+    // shank's.
+    rec.log_static(
+        paths::KNEE_AXIS_LABEL,
+        &Points3D::new([Vec3::new(-l1 as f32, 0.0, 0.13)])
+            .with_radii([0.004_f32])
             .with_colors([faint([255, 255, 255], 160)])
             .with_labels(["knee axis (z, left)"]),
     )?;
-    sum.add_static(paths::KNEE_AXIS);
+    sum.add_static(paths::KNEE_AXIS_LABEL);
 
     rec.log_static(
         paths::SHANK_BODY,
@@ -469,13 +519,19 @@ pub(crate) fn log_static_scene(
         rec.log_static(path, &Transform3D::from_translation(v3(at)))?;
         // The mount's own axes are the segment axes: the frame data are in after alignment.
         rec.log_static(path, &TransformAxes3D::new(0.10_f32))?;
+        // Segment axes: x up the segment, y forward, z left; the close-ups' camera uses them.
+        rec.log_static(path, &ViewCoordinates::UFL())?;
         sum.add_static(path);
     }
-    for path in [paths::THIGH_ACCEL_SENSOR, paths::SHANK_ACCEL_SENSOR] {
+    for (path, name) in [
+        (paths::THIGH_ACCEL_SENSOR, "thigh accelerometer"),
+        (paths::SHANK_ACCEL_SENSOR, "shank accelerometer"),
+    ] {
         rec.log_static(
             format!("{path}/box"),
             &Boxes3D::from_half_sizes([(0.02_f32, 0.012, 0.006)])
-                .with_colors([faint([240, 240, 240], 200)]),
+                .with_colors([faint([240, 240, 240], 200)])
+                .with_labels([name]),
         )?;
         sum.add_static(&format!("{path}/box"));
     }
@@ -799,11 +855,15 @@ fn log_gated(
 
 /// An entity-path-safe name for a window label (`trial:walk 1` -> `trial_walk_1`).
 pub fn window_entity(label: &str) -> String {
-    let name: String = label
+    format!("{}/{}", paths::WINDOWS, entity_name(label))
+}
+
+/// `label` with every character but ASCII letters and digits replaced by `_`.
+pub(crate) fn entity_name(label: &str) -> String {
+    label
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
-        .collect();
-    format!("{}/{name}", paths::WINDOWS)
+        .collect()
 }
 
 fn log_events(
@@ -897,10 +957,11 @@ fn log_events(
             s.push(t, t, &[v])?;
         }
     }
-    for (path, mut s) in by_entity {
+    for (k, (path, mut s)) in by_entity.into_iter().enumerate() {
         s.sort_by_session_time();
         let label = path.trim_start_matches("windows/").to_owned();
-        send_scalars(rec, sum, &path, &s, &[0], &[&label], &[colors::WINDOW])?;
+        let c = colors::WINDOWS[k % colors::WINDOWS.len()];
+        send_scalars(rec, sum, &path, &s, &[0], &[&label], &[c])?;
         // Averaging the two rows of an edge that share a pixel would draw a ramp.
         rec.log_static(
             path.as_str(),
