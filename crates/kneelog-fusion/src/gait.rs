@@ -238,9 +238,16 @@ pub fn swing_peaks(knee: Series, p: &GaitParams) -> Vec<usize> {
         .collect()
 }
 
+/// Longest rise of a heel-strike transient from its onset to its largest jerk, s: an impact
+/// rings for ~25 ms, so jerk further back belongs to the swing, not to the strike.
+const STRIKE_RISE_S: f64 = 0.03;
+
 /// Onset of the heel-strike transient in `[a, b]`: the first sample whose jerk reaches 30 %
-/// of the window's largest, if that largest reaches `min_jerk_m_s3`; the onset lies between
-/// that sample and the one before, so its midpoint is returned.
+/// of the window's largest, among the samples at most [`STRIKE_RISE_S`] before that largest
+/// (if it reaches `min_jerk_m_s3`); the onset lies between that sample and the one before,
+/// so its midpoint is returned. Only those samples: a shank's terminal swing can shake the
+/// accelerometer above 30 % of the impact before it (real MTw walking), and the first such
+/// sample of the window would place the contact up to the window's start early.
 fn heel_strike(acc: &AccSeries, a: f64, b: f64, p: &GaitParams) -> Option<f64> {
     let r = window(acc.t_s, a, b);
     let jerk: Vec<(usize, f64)> = (r.start.max(1)..r.end)
@@ -252,11 +259,18 @@ fn heel_strike(acc: &AccSeries, a: f64, b: f64, p: &GaitParams) -> Option<f64> {
             (dt > 0.0 && dt <= p.max_gap_s && d.is_finite()).then(|| (k, d.sqrt() / dt))
         })
         .collect();
-    let top = jerk.iter().map(|j| j.1).fold(0.0, f64::max);
+    // The first of equal maxima.
+    let (k_top, top) = jerk
+        .iter()
+        .fold((0, 0.0), |m, j| if j.1 > m.1 { *j } else { m });
     if top < p.min_jerk_m_s3 {
         return None;
     }
-    let k = jerk.iter().find(|j| j.1 >= 0.3 * top)?.0;
+    let rise_from = acc.t_s[k_top] - STRIKE_RISE_S - 1e-9;
+    let k = jerk
+        .iter()
+        .find(|j| acc.t_s[j.0] >= rise_from && j.1 >= 0.3 * top)?
+        .0;
     Some(0.5 * (acc.t_s[k - 1] + acc.t_s[k]))
 }
 
@@ -601,6 +615,29 @@ mod tests {
                 .fold(f64::INFINITY, f64::min);
             assert!(e <= 0.0101, "ic {} off by {e}", s.ic_s);
         }
+    }
+
+    #[test]
+    fn heel_strike_skips_terminal_swing_shaking_before_the_impact() {
+        // 100 Hz; the shank shakes (jerk 400 m/s^3, above 30 % of the impact's) from 0.40 to
+        // 0.45 s, is quiet, then strikes at 0.50 s (jerk 800): the onset is the strike's.
+        let t: Vec<f64> = (0..100).map(|k| k as f64 * 0.01).collect();
+        let v: Vec<[f64; 3]> = t
+            .iter()
+            .enumerate()
+            .map(|(k, &x)| {
+                let shake = if (40..=44).contains(&k) && k % 2 == 0 {
+                    4.0
+                } else {
+                    0.0
+                };
+                let strike = if x >= 0.495 { 8.0 } else { 0.0 };
+                [9.81 + shake + strike, 0.0, 0.0]
+            })
+            .collect();
+        let acc = AccSeries { t_s: &t, v: &v };
+        let hs = heel_strike(&acc, 0.38, 0.58, &GaitParams::default()).expect("strike");
+        assert!((hs - 0.495).abs() < 1e-9, "onset {hs}");
     }
 
     #[test]
