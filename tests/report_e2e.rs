@@ -47,6 +47,9 @@ fn report_sections_walking_figures_determinism_and_browser() {
         assert!(!html.contains(bad), "page references {bad}");
     }
     assert!(html.contains("Knee flexion report: subject S2, "));
+    for signed_zero in [">-0.0<", ">-0.00<", " -0.0°"] {
+        assert!(!html.contains(signed_zero), "page prints {signed_zero}");
+    }
     for id in [
         "warnings",
         "summary",

@@ -211,3 +211,72 @@ fn view_reports_bad_trials_and_windows() {
     ]);
     assert_eq!(out.status.code(), Some(1));
 }
+
+/// The gait-cycle plot of the clinician layout, in the saved .rrd: the real Xsens walk
+/// (tests/data/xsens, right leg: a fused session without trials is one bout) imported,
+/// fused and viewed; `rerun rrd print` must list the cycle entities.
+#[test]
+fn view_saves_the_gait_cycles_of_a_walk() {
+    if !view_available() {
+        return;
+    }
+    let Some(cli) = rerun_cli() else {
+        println!("note: no `rerun` CLI (pip install rerun-sdk==0.36.3): gait entities not checked");
+        return;
+    };
+    let dir = tempfile::tempdir().expect("test setup");
+    let x = repo_root().join("tests/data/xsens");
+    let (raw, fused, rrd) = (
+        dir.path().join("r.raw.mcap"),
+        dir.path().join("r.fused.mcap"),
+        dir.path().join("r.rrd"),
+    );
+    let s = |p: &Path| p.to_str().expect("test setup").to_owned();
+    for args in [
+        vec![
+            "record".to_owned(),
+            "import".into(),
+            "xsens".into(),
+            "--thigh".into(),
+            s(&x.join("MT_012005D6_009-001_00B4227C.txt")),
+            "--shank".into(),
+            s(&x.join("MT_012005D6_009-001_00B4227D.txt")),
+            "--synth-goniometer".into(),
+            "-o".into(),
+            s(&raw),
+        ],
+        vec!["fuse".into(), s(&raw), "-o".into(), s(&fused)],
+        vec!["view".into(), s(&fused), "--save".into(), s(&rrd)],
+    ] {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = kneelog(&args);
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    verify(&rrd);
+    let o = Command::new(cli)
+        .args(["rrd", "print"])
+        .arg(&rrd)
+        .env("RERUN_ANALYTICS", "0")
+        .output()
+        .expect("test setup");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    for entity in [
+        "/gait/session/fused/mean ",
+        "/gait/session/fused/strides ",
+        "/gait/session/goniometer/mean ",
+        "/gait/session/reference/mean ",
+        "/gait/session/normative ",
+        "/gait/normative_source ",
+    ] {
+        assert!(
+            text.lines()
+                .any(|l| l.starts_with("Chunk(") && l.contains(&format!("- {entity}"))),
+            "{entity} not in the .rrd"
+        );
+    }
+}

@@ -85,12 +85,23 @@ fn esc(s: &str) -> String {
     o
 }
 
+/// `x` with `digits` decimals; a value that rounds to zero prints without a sign ("-0.0"
+/// reads as a negative angle).
+fn fixed(x: f64, digits: usize) -> String {
+    let s = format!("{x:.digits$}");
+    if s.starts_with('-') && s[1..].chars().all(|c| c == '0' || c == '.') {
+        s[1..].to_owned()
+    } else {
+        s
+    }
+}
+
 fn f1(v: Option<f64>) -> String {
-    v.map_or_else(|| "&ndash;".to_string(), |x| format!("{x:.1}"))
+    v.map_or_else(|| "&ndash;".to_string(), |x| fixed(x, 1))
 }
 
 fn f2(v: Option<f64>) -> String {
-    v.map_or_else(|| "&ndash;".to_string(), |x| format!("{x:.2}"))
+    v.map_or_else(|| "&ndash;".to_string(), |x| fixed(x, 2))
 }
 
 const COLORS: [RGBColor; 4] = [
@@ -679,6 +690,16 @@ fn trial_section(h: &mut String, data: &ReportData, tr: &Trial) -> anyhow::Resul
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn numbers_that_round_to_zero_print_unsigned() {
+        assert_eq!(f1(Some(-0.04)), "0.0");
+        assert_eq!(f1(Some(-0.0)), "0.0");
+        assert_eq!(f2(Some(-0.004)), "0.00");
+        assert_eq!(f1(Some(-0.06)), "-0.1");
+        assert_eq!(f1(Some(12.34)), "12.3");
+        assert_eq!(f1(None), "&ndash;");
+    }
 
     #[test]
     fn escaping() {
