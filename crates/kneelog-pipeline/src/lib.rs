@@ -13,6 +13,7 @@ pub mod frames;
 pub mod fuse;
 pub mod fusion_record;
 pub mod gait;
+pub mod hemisphere;
 /// Event labels of the recording protocol (defined in kneelog-types).
 pub use kneelog_types::labels;
 pub mod merge;

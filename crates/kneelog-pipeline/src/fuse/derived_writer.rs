@@ -9,6 +9,7 @@ use kneelog_mcap::SessionWriter;
 use kneelog_schema as schema;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 
+use crate::hemisphere::Hemisphere;
 use crate::{Result, derived};
 
 /// Orientation of the thigh segment in the world: from the reference IMU when present,
@@ -57,6 +58,8 @@ pub(super) struct DerivedWriter {
     /// Time of the last frame written: the last, partial health window ends there, not at
     /// its nominal end (which lies up to a window after the session's last sample).
     last_frame_ns: Option<u64>,
+    /// The sign of the written thigh quaternions (one hemisphere over the session).
+    thigh_q: Hemisphere,
 }
 
 impl DerivedWriter {
@@ -66,6 +69,7 @@ impl DerivedWriter {
             s_thigh,
             block: schema::FusedFrames::default(),
             last_frame_ns: None,
+            thigh_q: Hemisphere::default(),
         }
     }
 
@@ -174,7 +178,7 @@ impl DerivedWriter {
             && let Some(thigh) =
                 thigh_pose(input.q_thigh, self.s_thigh.as_ref(), out.acc_thigh_segment)
         {
-            row.thigh_q = quaternion(&thigh);
+            row.thigh_q = self.thigh_q.keep(quaternion(&thigh));
         }
         self.block.push(&row);
         if let Some(h) = &out.health {
