@@ -115,6 +115,11 @@ fn replay_at_100x_arrives_complete_and_bit_exact() {
 
 /// Spawns `kneelog record udp` on an ephemeral port; returns the child and its address.
 fn spawn_recorder(out: &Path, extra: &[&str]) -> (Child, SocketAddr) {
+    spawn_recorder_with(out, extra, Stdio::null())
+}
+
+/// [`spawn_recorder`] with the recorder's standard output going to `stdout`.
+fn spawn_recorder_with(out: &Path, extra: &[&str], stdout: Stdio) -> (Child, SocketAddr) {
     let mut child = Command::new(kneelog_bin())
         .args([
             "record",
@@ -127,7 +132,7 @@ fn spawn_recorder(out: &Path, extra: &[&str]) -> (Child, SocketAddr) {
         ])
         .args(extra)
         .stderr(Stdio::piped())
-        .stdout(Stdio::null())
+        .stdout(stdout)
         .spawn()
         .unwrap();
     let stderr = child.stderr.take().unwrap();
@@ -204,6 +209,46 @@ fn cli_replay_at_10x_then_sigterm_finishes_a_complete_file() {
         carried(&src) == carried(&out),
         "10x replay is not bit-exact"
     );
+}
+
+#[test]
+fn record_udp_json_reports_what_was_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = sim_session(dir.path(), 5);
+    let out = dir.path().join("rec.mcap");
+    let (mut child, addr) =
+        spawn_recorder_with(&out, &["--json", "--idle-stop", "1s"], Stdio::piped());
+    let sent = udp::replay(
+        &src,
+        addr,
+        &ReplayOptions {
+            speed: Some(20.0),
+            ..ReplayOptions::default()
+        },
+        None,
+    )
+    .unwrap();
+    let st = wait_bounded(&mut child, Duration::from_secs(30));
+    assert!(st.success(), "{st}");
+    let mut stdout = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut stdout).unwrap();
+    let j: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
+    assert_eq!(j["output"], out.to_str().unwrap());
+    assert_eq!(j["datagrams"].as_u64(), Some(sent.datagrams_sent));
+    assert_eq!(j["samples"].as_u64(), Some(carried(&out).len() as u64));
+    assert_eq!(j["samples"].as_u64(), Some(carried(&src).len() as u64));
+    assert_eq!(j["missing"], 0);
+    assert_eq!(j["duplicates"], 0);
+    assert_eq!(j["gaps"], 0);
+    let devices = j["devices"].as_object().expect("devices");
+    assert_eq!(devices.len(), 3, "goniometer and two IMUs");
+    let written: u64 = devices
+        .values()
+        .map(|d| d["written"].as_u64().unwrap())
+        .sum();
+    assert_eq!(written, sent.packets);
+    let clocks = j["clocks"].as_array().expect("clocks");
+    assert_eq!(clocks.iter().filter(|c| c["master"] == true).count(), 1);
 }
 
 fn gap_set(path: &Path) -> BTreeMap<u32, BTreeSet<u64>> {

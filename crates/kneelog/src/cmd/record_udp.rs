@@ -61,6 +61,9 @@ pub struct Args {
     /// overwritten: it may be the one a crash left, which `kneelog recover` can save).
     #[arg(long)]
     pub overwrite: bool,
+    /// Print what was recorded as one JSON object on stdout at the end.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// The `kneelog.session` record of a UDP recording.
@@ -131,6 +134,65 @@ fn print_summary(output: &std::path::Path, report: &kneelog_ingest::recorder::Re
             c.points
         );
     }
+}
+
+/// The `--json` object of a finished recording: the counters of the summary line, per
+/// device and per clock domain.
+fn summary_json(
+    output: &std::path::Path,
+    r: &kneelog_ingest::recorder::RecordReport,
+) -> serde_json::Value {
+    let c = &r.counts;
+    let devices: serde_json::Map<String, serde_json::Value> = c
+        .devices
+        .iter()
+        .map(|(id, d)| {
+            let v = serde_json::json!({
+                "kind": d.kind,
+                "clock_domain": d.clock_domain,
+                "received": d.received,
+                "written": d.written,
+                "duplicates": d.duplicates,
+                "late": d.late,
+                "gaps": d.gaps,
+                "missing": d.missing,
+                "restarts": d.restarts,
+                "non_finite": d.non_finite,
+                "conflicting": d.conflicting,
+            });
+            (id.to_string(), v)
+        })
+        .collect();
+    let clocks: Vec<serde_json::Value> = r
+        .clocks
+        .iter()
+        .map(|k| {
+            serde_json::json!({
+                "domain": k.domain,
+                "master": Some(k.domain) == r.master_domain,
+                "offset_ns": k.offset_ns,
+                "drift_ppm": k.drift_ppm,
+                "points": k.points,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "output": output.display().to_string(),
+        "samples": c.samples_written,
+        "messages": r.write.messages,
+        "datagrams": c.datagrams,
+        "foreign": c.foreign,
+        "malformed": c.malformed,
+        "missing": c.missing(),
+        "duplicates": c.duplicates(),
+        "late": c.late(),
+        "gaps": c.devices.values().map(|d| d.gaps).sum::<u64>(),
+        "device_limit_dropped": c.device_limit_dropped,
+        "receive_overflow": c.receive_overflow,
+        "forced_early": c.forced_early,
+        "devices": devices,
+        "clocks": clocks,
+    })
 }
 
 /// Runs `kneelog record udp`.
@@ -234,5 +296,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         }
     }
     print_summary(&a.output, &report);
+    if a.json {
+        println!("{}", summary_json(&a.output, &report));
+    }
     Ok(ExitCode::SUCCESS)
 }
