@@ -352,3 +352,114 @@ fn check_with_python(opts: WriterOptions) -> Option<u64> {
     );
     Some(std::fs::metadata(&p).expect("size").len())
 }
+
+/// The Python block of docs/format.md's "All columns and Parquet" section, as it is there.
+fn docs_parquet_example() -> String {
+    let doc = std::fs::read_to_string(kneelog_tests::repo_root().join("docs/format.md"))
+        .expect("docs/format.md");
+    let section = doc
+        .split("## All columns and Parquet")
+        .nth(1)
+        .expect("the Parquet section");
+    let code = section.split("```python\n").nth(1).expect("a python block");
+    code.split("```").next().expect("its end").to_string()
+}
+
+#[test]
+fn pandas_reads_the_parquet_export_as_one_row_per_frame_with_every_column() {
+    let Some(py) = python() else {
+        println!(
+            "skipped: set KNEELOG_PYTHON or create tests/.venv (see tests/python/requirements.txt)"
+        );
+        return;
+    };
+    let d = tempfile::tempdir().expect("tmp");
+    let fused = crate::export_e2e::sample();
+    let pq = d.path().join("s.parquet");
+    let summary = kneelog_tests::kneelog_ok(&[
+        "export",
+        fused.to_str().expect("utf-8"),
+        "--format",
+        "parquet",
+        "--columns",
+        "all",
+        "-o",
+        pq.to_str().expect("utf-8"),
+        "--json",
+    ]);
+    let summary: Value = serde_json::from_str(&summary).expect("export --json");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_parquet.py");
+    let out = Command::new(&py)
+        .arg(&script)
+        .arg(&pq)
+        .output()
+        .expect("run python");
+    assert!(
+        out.status.success(),
+        "check_parquet.py failed (pandas and pyarrow are pinned in tests/python/requirements.txt):\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: Value = serde_json::from_slice(&out.stdout).expect("python JSON");
+    let frames = crate::export_e2e::frame_rows(&fused);
+    // One row per frame, in frame order, every column kneelog wrote, typed.
+    assert_eq!(got["rows"].as_u64(), Some(frames.len() as u64));
+    let t: Vec<u64> = frames.iter().map(|f| f.t_ns).collect();
+    assert_eq!(got["t_ns"], json!(t));
+    assert_eq!(got["columns"], summary["columns"]);
+    let dtype = |c: &str| got["dtypes"][c].as_str().unwrap_or("").to_string();
+    assert_eq!(dtype("t_ns"), "int64");
+    for c in [
+        "t_s",
+        "theta_hy_deg",
+        "nis",
+        "c1",
+        "truth_knee_deg",
+        "thigh_segment_qw",
+    ] {
+        assert_eq!(dtype(c), "float64", "{c}");
+    }
+    // Booleans with nulls are objects in pandas; labels are strings.
+    assert!(["bool", "object", "boolean"].contains(&dtype("gated").as_str()));
+    assert!(["object", "str", "string"].contains(&dtype("trial").as_str()));
+    // Values as kneelog wrote them (NaN as null).
+    let nis: Vec<Value> = frames
+        .iter()
+        .map(|f| {
+            if f.nis.is_finite() {
+                json!(f.nis)
+            } else {
+                Value::Null
+            }
+        })
+        .collect();
+    assert_eq!(got["values"]["nis"], json!(nis));
+    let gated: Vec<Value> = frames.iter().map(|f| json!(f.gated)).collect();
+    assert_eq!(got["values"]["gated"], json!(gated));
+    let trials: Vec<&str> = got["values"]["trial"]
+        .as_array()
+        .expect("trial")
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert!(trials.iter().any(|t| t.starts_with("trial:")));
+    assert!(got["metadata"]["t0_ns"].as_str().is_some());
+    assert!(got["metadata"]["gonio_cal"].as_str().is_some());
+
+    // The documented example runs as it is, beside a file named as it expects.
+    let out = Command::new(&py)
+        .arg("-c")
+        .arg(docs_parquet_example())
+        .current_dir(d.path())
+        .output()
+        .expect("run the docs example");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "the docs/format.md example failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("trial:"),
+        "RMSE per trial printed:\n{stdout}"
+    );
+}
