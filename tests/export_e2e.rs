@@ -157,6 +157,67 @@ fn exported_quaternions_stay_in_one_hemisphere() {
     }
 }
 
+/// Sign jumps of the quaternions of `topic` as stored (`cat --format csv`).
+fn stored_jumps(path: &Path, topic: &str) -> usize {
+    let text = kneelog_ok(&["cat", "--format", "csv", "--topics", topic, s(path)]);
+    let (header, rows) = csv(&text);
+    let q: Vec<Vec<&str>> = ["w", "x", "y", "z"]
+        .iter()
+        .map(|c| column(&header, &rows, &format!("rotation.{c}")))
+        .collect();
+    let series = (0..rows.len()).map(|i| {
+        let v: Vec<f64> = q.iter().map(|c| c[i].parse().unwrap_or(f64::NAN)).collect();
+        [v[0], v[1], v[2], v[3]]
+    });
+    sign_jumps(series)
+}
+
+#[test]
+fn export_turns_stored_sign_jumps_into_one_hemisphere() {
+    // A session whose stored thigh quaternions alternate sign (same rotations): the raw
+    // sample's CSV with every other row's thigh_q negated, imported back.
+    let d = tempfile::tempdir().expect("tmp");
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    let text = kneelog_ok(&["export", s(&raw), "-o", "-"]);
+    let header = text
+        .lines()
+        .find(|l| !l.starts_with('#'))
+        .expect("header")
+        .split(',')
+        .map(String::from)
+        .collect::<Vec<_>>();
+    let q: Vec<usize> = ["thigh_qw", "thigh_qx", "thigh_qy", "thigh_qz"]
+        .iter()
+        .map(|c| header.iter().position(|h| h == c).expect("thigh_q"))
+        .collect();
+    let mut flipped = String::new();
+    let mut data_row = 0;
+    for line in text.lines() {
+        if line.starts_with('#') || line.starts_with("t_s") {
+            flipped.push_str(line);
+        } else {
+            let mut cells: Vec<String> = line.split(',').map(String::from).collect();
+            if data_row % 2 == 1 {
+                for &i in &q {
+                    if let Ok(v) = cells[i].parse::<f64>() {
+                        cells[i] = format!("{:?}", -v);
+                    }
+                }
+            }
+            data_row += 1;
+            flipped.push_str(&cells.join(","));
+        }
+        flipped.push('\n');
+    }
+    let (csv_in, session) = (d.path().join("f.csv"), d.path().join("f.mcap"));
+    std::fs::write(&csv_in, flipped).expect("write");
+    kneelog_ok(&["record", "import", "csv", s(&csv_in), "-o", s(&session)]);
+    assert!(stored_jumps(&session, "/thigh/orientation") > 1000);
+    let text = kneelog_ok(&["export", s(&session), "-o", "-"]);
+    let (header, rows) = csv(&text);
+    assert_eq!(sign_jumps(quats(&header, &rows, "thigh_q")), 0);
+}
+
 #[test]
 fn fuse_writes_the_thigh_quaternion_in_one_hemisphere() {
     let d = tempfile::tempdir().expect("tmp");

@@ -421,20 +421,26 @@ fn pandas_reads_the_parquet_export_as_one_row_per_frame_with_every_column() {
     // Booleans with nulls are objects in pandas; labels are strings.
     assert!(["bool", "object", "boolean"].contains(&dtype("gated").as_str()));
     assert!(["object", "str", "string"].contains(&dtype("trial").as_str()));
-    // Values as kneelog wrote them (NaN as null).
-    let nis: Vec<Value> = frames
-        .iter()
-        .map(|f| {
-            if f.nis.is_finite() {
-                json!(f.nis)
-            } else {
-                Value::Null
-            }
-        })
-        .collect();
-    assert_eq!(got["values"]["nis"], json!(nis));
+    // Values as kneelog wrote them (NaN as null; serde_json's default float parsing may be
+    // one unit in the last place off, hence the tolerance).
+    let nis = got["values"]["nis"].as_array().expect("nis");
+    assert_eq!(nis.len(), frames.len());
+    for (i, (v, f)) in nis.iter().zip(&frames).enumerate() {
+        match v.as_f64() {
+            Some(x) => assert!(
+                (x - f.nis).abs() <= 1e-12 * f.nis.abs(),
+                "nis row {i}: {x} vs {}",
+                f.nis
+            ),
+            None => assert!(
+                v.is_null() && !f.nis.is_finite(),
+                "nis row {i}: {v} vs {}",
+                f.nis
+            ),
+        }
+    }
     let gated: Vec<Value> = frames.iter().map(|f| json!(f.gated)).collect();
-    assert_eq!(got["values"]["gated"], json!(gated));
+    assert!(got["values"]["gated"] == json!(gated), "gated differs");
     let trials: Vec<&str> = got["values"]["trial"]
         .as_array()
         .expect("trial")
