@@ -5,6 +5,7 @@ mod cli_e2e;
 mod conformance;
 mod damage;
 mod demo_e2e;
+mod foxglove_e2e;
 mod fuse_batch;
 mod fuse_e2e;
 mod gait_e2e;

@@ -64,6 +64,9 @@ mod tests {
     #[test]
     fn every_contract_schema_has_a_descriptor() {
         for (topic, schema) in topics::ALL {
+            if *schema == topics::JOINT_STATE_SCHEMA {
+                continue; // a ROS 2 message: its schema is text, not a descriptor
+            }
             assert!(
                 kneelog_schema::descriptor_set(schema).is_some(),
                 "{topic}: {schema}"

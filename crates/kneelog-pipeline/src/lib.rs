@@ -25,11 +25,29 @@ pub use error::{Context, Error, ErrorKind, Result};
 /// Short names for the channels `kneelog fuse` derives (defined in `kneelog_mcap::topics`).
 pub mod derived {
     pub use kneelog_mcap::topics::{
-        FUSION_ALIGNMENT as ALIGNMENT, FUSION_EVENTS as EVENTS, FUSION_FRAMES as FRAMES,
-        FUSION_MISALIGNMENT as MISALIGNMENT, FUSION_THETA_HY as THETA_HY,
+        FUSION_ALIGNMENT as ALIGNMENT, FUSION_ANGLES as ANGLES, FUSION_EVENTS as EVENTS,
+        FUSION_FILTER as FILTER, FUSION_FRAMES as FRAMES, FUSION_LOG as LOG,
+        FUSION_MISALIGNMENT as MISALIGNMENT, FUSION_MODEL_PREFIX as MODEL_PREFIX,
+        FUSION_SCENE as SCENE, FUSION_TF as TF, FUSION_THETA_HY as THETA_HY,
     };
 
     /// Every derived topic: these are replaced, never copied, when a fused file is fused
     /// again.
-    pub const ALL: [&str; 5] = [THETA_HY, FRAMES, EVENTS, ALIGNMENT, MISALIGNMENT];
+    pub const ALL: [&str; 10] = [
+        THETA_HY,
+        FRAMES,
+        EVENTS,
+        ALIGNMENT,
+        MISALIGNMENT,
+        TF,
+        ANGLES,
+        FILTER,
+        LOG,
+        SCENE,
+    ];
+
+    /// True for a topic `kneelog fuse` derives (the fixed ones and the leg model's).
+    pub fn is_derived(topic: &str) -> bool {
+        ALL.contains(&topic) || topic.starts_with(MODEL_PREFIX)
+    }
 }

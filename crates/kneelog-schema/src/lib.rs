@@ -14,7 +14,8 @@ pub mod kneelog {
     }
 }
 
-/// Foxglove's well-known messages that kneelog writes (FrameTransform and its parts).
+/// Foxglove's published schemas that kneelog writes (`schemas/foxglove`, copied verbatim
+/// from foxglove-sdk under its MIT licence): transforms, the leg model, the event log.
 pub mod foxglove {
     include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
 }
@@ -26,7 +27,10 @@ mod descriptors {
 }
 
 pub use descriptors::DESCRIPTORS;
-pub use foxglove::{FrameTransform, Quaternion, Vector3};
+pub use foxglove::{
+    Color, CubePrimitive, FrameTransform, FrameTransforms, Log, PackedElementField, PointCloud,
+    Pose, Quaternion, SceneEntity, SceneUpdate, Vector3,
+};
 pub use frames::{FusedRow, RaggedBlock};
 pub use kneelog::v1::{
     Acceleration, Alignment, AngularVelocity, Calibration, FusedFrames, GoniometerSample,
@@ -77,6 +81,10 @@ schema_messages! {
     Alignment => "kneelog.v1.Alignment",
     Misalignment => "kneelog.v1.Misalignment",
     FrameTransform => "foxglove.FrameTransform",
+    FrameTransforms => "foxglove.FrameTransforms",
+    Log => "foxglove.Log",
+    SceneUpdate => "foxglove.SceneUpdate",
+    PointCloud => "foxglove.PointCloud",
     FusedFrames => "kneelog.v1.FusedFrames",
 }
 

@@ -210,6 +210,23 @@ pub mod topics {
     pub const FUSION_ALIGNMENT: &str = "/fusion/alignment";
     /// Alignment health over time (`kneelog.v1.Misalignment`).
     pub const FUSION_MISALIGNMENT: &str = "/fusion/misalignment";
+    /// The leg's segment frames per fused frame, world -> thigh -> knee -> shank and the
+    /// reference leg beside it (`foxglove.FrameTransforms`).
+    pub const FUSION_TF: &str = "/fusion/tf";
+    /// The knee angles per frame as a ROS 2 `sensor_msgs/msg/JointState` (CDR), one
+    /// position per angle, degrees: what Foxglove's Plot panel and Rerun's importer draw.
+    pub const FUSION_ANGLES: &str = "/fusion/angles";
+    /// The filter's state per frame (c1, c2, NIS, accelerometer weight), the same way.
+    pub const FUSION_FILTER: &str = "/fusion/filter";
+    /// `/events` and `/fusion/events` as `foxglove.Log` lines.
+    pub const FUSION_LOG: &str = "/fusion/log";
+    /// The 3D leg model for Foxglove (`foxglove.SceneUpdate`), once.
+    pub const FUSION_SCENE: &str = "/fusion/scene";
+    /// Prefix of the leg model as points (`foxglove.PointCloud`, once per segment), which
+    /// Rerun's importer draws: `/fusion/model/<frame>`.
+    pub const FUSION_MODEL_PREFIX: &str = "/fusion/model/";
+    /// Schema name of the JointState channels (ROS 2 `ros2msg` schema, CDR messages).
+    pub const JOINT_STATE_SCHEMA: &str = "sensor_msgs/msg/JointState";
 
     /// Parent frame id of the orientation channels.
     pub const WORLD_FRAME: &str = "world";
@@ -235,6 +252,11 @@ pub mod topics {
         (FUSION_EVENTS, "kneelog.v1.SessionEvent"),
         (FUSION_ALIGNMENT, "kneelog.v1.Alignment"),
         (FUSION_MISALIGNMENT, "kneelog.v1.Misalignment"),
+        (FUSION_TF, "foxglove.FrameTransforms"),
+        (FUSION_ANGLES, JOINT_STATE_SCHEMA),
+        (FUSION_FILTER, JOINT_STATE_SCHEMA),
+        (FUSION_LOG, "foxglove.Log"),
+        (FUSION_SCENE, "foxglove.SceneUpdate"),
     ];
 
     /// The schema name the contract assigns to `topic`, if it is one of kneelog's topics.

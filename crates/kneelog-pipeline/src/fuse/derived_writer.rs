@@ -9,7 +9,9 @@ use kneelog_mcap::SessionWriter;
 use kneelog_schema as schema;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 
+use super::foxglove::{ToolChannels, event_log};
 use crate::{Result, derived};
+pub use kneelog_schema::foxglove::log::Level;
 
 /// Orientation of the thigh segment in the world: from the reference IMU when present,
 /// otherwise its inclination from the aligned thigh accelerometer (sagittal plane).
@@ -57,16 +59,32 @@ pub(super) struct DerivedWriter {
     /// Time of the last frame written: the last, partial health window ends there, not at
     /// its nominal end (which lies up to a window after the session's last sample).
     last_frame_ns: Option<u64>,
+    /// The channels other tools draw (transforms, JointStates, log, model).
+    tools: ToolChannels,
 }
 
 impl DerivedWriter {
     /// A writer with no block pending; `s_thigh` is the reference thigh alignment, if any.
-    pub fn new(s_thigh: Option<Matrix3<f64>>) -> Self {
+    pub fn new(s_thigh: Option<Matrix3<f64>>, tools: ToolChannels) -> Self {
         Self {
             s_thigh,
             block: schema::FusedFrames::default(),
             last_frame_ns: None,
+            tools,
         }
+    }
+
+    /// Writes a mark of the fusion's own on `/fusion/events` and as a `/fusion/log` line.
+    pub fn event<W: std::io::Write>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+        t_ns: u64,
+        e: &schema::SessionEvent,
+        level: Level,
+    ) -> Result<()> {
+        w.write(derived::EVENTS, t_ns, e)?;
+        w.write(derived::LOG, t_ns, &event_log(e, "fusion", level))?;
+        Ok(())
     }
 
     /// Writes the `/fusion/alignment` message of the alignment the filter starts from, with
@@ -177,10 +195,17 @@ impl DerivedWriter {
             row.thigh_q = quaternion(&thigh);
         }
         self.block.push(&row);
+        self.tools.frame(w, &row)?;
         if let Some(h) = &out.health {
             self.health(w, h)?;
         }
         Ok(())
+    }
+
+    /// Writes the pending `/fusion/frames` block and the `/fusion/log` lines left.
+    pub fn finish<W: std::io::Write>(&mut self, w: &mut SessionWriter<W>) -> Result<()> {
+        self.flush(w)?;
+        self.tools.finish(w)
     }
 
     /// Writes the pending `/fusion/frames` block, if any.

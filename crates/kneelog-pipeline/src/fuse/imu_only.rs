@@ -179,7 +179,8 @@ pub(super) fn fuse_imu_only(
     let t_first = frames.first().map_or(0, |f| f.t_ns);
     let mut alignment = AlignmentResult::from_rotations(setup.rotations[0], setup.rotations[1]);
     (alignment.static_start_ns, alignment.static_end_ns) = setup.pose_ns;
-    let mut sink = DerivedWriter::new(reference_s.map(|s| s.0));
+    let tools = super::foxglove::for_session(reader)?;
+    let mut sink = DerivedWriter::new(reference_s.map(|s| s.0), tools);
     sink.alignment(
         &mut w,
         &alignment,
@@ -195,7 +196,7 @@ pub(super) fn fuse_imu_only(
             label: FUSION_WARNING_LABEL.into(),
             detail: text.clone(),
         };
-        w.write(derived::EVENTS, t_first, &e)?;
+        sink.event(&mut w, t_first, &e, super::derived_writer::Level::Warning)?;
     }
 
     // Input messages and derived frames interleaved in time, so the output's chunks stay in
@@ -203,7 +204,7 @@ pub(super) fn fuse_imu_only(
     let mut next = 0;
     for m in reader.messages(&Filter::default())? {
         let m = m?;
-        if derived::ALL.contains(&m.channel.topic.as_str()) {
+        if derived::is_derived(&m.channel.topic) {
             summary.replaced += 1;
             continue;
         }
@@ -221,7 +222,7 @@ pub(super) fn fuse_imu_only(
     for (o, f) in out[next..].iter().zip(&frames[next..]) {
         sink.frame(&mut w, f, &fused_frame(o, f, reference_s.as_ref()))?;
     }
-    sink.flush(&mut w)?;
+    sink.finish(&mut w)?;
     summary.frames = out.len() as u64;
 
     let mut rec = record(opts, &setup, &summary.warnings)?;

@@ -26,6 +26,7 @@ use crate::fusion_record::FusionRecord;
 use crate::{Context, Error, ErrorKind, Result, derived};
 
 mod derived_writer;
+mod foxglove;
 mod imu_only;
 mod read;
 mod step;
@@ -450,7 +451,7 @@ fn copy_session_records(reader: &SessionReader, w: &mut Output) -> Result<Channe
     let derived_ids: BTreeSet<u16> = reader
         .channel_ids()
         .iter()
-        .filter(|(_, _, c)| derived::ALL.contains(&c.topic.as_str()))
+        .filter(|(_, _, c)| derived::is_derived(&c.topic))
         .map(|(id, _, _)| *id)
         .collect();
     let unused: BTreeSet<u16> = reader
@@ -543,7 +544,8 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
     let mut fusion_meta = fusion_record(opts, &win, &aligned, &summary.warnings)?;
     copy_attachments(&reader, &mut w)?;
 
-    let mut sink = DerivedWriter::new(reference_s.map(|s| s.0));
+    let tools = foxglove::for_session(&reader)?;
+    let mut sink = DerivedWriter::new(reference_s.map(|s| s.0), tools);
     sink.alignment(
         &mut w,
         &aligned.alignment,
@@ -553,7 +555,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
         joint.as_ref(),
     )?;
     if let Some(e) = &win.auto_event {
-        w.write(derived::EVENTS, win.flex_w.1, e)?;
+        sink.event(&mut w, win.flex_w.1, e, derived_writer::Level::Info)?;
     }
     for text in &summary.warnings {
         let e = schema::SessionEvent {
@@ -562,7 +564,7 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
             label: FUSION_WARNING_LABEL.into(),
             detail: text.clone(),
         };
-        w.write(derived::EVENTS, win.flex_w.1, &e)?;
+        sink.event(&mut w, win.flex_w.1, &e, derived_writer::Level::Warning)?;
     }
 
     let mut run = Run {
@@ -580,12 +582,12 @@ pub fn fuse_file(input: &Path, output: &Path, opts: &FuseOptions) -> Result<Fuse
     };
     let last_health = run.fuser.finish(&mut run.outputs)?;
     run.emit()?;
-    run.fuser.write_events(run.w)?;
+    run.fuser.write_events(run.w, run.sink)?;
     summary.frames = run.frames;
     summary.copied = copied;
     summary.replaced = replaced;
     summary.realignments = fuser.realignments;
-    sink.flush(&mut w)?;
+    sink.finish(&mut w)?;
     if let Some(h) = last_health {
         sink.health(&mut w, &h)?;
     }
@@ -713,7 +715,7 @@ impl Run<'_> {
             self.w.copy_chunk(c)?;
         }
         self.emit()?;
-        self.fuser.write_events(self.w)
+        self.fuser.write_events(self.w, self.sink)
     }
 
     /// The general path (chunks out of time order): message by message, in log-time order.
@@ -723,7 +725,7 @@ impl Run<'_> {
         let mut pending: Vec<Frame> = Vec::new();
         for m in reader.messages(&Filter::default())? {
             let m = m?;
-            if derived::ALL.contains(&m.channel.topic.as_str()) {
+            if derived::is_derived(&m.channel.topic) {
                 replaced += 1;
                 continue;
             }
@@ -739,7 +741,7 @@ impl Run<'_> {
                 self.push(to_sensor_frame(&f))?;
             }
             self.emit()?;
-            self.fuser.write_events(self.w)?;
+            self.fuser.write_events(self.w, self.sink)?;
         }
         aligner.finish(&mut |f| pending.push(f));
         for f in pending.drain(..) {

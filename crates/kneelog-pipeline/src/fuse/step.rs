@@ -12,7 +12,7 @@ use kneelog_mcap::SessionWriter;
 use kneelog_schema as schema;
 use nalgebra::{Matrix3, Vector3};
 
-use crate::{Context, Result, derived};
+use crate::{Context, Result};
 
 /// The slip watch of the kneelog method: detector, realigner and the windows of one push.
 pub(super) struct SlipWatch {
@@ -105,9 +105,13 @@ impl Step {
     }
 
     /// Writes the re-alignment marks not yet written.
-    pub fn write_events<W: std::io::Write>(&mut self, w: &mut SessionWriter<W>) -> Result<()> {
+    pub fn write_events<W: std::io::Write>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+        sink: &mut super::DerivedWriter,
+    ) -> Result<()> {
         for (t, e) in self.events.drain(..) {
-            w.write(derived::EVENTS, t, &e)?;
+            sink.event(w, t, &e, super::derived_writer::Level::Warning)?;
         }
         Ok(())
     }

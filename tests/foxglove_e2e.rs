@@ -1,0 +1,419 @@
+//! The channels `kneelog fuse` writes for Foxglove and Rerun (docs/format.md, "Channels for
+//! Foxglove and Rerun"): their embedded schemas against Foxglove's published JSON schemas
+//! (tests/data/foxglove-jsonschema, MIT, from foxglove-sdk), every message against the
+//! schema's constraints, the transforms as one connected, moving tree per frame time, the
+//! JointStates against `/fusion/theta_hy`, and Rerun's own importer (`rerun mcap convert`,
+//! no kneelog) turning them into transforms, scalar series, points and a text log.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use kneelog_mcap::{Filter, SessionReader, meta, topics};
+use kneelog_schema::{FrameTransforms, KneeAngle};
+use kneelog_tests::{kneelog_ok, repo_root};
+use prost::Message;
+use prost_reflect::{DescriptorPool, DynamicMessage, Kind, MessageDescriptor, Value as PValue};
+use serde_json::Value;
+
+/// A fused 45 s sample with reference IMUs, in a fresh directory.
+fn fused_sample(dir: &Path) -> PathBuf {
+    let out = dir.join("s.fused.mcap");
+    let raw = repo_root().join("samples/S1-45s.raw.mcap");
+    kneelog_ok(&[
+        "fuse",
+        raw.to_str().expect("utf-8"),
+        "-o",
+        out.to_str().expect("utf-8"),
+    ]);
+    out
+}
+
+fn json_schema(name: &str) -> Value {
+    let p = repo_root().join(format!("tests/data/foxglove-jsonschema/{name}.json"));
+    serde_json::from_str(&std::fs::read_to_string(&p).expect("vendored schema")).expect("json")
+}
+
+/// Every message of `topic` with the descriptor of its embedded schema.
+fn messages(path: &Path, topic: &str) -> (MessageDescriptor, Vec<(u64, Vec<u8>)>) {
+    let r = SessionReader::open(path).expect("open");
+    let ch = r.channel(topic).unwrap_or_else(|| panic!("no {topic}"));
+    assert_eq!(ch.message_encoding, "protobuf", "{topic}");
+    let pool = DescriptorPool::decode(&ch.schema_data[..]).expect("descriptor set");
+    let desc = pool
+        .get_message_by_name(&ch.schema_name)
+        .unwrap_or_else(|| panic!("{topic}: {} not in its schema", ch.schema_name));
+    let msgs = r
+        .messages(&Filter::topics([topic]))
+        .expect("read")
+        .map(|m| {
+            let m = m.expect("message");
+            (m.log_time_ns, m.data.to_vec())
+        })
+        .collect();
+    (desc, msgs)
+}
+
+/// The descriptor has exactly the fields of the JSON schema, of matching kinds.
+fn same_fields(desc: &MessageDescriptor, schema: &Value, at: &str) {
+    let props = schema["properties"].as_object().expect("properties");
+    let fields: BTreeSet<String> = desc.fields().map(|f| f.name().to_string()).collect();
+    let names: BTreeSet<String> = props.keys().cloned().collect();
+    assert_eq!(fields, names, "{at}: fields differ from Foxglove's schema");
+    for (name, prop) in props {
+        let f = desc.get_field_by_name(name).expect("field");
+        let at = format!("{at}.{name}");
+        let item = if prop["type"] == "array" {
+            assert!(f.is_list(), "{at}: Foxglove has an array");
+            &prop["items"]
+        } else {
+            assert!(!f.is_list(), "{at}: Foxglove has no array");
+            prop
+        };
+        same_kind(&f.kind(), item, &at);
+    }
+}
+
+fn same_kind(kind: &Kind, prop: &Value, at: &str) {
+    if prop.get("oneOf").is_some() {
+        let Kind::Enum(e) = kind else {
+            panic!("{at}: Foxglove has an enum, kneelog {kind:?}")
+        };
+        let ours: BTreeSet<i64> = e.values().map(|v| i64::from(v.number())).collect();
+        let theirs: BTreeSet<i64> = prop["oneOf"]
+            .as_array()
+            .expect("oneOf")
+            .iter()
+            .map(|v| v["const"].as_i64().expect("const"))
+            .collect();
+        assert_eq!(ours, theirs, "{at}: enum values");
+        return;
+    }
+    match (prop["type"].as_str().expect("type"), kind) {
+        ("number", Kind::Double | Kind::Float) | ("boolean", Kind::Bool) => {}
+        ("integer", Kind::Int32 | Kind::Uint32 | Kind::Fixed32 | Kind::Int64 | Kind::Uint64) => {}
+        ("string", Kind::String) => {}
+        ("string", Kind::Bytes) => assert_eq!(prop["contentEncoding"], "base64", "{at}"),
+        ("object", Kind::Message(m)) => match prop["title"].as_str() {
+            Some("time") => assert_eq!(m.full_name(), "google.protobuf.Timestamp", "{at}"),
+            Some("duration") => assert_eq!(m.full_name(), "google.protobuf.Duration", "{at}"),
+            Some(title) => {
+                assert_eq!(m.full_name(), title, "{at}");
+                same_fields(m, prop, at);
+            }
+            None => panic!("{at}: untitled object"),
+        },
+        (t, k) => panic!("{at}: Foxglove has {t}, kneelog {k:?}"),
+    }
+}
+
+/// A decoded message meets the schema's constraints: times in range, numbers finite (JSON,
+/// which Foxglove's panels use, has no NaN), minimums and enum values respected.
+fn valid_value(v: &PValue, prop: &Value, at: &str) {
+    match v {
+        PValue::List(items) => items
+            .iter()
+            .for_each(|i| valid_value(i, &prop["items"], at)),
+        PValue::Message(m) => match prop["title"].as_str() {
+            Some("time") | Some("duration") => {
+                let get = |n: &str| m.get_field_by_name(n).expect("field").as_i64();
+                let (s, ns) = (get("seconds").expect("i64"), i64::from(get_i32(m, "nanos")));
+                assert!(
+                    s >= 0 && (0..1_000_000_000).contains(&ns),
+                    "{at}: {s} s {ns} ns"
+                );
+            }
+            _ => valid_message(m, prop, at),
+        },
+        PValue::F64(x) => assert!(x.is_finite(), "{at}: {x}"),
+        PValue::F32(x) => assert!(x.is_finite(), "{at}: {x}"),
+        PValue::EnumNumber(n) => {
+            let ok = prop["oneOf"]
+                .as_array()
+                .expect("enum")
+                .iter()
+                .any(|c| c["const"].as_i64() == Some(i64::from(*n)));
+            assert!(ok, "{at}: enum value {n}");
+        }
+        PValue::U32(n) => {
+            let min = prop["minimum"].as_u64().unwrap_or(0);
+            assert!(u64::from(*n) >= min, "{at}");
+        }
+        _ => {}
+    }
+}
+
+fn get_i32(m: &DynamicMessage, n: &str) -> i32 {
+    m.get_field_by_name(n)
+        .expect("field")
+        .as_i32()
+        .expect("i32")
+}
+
+fn valid_message(m: &DynamicMessage, schema: &Value, at: &str) {
+    for (f, v) in m.fields() {
+        valid_value(
+            v,
+            &schema["properties"][f.name()],
+            &format!("{at}.{}", f.name()),
+        );
+    }
+}
+
+/// Checks a topic's schema and every message against Foxglove's JSON schema `name`.
+fn check_against_foxglove(path: &Path, topic: &str, name: &str) -> usize {
+    let schema = json_schema(name);
+    let (desc, msgs) = messages(path, topic);
+    assert_eq!(desc.full_name(), schema["title"].as_str().expect("title"));
+    same_fields(&desc, &schema, name);
+    for (t, data) in &msgs {
+        let m = DynamicMessage::decode(desc.clone(), &data[..]).expect("decodes");
+        valid_message(&m, &schema, &format!("{topic}@{t}"));
+    }
+    msgs.len()
+}
+
+#[test]
+fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let fused = fused_sample(dir.path());
+    let frames = check_against_foxglove(&fused, topics::FUSION_TF, "FrameTransforms");
+    assert!(check_against_foxglove(&fused, topics::FUSION_LOG, "Log") >= 4);
+    assert_eq!(
+        check_against_foxglove(&fused, topics::FUSION_SCENE, "SceneUpdate"),
+        1
+    );
+    for seg in ["thigh", "shank", "reference_thigh", "reference_shank"] {
+        let topic = format!("{}{seg}", topics::FUSION_MODEL_PREFIX);
+        assert_eq!(check_against_foxglove(&fused, &topic, "PointCloud"), 1);
+    }
+
+    // Lengths from the session record.
+    let r = SessionReader::open(&fused).expect("open");
+    let session = r
+        .metadata_record(meta::SESSION)
+        .expect("meta")
+        .expect("session");
+    let len = |k: &str| session[k].parse::<f64>().expect("number");
+    let (thigh_m, shank_m) = (
+        len(meta::session::THIGH_LENGTH_M),
+        len(meta::session::SHANK_LENGTH_M),
+    );
+
+    let theta_hy: BTreeMap<u64, f64> = messages(&fused, topics::FUSION_THETA_HY)
+        .1
+        .iter()
+        .map(|(t, d)| (*t, KneeAngle::decode(&d[..]).expect("angle")))
+        .filter(|(_, a)| a.valid)
+        .map(|(t, a)| (t, a.degrees))
+        .collect();
+    assert_eq!(
+        frames,
+        theta_hy.len(),
+        "one transform message per fused angle"
+    );
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (t, data) in messages(&fused, topics::FUSION_TF).1 {
+        let tf = FrameTransforms::decode(&data[..]).expect("decodes");
+        // One tree: every frame has one parent, every frame reaches `world`.
+        let mut parent = BTreeMap::new();
+        for x in &tf.transforms {
+            assert!(
+                parent
+                    .insert(x.child_frame_id.clone(), x.parent_frame_id.clone())
+                    .is_none(),
+                "{t}: two parents for {}",
+                x.child_frame_id
+            );
+            let q = x.rotation.expect("rotation");
+            let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+            assert!((n - 1.0).abs() < 1e-9, "{t}: |q| = {n}");
+            assert_eq!(x.timestamp, Some(kneelog_schema::timestamp_from_ns(t)));
+        }
+        assert_eq!(parent.len(), 6, "{t}: fused and reference chains");
+        for child in parent.keys() {
+            let mut f = child.as_str();
+            for _ in 0..=parent.len() {
+                match parent.get(f) {
+                    Some(p) => f = p,
+                    None => break,
+                }
+            }
+            assert_eq!(f, "world", "{t}: {child} does not reach world");
+        }
+        let by_child = |c: &str| {
+            tf.transforms
+                .iter()
+                .find(|x| x.child_frame_id == c)
+                .unwrap_or_else(|| panic!("{t}: no {c}"))
+        };
+        let knee = by_child("knee").translation.expect("translation");
+        assert!((knee.x + thigh_m).abs() < 1e-12, "{t}: thigh length");
+        let hip = by_child("thigh").translation.expect("translation");
+        assert!((hip.z - thigh_m - shank_m).abs() < 1e-12, "{t}: hip height");
+        // The knee's rotation is the fused angle about z.
+        let r = by_child("shank").rotation.expect("rotation");
+        let angle = 2.0 * r.z.atan2(r.w).to_degrees();
+        let want = theta_hy[&t];
+        assert!(
+            (angle - want).abs() < 1e-6,
+            "{t}: knee {angle} vs theta_hy {want}"
+        );
+        lo = lo.min(angle);
+        hi = hi.max(angle);
+    }
+    assert!(hi - lo > 30.0, "the leg moves: knee from {lo} to {hi} deg");
+}
+
+/// Decodes a CDR `sensor_msgs/msg/JointState`: (stamp ns, names, positions).
+fn joint_state(d: &[u8]) -> (u64, Vec<String>, Vec<f64>) {
+    let mut at = 4;
+    let u32_ = |at: &mut usize| {
+        *at += (4 - (*at - 4) % 4) % 4;
+        let v = u32::from_le_bytes(d[*at..*at + 4].try_into().expect("4"));
+        *at += 4;
+        v
+    };
+    let string = |at: &mut usize| {
+        let n = u32_(at) as usize;
+        let s = String::from_utf8(d[*at..*at + n - 1].to_vec()).expect("utf-8");
+        *at += n;
+        s
+    };
+    assert_eq!(&d[..4], &[0, 1, 0, 0], "CDR little endian");
+    let t = u64::from(u32_(&mut at)) * 1_000_000_000 + u64::from(u32_(&mut at));
+    string(&mut at);
+    let names = (0..u32_(&mut at)).map(|_| string(&mut at)).collect();
+    let n = u32_(&mut at) as usize;
+    at += (8 - (at - 4) % 8) % 8;
+    let pos = (0..n)
+        .map(|i| f64::from_le_bytes(d[at + 8 * i..at + 8 * i + 8].try_into().expect("8")))
+        .collect();
+    (t, names, pos)
+}
+
+#[test]
+fn every_derived_angle_is_one_plottable_series_per_frame() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let fused = fused_sample(dir.path());
+    let r = SessionReader::open(&fused).expect("open");
+    let ch = r.channel(topics::FUSION_ANGLES).expect("angles");
+    assert_eq!(
+        (ch.message_encoding.as_str(), ch.schema_encoding.as_str()),
+        ("cdr", "ros2msg")
+    );
+    assert_eq!(ch.schema_name, topics::JOINT_STATE_SCHEMA);
+    let hy: Vec<(u64, KneeAngle)> = messages(&fused, topics::FUSION_THETA_HY)
+        .1
+        .iter()
+        .map(|(t, d)| (*t, KneeAngle::decode(&d[..]).expect("angle")))
+        .collect();
+    let angles: Vec<_> = r
+        .messages(&Filter::topics([topics::FUSION_ANGLES]))
+        .expect("read")
+        .map(|m| {
+            let m = m.expect("message");
+            (m.log_time_ns, joint_state(&m.data))
+        })
+        .collect();
+    assert_eq!(angles.len(), hy.len(), "one JointState per frame");
+    for ((t, (stamp, names, pos)), (t_hy, a)) in angles.iter().zip(&hy) {
+        assert_eq!((t, stamp), (t_hy, t_hy));
+        assert_eq!(names[0], "theta_hy_deg");
+        assert_eq!(names.len(), 5);
+        if a.valid {
+            assert_eq!(pos[0], a.degrees, "{t}");
+        }
+    }
+    let reference = angles
+        .iter()
+        .filter(|(_, (_, _, p))| p[3].is_finite())
+        .count();
+    assert!(
+        reference * 10 > angles.len() * 9,
+        "theta_r is in the sample"
+    );
+    let filter: Vec<_> = r
+        .messages(&Filter::topics([topics::FUSION_FILTER]))
+        .expect("read")
+        .map(|m| joint_state(&m.expect("message").data))
+        .collect();
+    assert_eq!(filter.len(), hy.len());
+    assert_eq!(
+        filter[0].1,
+        ["c1_deg_per_ohm", "c2_deg", "nis", "acc_weight"]
+    );
+    assert!(
+        filter
+            .iter()
+            .any(|(_, _, p)| p[2].is_finite() && p[2] > 0.0),
+        "NIS"
+    );
+}
+
+fn rerun_cli() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("KNEELOG_RERUN_CLI") {
+        return Some(PathBuf::from(p));
+    }
+    let venv = repo_root().join("tests/.venv-rerun/bin/rerun");
+    venv.is_file().then_some(venv)
+}
+
+fn rerun(cli: &Path, args: &[&std::ffi::OsStr]) -> String {
+    let o = Command::new(cli)
+        .args(args)
+        .env("RERUN_ANALYTICS", "0")
+        .output()
+        .expect("spawn rerun");
+    assert!(
+        o.status.success(),
+        "rerun {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn rerun_imports_the_fused_session_as_transforms_series_points_and_a_log() {
+    let Some(cli) = rerun_cli() else {
+        println!("note: no `rerun` CLI (pip install rerun-sdk==0.36.3): skipped");
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tmp");
+    let fused = fused_sample(dir.path());
+    let rrd = dir.path().join("s.rrd");
+    rerun(
+        &cli,
+        &[
+            "mcap".as_ref(),
+            "convert".as_ref(),
+            fused.as_os_str(),
+            "-o".as_ref(),
+            rrd.as_os_str(),
+        ],
+    );
+    let printed = rerun(&cli, &["rrd".as_ref(), "print".as_ref(), rrd.as_os_str()]);
+    rerun_expectations(&printed);
+}
+
+/// What `rerun rrd print` must list for the fused sample: a non-empty 3D scene, plots and log.
+fn rerun_expectations(printed: &str) {
+    let has = |entity: &str, component: &str| {
+        printed
+            .lines()
+            .any(|l| l.contains(entity) && l.contains(component))
+    };
+    for (entity, component) in [
+        ("/fusion/tf", "Transform3D"),
+        ("/fusion/angles/position", "Scalars"),
+        ("/fusion/filter/position", "Scalars"),
+        ("/fusion/log", "TextLog"),
+        ("/fusion/model/shank", "Points3D"),
+        ("/fusion/model/thigh", "Points3D"),
+    ] {
+        assert!(
+            has(entity, component),
+            "no {component} on {entity}:\n{printed}"
+        );
+    }
+}
