@@ -213,6 +213,7 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
         "one transform message per fused angle"
     );
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut with_reference = 0;
     for (t, data) in messages(&fused, topics::FUSION_TF).1 {
         let tf = FrameTransforms::decode(&data[..]).expect("decodes");
         // One tree: every frame has one parent, every frame reaches `world`.
@@ -230,7 +231,13 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
             assert!((n - 1.0).abs() < 1e-9, "{t}: |q| = {n}");
             assert_eq!(x.timestamp, Some(kneelog_schema::timestamp_from_ns(t)));
         }
-        assert_eq!(parent.len(), 6, "{t}: fused and reference chains");
+        // The reference chain is there wherever theta_r is (nearly every frame here).
+        assert!(
+            matches!(parent.len(), 3 | 6),
+            "{t}: {} frames",
+            parent.len()
+        );
+        with_reference += usize::from(parent.len() == 6);
         for child in parent.keys() {
             let mut f = child.as_str();
             for _ in 0..=parent.len() {
@@ -263,6 +270,10 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
         hi = hi.max(angle);
     }
     assert!(hi - lo > 30.0, "the leg moves: knee from {lo} to {hi} deg");
+    assert!(
+        with_reference * 10 > frames * 9,
+        "reference leg in {with_reference} of {frames}"
+    );
 }
 
 /// Decodes a CDR `sensor_msgs/msg/JointState`: (stamp ns, names, positions).
