@@ -6,6 +6,7 @@ mod conformance;
 mod damage;
 mod demo_e2e;
 mod export_e2e;
+mod foxglove_e2e;
 mod fuse_batch;
 mod fuse_e2e;
 mod gait_e2e;

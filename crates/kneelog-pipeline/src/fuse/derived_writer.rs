@@ -10,7 +10,9 @@ use kneelog_schema as schema;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 
 use crate::hemisphere::Hemisphere;
+use super::foxglove::{ToolChannels, event_log};
 use crate::{Result, derived};
+pub use kneelog_schema::foxglove::log::Level;
 
 /// Orientation of the thigh segment in the world: from the reference IMU when present,
 /// otherwise its inclination from the aligned thigh accelerometer (sagittal plane).
@@ -60,17 +62,33 @@ pub(super) struct DerivedWriter {
     last_frame_ns: Option<u64>,
     /// The sign of the written thigh quaternions (one hemisphere over the session).
     thigh_q: Hemisphere,
+    /// The channels other tools draw (transforms, JointStates, log, model).
+    tools: ToolChannels,
 }
 
 impl DerivedWriter {
     /// A writer with no block pending; `s_thigh` is the reference thigh alignment, if any.
-    pub fn new(s_thigh: Option<Matrix3<f64>>) -> Self {
+    pub fn new(s_thigh: Option<Matrix3<f64>>, tools: ToolChannels) -> Self {
         Self {
             s_thigh,
             block: schema::FusedFrames::default(),
             last_frame_ns: None,
             thigh_q: Hemisphere::default(),
+            tools,
         }
+    }
+
+    /// Writes a mark of the fusion's own on `/fusion/events` and as a `/fusion/log` line.
+    pub fn event<W: std::io::Write>(
+        &mut self,
+        w: &mut SessionWriter<W>,
+        t_ns: u64,
+        e: &schema::SessionEvent,
+        level: Level,
+    ) -> Result<()> {
+        w.write(derived::EVENTS, t_ns, e)?;
+        w.write(derived::LOG, t_ns, &event_log(e, "fusion", level))?;
+        Ok(())
     }
 
     /// Writes the `/fusion/alignment` message of the alignment the filter starts from, with
@@ -181,10 +199,17 @@ impl DerivedWriter {
             row.thigh_q = self.thigh_q.keep(quaternion(&thigh));
         }
         self.block.push(&row);
+        self.tools.frame(w, &row)?;
         if let Some(h) = &out.health {
             self.health(w, h)?;
         }
         Ok(())
+    }
+
+    /// Writes the pending `/fusion/frames` block and the `/fusion/log` lines left.
+    pub fn finish<W: std::io::Write>(&mut self, w: &mut SessionWriter<W>) -> Result<()> {
+        self.flush(w)?;
+        self.tools.finish(w)
     }
 
     /// Writes the pending `/fusion/frames` block, if any.
