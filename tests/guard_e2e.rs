@@ -223,3 +223,45 @@ fn a_wrong_alignment_about_the_knee_axis_is_caught_by_the_prior_check() {
         "without the prior check: worst hy - g {worst:.2}"
     );
 }
+
+#[test]
+fn a_slip_latch_after_the_prior_check_keeps_the_nominal_calibration() {
+    // A TUG starting seated, aligned on the wrong windows: consistent while seated, the
+    // alignment pulls the calibration off; the prior check returns it to the nominal one,
+    // and a later latch of the slip watch must not restore the pulled state of the seated
+    // still window.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let raw = dir.path().join("tug.raw.mcap");
+    let out = dir.path().join("tug.fused.mcap");
+    kneelog_ok(&[
+        "record",
+        "sim",
+        "--protocol",
+        "tug",
+        "--placement",
+        "band",
+        "--no-calibration",
+        "--subject",
+        "3",
+        "-o",
+        p(&raw),
+    ]);
+    kneelog_ok(&[
+        "fuse",
+        p(&raw),
+        "-o",
+        p(&out),
+        "--static-window",
+        "60..61",
+        "--flexion-window",
+        "5..25",
+        "--force",
+    ]);
+    let t = trials_vs_truth(&out);
+    assert!(!t.is_empty());
+    for (name, hy, g) in &t {
+        // Measured: every trial within the goniometer + 0.1 (before: up to 10.7 deg worse,
+        // mean 9.77 vs 4.32).
+        assert!(*hy <= g + 0.1, "{name}: hy {hy:.2} vs g {g:.2}");
+    }
+}

@@ -407,8 +407,10 @@ impl ForwardFilter {
             StillVerdict::Consistent => self.good_x = Some(self.x),
             StillVerdict::Slipped { new: true } => {
                 // The updates since the last consistent still window have started to absorb
-                // the step into the calibration: undo them.
-                if let Some(x) = self.good_x {
+                // the step into the calibration: undo them. After a latched prior check the
+                // state is the nominal calibration and that window's state is no better: it
+                // holds the corrections the prior check rejected.
+                if let (Some(x), false) = (self.good_x, self.prior_check.latched()) {
                     self.x = x;
                 }
                 self.stats.slip_latched_ns = Some(t_ns);
