@@ -7,6 +7,7 @@
 pub mod alignment;
 pub mod baselines;
 pub mod consistency;
+pub mod day;
 pub mod detect;
 pub mod forward;
 pub mod frame;
