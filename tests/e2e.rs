@@ -4,6 +4,7 @@ mod bench_e2e;
 mod cli_e2e;
 mod conformance;
 mod damage;
+mod day_e2e;
 mod demo_e2e;
 mod fuse_batch;
 mod fuse_e2e;

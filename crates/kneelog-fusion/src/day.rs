@@ -23,6 +23,10 @@ pub const BAND_EDGES_DEG: [f64; 3] = [30.0, 60.0, 90.0];
 /// Thresholds a flexion cycle is counted above, degrees.
 pub const CYCLE_THRESHOLDS_DEG: [f64; 3] = [30.0, 60.0, 90.0];
 
+/// Shortest recorded time that gets a day page in the report and a day overview in the
+/// viewer, s (a trial session of minutes does not).
+pub const DAY_OVERVIEW_MIN_S: f64 = 1800.0;
+
 /// Settings of the summary (defaults in [`DayParams::default`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DayParams {
@@ -747,7 +751,11 @@ mod tests {
         assert!((h.recorded_s - 3600.0).abs() < 1e-6, "{}", h.recorded_s);
         // 30 % of the time in each of the first three bands, 10 % above 90 (to a sample).
         for (k, want) in [1080.0, 1080.0, 1080.0, 360.0].iter().enumerate() {
-            assert!((h.band_s[k] - want).abs() < 20.0, "band {k}: {:?}", h.band_s);
+            assert!(
+                (h.band_s[k] - want).abs() < 20.0,
+                "band {k}: {:?}",
+                h.band_s
+            );
         }
         assert_eq!(h.cycles_above, [180, 180, 180]);
         assert_eq!(h.peak_flexion_deg, Some(100.0));

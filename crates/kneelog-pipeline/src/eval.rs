@@ -160,6 +160,8 @@ pub struct SessionEval {
     pub warnings: Vec<String>,
     /// Gait cycles of the walking trials (docs/report.md, "Gait cycles").
     pub gait: Vec<crate::gait::GaitTrial>,
+    /// Daily-life summary of the whole session (docs/report.md, "Day").
+    pub day: Option<crate::day::Day>,
     /// Repairs the reader made to open the file (not part of the JSON: printed as warnings).
     #[serde(skip)]
     pub reader_notes: Vec<String>,
@@ -485,6 +487,7 @@ pub fn evaluate_session(path: &Path) -> Result<SessionEval> {
     }
     let whole = windows.len() == 1 && windows[0].0 == WHOLE_SESSION;
     let gait = crate::gait::gait_session(path, &windows, whole)?;
+    let day = crate::day::day_of_session(&reader)?;
     let mut sums = TrialSums::new(windows);
     join_rows(&reader, &mut sums)?;
     let trials = sums.trials(has(kneelog_mcap::topics::TRUTH_KNEE_ANGLE));
@@ -506,6 +509,7 @@ pub fn evaluate_session(path: &Path) -> Result<SessionEval> {
         quality,
         warnings,
         gait,
+        day,
         reader_notes: reader.notes().iter().map(|n| n.to_string()).collect(),
     })
 }

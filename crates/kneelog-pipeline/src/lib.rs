@@ -6,6 +6,7 @@
 pub mod batch;
 pub mod bench;
 pub mod cat;
+pub mod day;
 pub mod error;
 pub mod eval;
 pub mod export;

@@ -78,7 +78,8 @@ pub fn blueprint(layout: Layout, window: Option<(i64, i64)>) -> Blueprint {
         .with_time_panel(time)
 }
 
-fn angles_view() -> TimeSeriesView {
+/// The knee-angle plot both the clinician and the day layouts open with.
+pub(crate) fn angles_view() -> TimeSeriesView {
     TimeSeriesView::new("Knee flexion (deg): fused, goniometer, accelerometers, reference")
         .with_origin("/angles")
         .with_contents([below("angles")])

@@ -10,6 +10,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))] // tests may unwrap
 
 pub mod blueprint;
+pub mod day;
 pub mod live;
 mod load;
 pub mod log;
@@ -20,6 +21,7 @@ pub mod synth;
 use std::path::{Path, PathBuf};
 
 pub use blueprint::Layout;
+pub use day::DayOverview;
 pub use live::{LiveOptions, LiveSummary, LiveViewer};
 pub use load::{LoadOptions, load_session};
 pub use log::{LogOptions, LogSummary, log_session};
@@ -120,6 +122,8 @@ pub struct ViewOptions {
     pub to_s: Option<f64>,
     /// Logging knobs (decimation limits, arrow scale).
     pub log: LogOptions,
+    /// The daily-life summary to show as the day overview (clinician layout only).
+    pub day: Option<DayOverview>,
 }
 
 /// The `rerun` executable in `path_var` (a `PATH` value: the caller reads the environment),
@@ -200,11 +204,19 @@ pub fn view_file(path: &Path, sink: &Sink, opts: &ViewOptions) -> Result<LogSumm
         sink,
         "kneelog",
         &name,
-        blueprint::blueprint(opts.layout, window),
+        match (&opts.day, opts.layout) {
+            (Some(_), Layout::Clinician) => day::day_blueprint(window),
+            _ => blueprint::blueprint(opts.layout, window),
+        },
     )?;
     let mut log_opts = opts.log.clone();
     log_opts.window = window;
-    let summary = log_session(&rec, &data, &log_opts)?;
+    let mut summary = log_session(&rec, &data, &log_opts)?;
+    if let Some(d) = &opts.day {
+        for p in day::log_day(&rec, d, data.origin_ns)? {
+            summary.add_static(p);
+        }
+    }
     rec.flush_blocking()
         .map_err(|e| ViewError::Rerun(e.to_string()))?;
     Ok(summary)

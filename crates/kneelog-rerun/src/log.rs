@@ -212,7 +212,7 @@ impl LogSummary {
         self.total_rows += rows;
     }
 
-    fn add_static(&mut self, path: &str) {
+    pub(crate) fn add_static(&mut self, path: &str) {
         self.static_entities.insert(path.to_owned());
     }
 }

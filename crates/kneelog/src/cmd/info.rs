@@ -30,7 +30,18 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         for w in &info.warnings {
             crate::ui::warning!("{}: {w}", args.file.display());
         }
-        println!("{}", serde_json::to_string(&info)?);
+        let mut json = serde_json::to_value(&info)?;
+        // A fused session also gets its daily-life summary (one more pass over the file).
+        match kneelog_pipeline::day::day_of_session(&reader) {
+            Ok(Some(day)) => {
+                if let Some(o) = json.as_object_mut() {
+                    o.insert("day".to_string(), serde_json::to_value(day)?);
+                }
+            }
+            Ok(None) => {}
+            Err(e) => crate::ui::warning!("{}: no day summary: {e}", args.file.display()),
+        }
+        println!("{}", serde_json::to_string(&json)?);
     } else {
         print!("{}", render(&args.file, &info));
     }

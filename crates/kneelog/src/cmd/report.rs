@@ -5,6 +5,7 @@
 //! them. Plots are inline SVG drawn with `plotters`; the page loads nothing else. Same file
 //! in, same bytes out: nothing depends on the clock or on map order.
 
+mod day;
 mod gait;
 
 use std::fmt::Write as _;
@@ -251,6 +252,7 @@ pub fn render(path: &Path, args: &Args) -> anyhow::Result<String> {
     h.push_str("</section>\n");
     if let Some(e) = &data.eval {
         gait::gait_section(&mut h, &e.gait)?;
+        day::day_section(&mut h, e.day.as_ref())?;
     }
     let _ = writeln!(
         h,

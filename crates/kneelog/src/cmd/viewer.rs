@@ -36,11 +36,20 @@ pub fn view(args: Args) -> anyhow::Result<ExitCode> {
             format!("no `rerun` viewer on PATH: {INSTALL_HINT}"),
         ));
     };
+    // A long fused session opens with its day overview (a second pass over the file).
+    let day = kneelog_pipeline::day::day_of_file(&args.file)
+        .map_err(|e| anyhow::anyhow!("{}: day summary: {e}", args.file.display()))?
+        .filter(|d| d.summary.totals.recorded_s >= kneelog_fusion::day::DAY_OVERVIEW_MIN_S)
+        .map(|d| kneelog_rerun::DayOverview {
+            start_ns: d.start_ns,
+            summary: d.summary,
+        });
     let opts = ViewOptions {
         layout,
         trial: args.trial,
         from_s: args.from,
         to_s: args.to,
+        day,
         ..ViewOptions::default()
     };
     match kneelog_rerun::view_file(&args.file, &sink, &opts) {
