@@ -58,6 +58,15 @@ pub fn day_section(h: &mut String, day: Option<&Day>) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Axis labels at whole hours only (plotters also puts ticks between them).
+fn hour_label(x: &f64) -> String {
+    if (x - x.round()).abs() < 1e-6 {
+        format!("{x:.0}")
+    } else {
+        String::new()
+    }
+}
+
 fn svg_of(svg: String) -> String {
     match svg.find("<svg") {
         Some(i) => svg[i..].to_string(),
@@ -81,7 +90,7 @@ fn steps_svg(hours: &[HourSummary]) -> anyhow::Result<String> {
         chart
             .configure_mesh()
             .x_desc("Hour of the session")
-            .x_label_formatter(&|x| format!("{x:.0}"))
+            .x_label_formatter(&hour_label)
             .y_label_formatter(&|y| format!("{y:.0}"))
             .label_style(("sans-serif", 13))
             .axis_desc_style(("sans-serif", 14))
@@ -112,7 +121,7 @@ fn bands_svg(hours: &[HourSummary]) -> anyhow::Result<String> {
             .configure_mesh()
             .x_desc("Hour of the session")
             .y_desc("Minutes")
-            .x_label_formatter(&|x| format!("{x:.0}"))
+            .x_label_formatter(&hour_label)
             .y_label_formatter(&|y| format!("{y:.0}"))
             .label_style(("sans-serif", 13))
             .axis_desc_style(("sans-serif", 14))
@@ -166,7 +175,7 @@ fn timeline_svg(day: &Day) -> anyhow::Result<String> {
             .disable_y_mesh()
             .disable_y_axis()
             .x_desc("Hour of the session")
-            .x_label_formatter(&|x| format!("{x:.0}"))
+            .x_label_formatter(&hour_label)
             .label_style(("sans-serif", 13))
             .axis_desc_style(("sans-serif", 14))
             .light_line_style(RGBColor(238, 238, 238))
