@@ -241,7 +241,10 @@ fn day_summary_matches_a_direct_computation_and_the_truth() {
                 band[h]
             );
         }
-        assert_eq!(f(&j["peak_flexion_deg"]), peak[h], "hour {h}");
+        assert!(
+            (f(&j["peak_flexion_deg"]) - peak[h]).abs() < 1e-9,
+            "hour {h}"
+        );
         let c: Vec<u64> = (0..3)
             .map(|k| j["cycles_above"][k].as_u64().expect("u64"))
             .collect();
@@ -253,7 +256,8 @@ fn day_summary_matches_a_direct_computation_and_the_truth() {
     let jb = day["bouts"].as_array().expect("bouts");
     assert_eq!(jb.len(), bouts.len());
     for (a, b) in jb.iter().zip(&bouts) {
-        assert_eq!(f(&a["end_s"]), *b.last().expect("peak"));
+        // JSON keeps the shortest decimal that parses back, not always the same last bit.
+        assert!((f(&a["end_s"]) - b.last().expect("peak")).abs() < 1e-9);
         assert_eq!(a["steps"].as_u64(), Some(2 * b.len() as u64));
     }
     let jt: Vec<(f64, bool)> = day["transitions"]
@@ -262,7 +266,10 @@ fn day_summary_matches_a_direct_computation_and_the_truth() {
         .iter()
         .map(|t| (f(&t["t_s"]), t["kind"] == "stand_to_sit"))
         .collect();
-    assert_eq!(jt, transitions);
+    assert_eq!(jt.len(), transitions.len());
+    for (a, b) in jt.iter().zip(&transitions) {
+        assert!((a.0 - b.0).abs() < 1e-9 && a.1 == b.1, "{a:?} vs {b:?}");
+    }
 
     // Against the simulator's truth.
     let sim = Simulator::new(SimConfig {
