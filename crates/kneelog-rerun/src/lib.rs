@@ -208,7 +208,9 @@ pub fn view_file(path: &Path, sink: &Sink, opts: &ViewOptions) -> Result<LogSumm
         &name,
         match (&opts.day, opts.layout) {
             (Some(_), Layout::Clinician) => day::day_blueprint(window),
-            _ => blueprint::blueprint_with_gait(opts.layout, window, !gait::cycles(&data).is_empty()),
+            _ => {
+                blueprint::blueprint_with_gait(opts.layout, window, !gait::cycles(&data).is_empty())
+            }
         },
     )?;
     let mut log_opts = opts.log.clone();

@@ -9,8 +9,8 @@ use kneelog_mcap::SessionWriter;
 use kneelog_schema as schema;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 
-use crate::hemisphere::Hemisphere;
 use super::foxglove::{ToolChannels, event_log};
+use crate::hemisphere::Hemisphere;
 use crate::{Result, derived};
 pub use kneelog_schema::foxglove::log::Level;
 
