@@ -432,3 +432,27 @@ fn record_import_reports_json_and_record_udp_refuses_standard_output() {
     assert!(String::from_utf8_lossy(&r.stderr).contains("standard output"));
     assert!(!d.join("-").exists());
 }
+
+#[test]
+fn a_reader_that_closes_the_pipe_early_is_not_a_failure() {
+    // The read end is closed before the command writes (it first reads and evaluates the
+    // session), so its first write to stdout meets a closed pipe: `kneelog eval --json | head`.
+    let sample = repo_root().join("samples/S1-45s.fused.mcap");
+    for args in [
+        vec!["eval", s(&sample), "--json"],
+        vec!["eval", s(&sample)],
+        vec!["info", s(&sample), "--json"],
+    ] {
+        let mut child = Command::new(kneelog_bin())
+            .args(&args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("spawn kneelog");
+        drop(child.stdout.take());
+        let out = child.wait_with_output().expect("wait");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+        assert!(out.status.success(), "{args:?}: {:?} {err}", out.status);
+    }
+}

@@ -11,7 +11,7 @@ use std::process::Command;
 
 use kneelog_mcap::{Filter, SessionReader, meta, topics};
 use kneelog_schema::{FrameTransforms, KneeAngle};
-use kneelog_tests::{kneelog_ok, repo_root};
+use kneelog_tests::{kneelog_ok, repo_root, rerun_cli};
 use prost::Message;
 use prost_reflect::{DescriptorPool, DynamicMessage, Kind, MessageDescriptor, Value as PValue};
 use serde_json::Value;
@@ -362,14 +362,6 @@ fn every_derived_angle_is_one_plottable_series_per_frame() {
     );
 }
 
-fn rerun_cli() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("KNEELOG_RERUN_CLI") {
-        return Some(PathBuf::from(p));
-    }
-    let venv = repo_root().join("tests/.venv-rerun/bin/rerun");
-    venv.is_file().then_some(venv)
-}
-
 fn rerun(cli: &Path, args: &[&std::ffi::OsStr]) -> String {
     let o = Command::new(cli)
         .args(args)
@@ -427,4 +419,71 @@ fn rerun_expectations(printed: &str) {
             "no {component} on {entity}:\n{printed}"
         );
     }
+}
+
+/// Something the screenshot test needs, absent: a skip on a developer's machine, a failure
+/// in CI (`.ci/run` installs all of it).
+fn missing(what: &str) {
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "{what} is missing, and CI must run the Rerun screenshot test (.ci/run installs it)"
+    );
+    println!("note: {what} is missing: the Rerun screenshot test is skipped");
+}
+
+#[test]
+fn rerun_opens_the_fused_sample_with_its_views_drawn() {
+    // The real viewer, headless (../shared/tools/rerun-screenshot.sh: Xvfb and Mesa's software
+    // Vulkan), on the committed fused sample as a user opens it: `rerun S1-45s.fused.mcap`,
+    // no kneelog and no blueprint. Before the tool channels, this opened with no view at all:
+    // an empty viewport, one flat colour.
+    let Some(cli) = rerun_cli() else {
+        return missing("the rerun CLI (pip install rerun-sdk==0.36.3)");
+    };
+    let script = repo_root().join("../shared/tools/rerun-screenshot.sh");
+    if !script.is_file() {
+        return missing("../shared/tools/rerun-screenshot.sh");
+    }
+    let has_xvfb = std::env::var_os("PATH")
+        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join("xvfb-run").is_file()));
+    if !has_xvfb {
+        return missing("xvfb-run (apt-get install xvfb xauth mesa-vulkan-drivers)");
+    }
+    let python = cli.with_file_name("python");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let shot = dir.path().join("rerun.png");
+    let bin = cli.parent().expect("bin dir").as_os_str().to_owned();
+    let path = std::env::join_paths(std::iter::once(PathBuf::from(&bin)).chain(
+        std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default()),
+    ))
+    .expect("PATH");
+    let o = Command::new("bash")
+        .arg(&script)
+        .arg(repo_root().join("samples/S1-45s.fused.mcap"))
+        .arg(&shot)
+        .arg("1400x900")
+        .env("PATH", path)
+        .output()
+        .expect("run rerun-screenshot.sh");
+    assert!(
+        o.status.success() && shot.is_file(),
+        "no screenshot: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let m = Command::new(&python)
+        .arg(repo_root().join("tests/python/check_viewer_shot.py"))
+        .arg(&shot)
+        .output()
+        .expect("run check_viewer_shot.py");
+    assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
+    let v: Value = serde_json::from_slice(&m.stdout).expect("json");
+    let drawn = v["drawn"].as_f64().expect("drawn");
+    let coloured = v["coloured"].as_f64().expect("coloured");
+    if let Some(keep) = std::env::var_os("KNEELOG_RERUN_SCREENSHOT") {
+        std::fs::copy(&shot, keep).expect("keep the screenshot");
+    }
+    // Measured: no view at all 0 and 0; with the tool channels 0.25 and 0.0075 (the views'
+    // frames, axes and titles; the angle lines, the leg's points, the log's rows).
+    assert!(drawn > 0.05, "the viewport is (nearly) empty: {v}");
+    assert!(coloured > 0.001, "the views hold no drawn data: {v}");
 }

@@ -78,13 +78,23 @@ fn fuse_is_byte_identical_and_refusing_replaces_derived_channels() {
         .map(|(t, _)| t)
         .collect::<Vec<_>>();
     // theta_hy per frame, the columnar frames, the alignment and the health windows (a
-    // session with its operator's windows has no /fusion/events).
+    // session with its operator's windows has no /fusion/events), and the channels other
+    // tools draw: JointState angles and filter, the log, the leg's transforms and model.
     assert_eq!(
         derived,
         [
             "/fusion/alignment",
+            "/fusion/angles",
+            "/fusion/filter",
             "/fusion/frames",
+            "/fusion/log",
             "/fusion/misalignment",
+            "/fusion/model/reference_shank",
+            "/fusion/model/reference_thigh",
+            "/fusion/model/shank",
+            "/fusion/model/thigh",
+            "/fusion/scene",
+            "/fusion/tf",
             "/fusion/theta_hy"
         ],
         "derived channels"

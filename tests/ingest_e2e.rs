@@ -245,7 +245,11 @@ fn record_udp_json_reports_what_was_recorded() {
     assert_eq!(j["duplicates"], 0);
     assert_eq!(j["gaps"], 0);
     let devices = j["devices"].as_object().expect("devices");
-    assert_eq!(devices.len(), 3, "goniometer and two IMUs");
+    assert_eq!(
+        devices.len(),
+        4,
+        "goniometer, two IMUs and the replayed /events"
+    );
     let written: u64 = devices
         .values()
         .map(|d| d["written"].as_u64().unwrap())

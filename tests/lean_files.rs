@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use kneelog_tests::{kneelog, kneelog_ok};
+use kneelog_tests::{kneelog, kneelog_ok, rerun_cli};
 use serde_json::Value;
 
 fn s(p: &Path) -> &str {
@@ -134,21 +134,6 @@ fn zstd_level_changes_the_bytes_not_the_messages() {
         s(&d.path().join("x.mcap")),
     ]);
     assert_eq!(bad.status.code(), Some(2));
-}
-
-fn rerun_cli() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("KNEELOG_RERUN_CLI") {
-        return Some(PathBuf::from(p));
-    }
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-rerun/bin/rerun");
-    if venv.is_file() {
-        return Some(venv);
-    }
-    std::env::var_os("PATH").and_then(|paths| {
-        std::env::split_paths(&paths)
-            .map(|d| d.join("rerun"))
-            .find(|p| p.is_file())
-    })
 }
 
 fn rerun_ok(cli: &Path, args: &[&str]) {

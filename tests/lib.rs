@@ -114,3 +114,20 @@ pub fn repo_root() -> PathBuf {
         .expect("repo root")
         .to_path_buf()
 }
+
+/// The `rerun` CLI of rerun-sdk 0.36.3 (tests/python/requirements-rerun.txt):
+/// `KNEELOG_RERUN_CLI`, else the checkout's tests/.venv-rerun, else `rerun` on PATH.
+pub fn rerun_cli() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("KNEELOG_RERUN_CLI") {
+        return Some(PathBuf::from(p));
+    }
+    let venv = repo_root().join("tests/.venv-rerun/bin/rerun");
+    if venv.is_file() {
+        return Some(venv);
+    }
+    std::env::var_os("PATH").and_then(|paths| {
+        std::env::split_paths(&paths)
+            .map(|d| d.join("rerun"))
+            .find(|p| p.is_file())
+    })
+}

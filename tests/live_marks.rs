@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use kneelog_ingest::recorder::{Recorder, RecorderOptions, SUMMARY_LABEL};
 use kneelog_ingest::udp::{self, LoopOptions, ReplayOptions};
 use kneelog_mcap::{Event, EventKind, SessionReader, SessionWriter, WriterOptions, labels, meta};
-use kneelog_tests::{kneelog_bin, kneelog_ok, repo_root};
+use kneelog_tests::{kneelog_bin, kneelog_ok, rerun_cli};
 
 fn sim_session(dir: &Path, seconds: u32) -> PathBuf {
     let p = dir.join("sim.mcap");
@@ -191,18 +191,6 @@ fn lines_on_standard_input_are_operator_marks() {
         .unwrap()
         .unwrap();
     assert_eq!(ingest["operator_marks"], "7");
-}
-
-fn rerun_cli() -> Option<PathBuf> {
-    let venv = repo_root().join("tests/.venv-rerun/bin/rerun");
-    if venv.is_file() {
-        return Some(venv);
-    }
-    std::env::var_os("PATH").and_then(|p| {
-        std::env::split_paths(&p)
-            .map(|d| d.join("rerun"))
-            .find(|p| p.is_file())
-    })
 }
 
 /// `(sensor time ns, value)` of every row of a scalar entity of an .rrd, from

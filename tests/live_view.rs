@@ -9,24 +9,12 @@
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use kneelog_mcap::{Filter, Sample, Segment, SessionReader};
-use kneelog_tests::{kneelog, kneelog_bin, kneelog_ok, repo_root};
-
-fn rerun_cli() -> Option<PathBuf> {
-    let venv = repo_root().join("tests/.venv-rerun/bin/rerun");
-    if venv.is_file() {
-        return Some(venv);
-    }
-    std::env::var_os("PATH").and_then(|p| {
-        std::env::split_paths(&p)
-            .map(|d| d.join("rerun"))
-            .find(|p| p.is_file())
-    })
-}
+use kneelog_tests::{kneelog, kneelog_bin, kneelog_ok, rerun_cli};
 
 /// Temporal rows per entity of an .rrd (`rerun rrd print`: one line per chunk), after
 /// `rerun rrd verify`; `None` without the CLI.

@@ -3,14 +3,14 @@
 //! installed (PATH or tests/.venv-rerun/bin/rerun), skipped with a note otherwise.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use kneelog_mcap::{SessionWriter, WriterOptions, topics};
 use kneelog_schema::{
     Acceleration, GoniometerSample, KneeAngle, SessionEvent, session_event, timestamp_from_ns,
 };
-use kneelog_tests::{kneelog, repo_root};
+use kneelog_tests::{kneelog, repo_root, rerun_cli};
 
 /// Writes a 20 s, 100 Hz session: flexions 0-60 deg, consistent accelerations, events, and
 /// (when `fused`) a /fusion/theta_hy channel.
@@ -102,18 +102,6 @@ fn view_available() -> bool {
         return false;
     }
     true
-}
-
-fn rerun_cli() -> Option<PathBuf> {
-    let venv = repo_root().join("tests/.venv-rerun/bin/rerun");
-    if venv.is_file() {
-        return Some(venv);
-    }
-    std::env::var_os("PATH").and_then(|p| {
-        std::env::split_paths(&p)
-            .map(|d| d.join("rerun"))
-            .find(|p| p.is_file())
-    })
 }
 
 fn verify(rrd: &Path) {

@@ -1226,8 +1226,9 @@ fn crc_range_bytes<S: ReadAt + ?Sized>(src: &S, start: u64, end: u64) -> Result<
     Ok(out)
 }
 
-/// The schema of `/events` and `/fusion/events`: marks, irregular by nature.
-const SESSION_EVENT_SCHEMA: &str = "kneelog.v1.SessionEvent";
+/// The schemas of marks, irregular by nature: `/events` and `/fusion/events`, and the same
+/// marks as Foxglove log lines (`/fusion/log`).
+const MARK_SCHEMAS: &[&str] = &["kneelog.v1.SessionEvent", "foxglove.Log"];
 
 /// Whether the non-finite values of `m` are kneelog's documented "absent" marker
 /// (docs/format.md): the columns of `FusedFrames`, the figures of `Alignment` (no reference
@@ -1275,7 +1276,7 @@ fn finish_meaning(d: &mut Doc) -> Vec<ChannelHealth> {
         }
         // Event marks come when something happens, not at a rate: long intervals are normal,
         // and so is a trial's end at the next one's begin.
-        let marks = spec.schema_name == SESSION_EVENT_SCHEMA;
+        let marks = MARK_SCHEMAS.contains(&spec.schema_name.as_str());
         if c.duplicates > 0 && !marks {
             d.issue(
                 Severity::Warning,

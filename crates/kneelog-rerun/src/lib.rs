@@ -11,11 +11,11 @@
 
 pub mod blueprint;
 pub mod day;
-pub mod gait;
 pub mod live;
 pub mod live_fusion;
 mod load;
 pub mod log;
+pub use log::gait;
 pub mod model;
 pub mod session;
 pub mod synth;

@@ -1,6 +1,8 @@
 //! Sends a [`SessionData`] to a Rerun recording stream, columnar (`send_columns`), with the
 //! entity tree of docs/viewer.md.
 
+pub mod gait;
+
 use kneelog_mcap::labels;
 use std::collections::BTreeMap;
 
@@ -391,7 +393,7 @@ pub fn log_session(
     log_model(rec, data, opts, &red, &mut sum)?;
     log_time_series(rec, data, &red, &mut sum)?;
     log_events(rec, data, &mut sum)?;
-    crate::gait::log_gait(rec, &crate::gait::cycles(data), &mut sum)?;
+    gait::log_gait(rec, &gait::cycles(data), &mut sum)?;
     Ok(sum)
 }
 

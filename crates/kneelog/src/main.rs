@@ -112,6 +112,8 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(code) => code,
+        // The reader of standard output went away (`| head`): what it read is complete.
+        Err(e) if cmd::cat::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => exit::report(&e),
     }
 }

@@ -109,6 +109,17 @@ macro_rules! warning {
 }
 pub(crate) use warning;
 
+/// Writes one line of a command's result to standard output. Unlike `println!`, a reader
+/// that closed the pipe early (`kneelog eval --json | head`) is an error the caller can
+/// return (main treats it as success), not a panic.
+pub fn out_line(text: &str) -> std::io::Result<()> {
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    out.write_all(text.as_bytes())?;
+    out.write_all(b"\n")?;
+    out.flush()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

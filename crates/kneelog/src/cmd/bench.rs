@@ -76,7 +76,7 @@ pub fn run_exec(args: ExecArgs) -> anyhow::Result<ExitCode> {
 /// Runs `kneelog bench-zstd-floor`: prints the totals as JSON.
 pub fn run_zstd_floor(args: ZstdFloorArgs) -> anyhow::Result<ExitCode> {
     let t = bench::zstd_floor(&args.file)?;
-    println!("{}", serde_json::to_string(&t)?);
+    crate::ui::out_line(&serde_json::to_string(&t)?)?;
     Ok(ExitCode::SUCCESS)
 }
 

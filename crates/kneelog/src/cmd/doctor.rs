@@ -44,7 +44,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let report = doctor(&args.file, &opts)
         .with_context(|| format!("cannot check {}", args.file.display()))?;
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::ui::out_line(&serde_json::to_string(&report)?)?;
     } else {
         print!("{}", render(&args.file, &report));
     }

@@ -199,9 +199,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let report = summarise(sessions, args.against.into());
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::ui::out_line(&serde_json::to_string_pretty(&report)?)?;
     } else {
-        print!("{}", render_table(&report));
+        crate::ui::out_line(render_table(&report).trim_end_matches('\n'))?;
     }
     Ok(ExitCode::SUCCESS)
 }

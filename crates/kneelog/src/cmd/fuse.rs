@@ -142,7 +142,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     staged.commit()?;
     print_remarks(input, &s);
     if args.json {
-        println!("{}", summary_json(output, &s));
+        crate::ui::out_line(&summary_json(output, &s).to_string())?;
     }
     crate::ui::say!(
         "wrote {}: {} frames fused, {} messages copied, {} derived messages replaced, {} updates gated, {} re-alignments",

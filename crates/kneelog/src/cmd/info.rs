@@ -41,7 +41,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             Ok(None) => {}
             Err(e) => crate::ui::warning!("{}: no day summary: {e}", args.file.display()),
         }
-        println!("{}", serde_json::to_string(&json)?);
+        crate::ui::out_line(&serde_json::to_string(&json)?)?;
     } else {
         print!("{}", render(&args.file, &info));
     }

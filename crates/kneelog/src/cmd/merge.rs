@@ -39,7 +39,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let report = merge_sessions(&args.a, &args.b, staged.path(), by_ns)?;
     staged.commit()?;
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        crate::ui::out_line(&serde_json::to_string(&report)?)?;
     } else {
         crate::ui::say!(
             "wrote {} ({} messages: {} from A, {} from B; overlap {})",

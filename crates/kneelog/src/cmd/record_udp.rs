@@ -309,7 +309,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     }
     print_summary(&a.output, &report);
     if a.json {
-        println!("{}", summary_json(&a.output, &report));
+        crate::ui::out_line(&summary_json(&a.output, &report).to_string())?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -45,7 +45,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let to_stdout = staged.is_stdout();
     staged.commit()?;
     if args.json {
-        println!("{}", serde_json::to_string(&r)?);
+        crate::ui::out_line(&serde_json::to_string(&r)?)?;
     } else if to_stdout {
         // Standard output carries the recovered file.
         eprint!("{}", render(&r));

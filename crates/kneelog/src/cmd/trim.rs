@@ -119,7 +119,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     super::warn_reader_skips(&args.file, &reader);
     staged.commit()?;
     if args.json {
-        println!("{}", serde_json::to_string(&stats)?);
+        crate::ui::out_line(&serde_json::to_string(&stats)?)?;
     } else {
         crate::ui::say!(
             "wrote {} ({} messages, {} metadata records, {} attachments)",

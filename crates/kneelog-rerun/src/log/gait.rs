@@ -13,8 +13,8 @@ use kneelog_fusion::gait::{
 };
 use rerun::{Color, LineStrips2D, Points2D, RecordingStream};
 
+use super::{LogSummary, colors};
 use crate::ViewError;
-use crate::log::{LogSummary, colors};
 use crate::session::{Series, SessionData};
 
 /// Root entity of the gait plots (one child per walking trial).
@@ -267,7 +267,7 @@ fn log_trial(
     p: Panel,
     range: (f64, f64),
 ) -> Result<(), ViewError> {
-    let root = format!("{GAIT}/{}", crate::log::entity_name(&t.name));
+    let root = format!("{GAIT}/{}", super::entity_name(&t.name));
     let title = format!("{} · {} strides", t.name, t.fused.n);
     log_axes(rec, sum, &root, &title, p, range)?;
     // The corridor as a band: one vertical bar per percent, wide enough to touch.
