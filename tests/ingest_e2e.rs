@@ -379,7 +379,10 @@ fn fault_injection_counts_are_exact_and_everything_else_arrives() {
 #[test]
 fn second_clock_domain_is_mapped_with_estimated_offset_and_drift() {
     let dir = tempfile::tempdir().unwrap();
-    let src = sim_session(dir.path(), 20);
+    // 60 s at 5x: 12 s of arrivals. The drift is a slope over the host's receive times, so
+    // its error is the scheduling jitter over that span: over 4 s (a 20 s session) a loaded
+    // 2-core machine put it 75 ppm off (-155 for -80); over 12 s it stays within the bound.
+    let src = sim_session(dir.path(), 60);
     let out = dir.path().join("rec.mcap");
     let skew = ClockSkew {
         offset_ns: 5_000_000_000,
