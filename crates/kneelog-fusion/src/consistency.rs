@@ -81,6 +81,11 @@ pub struct GuardParams {
     /// nominal model: the state returns to the nominal calibration and the accelerometers
     /// are untrusted ([`PriorCheck`]); 0 disables.
     pub prior_sigma: f64,
+    /// How long after an alignment the prior check is armed, s. A wrong alignment drags the
+    /// calibration away within its first minute; later, a lasting departure is the
+    /// goniometer's own drift (hours of sitting creep it 10-20 %), which the filter is there
+    /// to follow. 0 arms it for the whole session.
+    pub prior_armed_s: f64,
 }
 
 impl Default for GuardParams {
@@ -108,6 +113,7 @@ impl Default for GuardParams {
             slip_residual_deg: 4.0,
             slip_sigma: 3.0,
             prior_sigma: 2.0,
+            prior_armed_s: 120.0,
         }
     }
 }
@@ -154,6 +160,7 @@ impl GuardParams {
         positive("kneelog.guard.slip_residual_deg", self.slip_residual_deg)?;
         non_negative("kneelog.guard.slip_sigma", self.slip_sigma)?;
         non_negative("kneelog.guard.prior_sigma", self.prior_sigma)?;
+        non_negative("kneelog.guard.prior_armed_s", self.prior_armed_s)?;
         for (field, lo, hi) in pairs {
             require(
                 lo.is_finite() && lo >= 0.0 && hi.is_finite() && hi > lo,
@@ -499,6 +506,8 @@ pub struct PriorCheck {
     /// `|theta^- - theta_g| / sd0` over the last `still_window_s`.
     window: WindowedMean,
     latched: bool,
+    /// Time of the first frame observed (the alignment's start of use), ns.
+    first_ns: Option<u64>,
 }
 
 impl PriorCheck {
@@ -508,6 +517,7 @@ impl PriorCheck {
             cfg: cfg.clone(),
             window: WindowedMean::default(),
             latched: false,
+            first_ns: None,
         }
     }
 
@@ -521,6 +531,10 @@ impl PriorCheck {
     pub fn observe(&mut self, t_ns: u64, deviation_deg: f64, sd0_deg: f64) -> bool {
         let c = &self.cfg;
         if self.latched || !c.enabled || c.prior_sigma <= 0.0 {
+            return false;
+        }
+        let first = *self.first_ns.get_or_insert(t_ns);
+        if c.prior_armed_s > 0.0 && t_ns.saturating_sub(first) as f64 * 1e-9 > c.prior_armed_s {
             return false;
         }
         let z = deviation_deg.abs() / sd0_deg;
@@ -754,5 +768,30 @@ mod tests {
             ..cfg
         });
         assert!((0..500).all(|i| !off.observe(ns(i), 100.0, 5.0)));
+    }
+
+    #[test]
+    fn the_prior_check_is_armed_only_after_an_alignment() {
+        // The goniometer's own drift: far from the nominal calibration, but only after
+        // `prior_armed_s` of use; a fresh check (a re-alignment) is armed again.
+        let cfg = GuardParams::default();
+        let ns = |s: f64| (s * 1e9) as u64;
+        let k = cfg.prior_sigma * 5.0;
+        let mut c = PriorCheck::new(&cfg);
+        let late = (0..2000).map(|i| cfg.prior_armed_s + 1.0 + i as f64 * 0.01);
+        assert!(!c.observe(ns(0.0), 0.0, 5.0));
+        assert!(late.clone().all(|t| !c.observe(ns(t), 3.0 * k, 5.0)));
+        assert!(!c.latched());
+        let mut fresh = PriorCheck::new(&cfg);
+        assert!(late.clone().any(|t| fresh.observe(ns(t), 3.0 * k, 5.0)));
+        let mut always = PriorCheck::new(&GuardParams {
+            prior_armed_s: 0.0,
+            ..cfg
+        });
+        assert!(!always.observe(ns(0.0), 0.0, 5.0));
+        assert!(
+            late.into_iter()
+                .any(|t| always.observe(ns(t), 3.0 * k, 5.0))
+        );
     }
 }
