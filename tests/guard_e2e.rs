@@ -269,8 +269,9 @@ fn a_slip_latch_after_the_prior_check_keeps_the_nominal_calibration() {
 #[test]
 fn a_long_sit_keeps_following_the_goniometer_drift() {
     // Daily life: long sitting creeps the textile goniometer's gain 10-20 % below its nominal
-    // calibration over a quarter of an hour. That is what the filter follows, not a wrong
-    // alignment: the prior check is armed only in the first minutes after the alignment.
+    // calibration over a quarter of an hour. That is what the filter should follow, not a
+    // wrong alignment: with `prior_armed_s` the prior check is armed only in the first
+    // minutes after the alignment (not yet the default: docs/fusion.md, prior check).
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("daily.raw.mcap");
     let out = dir.path().join("daily.fused.mcap");
@@ -284,12 +285,14 @@ fn a_long_sit_keeps_following_the_goniometer_drift() {
         "-o",
         p(&raw),
     ]);
-    kneelog_ok(&["fuse", p(&raw), "-o", p(&out)]);
+    let params = dir.path().join("armed.toml");
+    std::fs::write(&params, "[kneelog.guard]\nprior_armed_s = 120.0\n").expect("params");
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&out), "--params", p(&params)]);
     let t = trials_vs_truth(&out);
     assert!(!t.is_empty());
     for (name, hy, g) in &t {
-        // Measured: 1.86 vs 17.43 (the prior check armed for the whole session latched at
-        // 16 min, and the last minutes were the goniometer alone: 8.31).
+        // Measured: 1.86 vs 17.43 (armed for the whole session, the default, the check
+        // latches at 16 min and the last minutes are the goniometer alone: 8.31).
         assert!(*hy < 3.0 && *hy < 0.3 * g, "{name}: hy {hy:.2} vs g {g:.2}");
     }
 }

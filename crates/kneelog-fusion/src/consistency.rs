@@ -81,10 +81,12 @@ pub struct GuardParams {
     /// nominal model: the state returns to the nominal calibration and the accelerometers
     /// are untrusted ([`PriorCheck`]); 0 disables.
     pub prior_sigma: f64,
-    /// How long after an alignment the prior check is armed, s. A wrong alignment drags the
-    /// calibration away within its first minute; later, a lasting departure is the
-    /// goniometer's own drift (hours of sitting creep it 10-20 %), which the filter is there
-    /// to follow. 0 arms it for the whole session.
+    /// How long after an alignment the prior check is armed, s; 0 (the default) arms it for
+    /// the whole session. A wrong alignment drags the calibration away within its first
+    /// minute; later, a lasting departure may be the goniometer's own drift (a long sit
+    /// creeps its gain 10-20 %), which the filter should follow: 120 keeps a daily session
+    /// with the accelerometers, but is not the default while it costs the re-alignment after
+    /// a slip (docs/fusion.md).
     pub prior_armed_s: f64,
 }
 
@@ -113,7 +115,7 @@ impl Default for GuardParams {
             slip_residual_deg: 4.0,
             slip_sigma: 3.0,
             prior_sigma: 2.0,
-            prior_armed_s: 120.0,
+            prior_armed_s: 0.0,
         }
     }
 }
@@ -774,7 +776,10 @@ mod tests {
     fn the_prior_check_is_armed_only_after_an_alignment() {
         // The goniometer's own drift: far from the nominal calibration, but only after
         // `prior_armed_s` of use; a fresh check (a re-alignment) is armed again.
-        let cfg = GuardParams::default();
+        let cfg = GuardParams {
+            prior_armed_s: 120.0,
+            ..GuardParams::default()
+        };
         let ns = |s: f64| (s * 1e9) as u64;
         let k = cfg.prior_sigma * 5.0;
         let mut c = PriorCheck::new(&cfg);
