@@ -268,10 +268,11 @@ fn a_slip_latch_after_the_prior_check_keeps_the_nominal_calibration() {
 
 #[test]
 fn a_long_sit_keeps_following_the_goniometer_drift() {
-    // Daily life: long sitting creeps the textile goniometer's gain 10-20 % below its nominal
-    // calibration over a quarter of an hour. That is what the filter should follow, not a
-    // wrong alignment: with `prior_armed_s` the prior check is armed only in the first
-    // minutes after the alignment (not yet the default: docs/fusion.md, prior check).
+    // Daily life with the default parameters: long sitting creeps the textile goniometer's
+    // gain 10-20 % below its nominal calibration over a quarter of an hour. That is what the
+    // filter should follow, not a wrong alignment: the prior check judges the departure from
+    // a re-anchored recent state, not from the nominal calibration (docs/fusion.md, prior
+    // check).
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("daily.raw.mcap");
     let out = dir.path().join("daily.fused.mcap");
@@ -285,14 +286,13 @@ fn a_long_sit_keeps_following_the_goniometer_drift() {
         "-o",
         p(&raw),
     ]);
-    let params = dir.path().join("armed.toml");
-    std::fs::write(&params, "[kneelog.guard]\nprior_armed_s = 120.0\n").expect("params");
-    kneelog_ok(&["fuse", p(&raw), "-o", p(&out), "--params", p(&params)]);
+    kneelog_ok(&["fuse", p(&raw), "-o", p(&out)]);
     let t = trials_vs_truth(&out);
     assert!(!t.is_empty());
     for (name, hy, g) in &t {
-        // Measured: 1.86 vs 17.43 (armed for the whole session, the default, the check
-        // latches at 16 min and the last minutes are the goniometer alone: 8.31).
+        // Measured: 1.86 vs 17.43 (judged against the nominal calibration for the whole
+        // session, `prior_anchor_s = 0`, the check latches at 16 min and the last minutes are
+        // the goniometer alone: 8.31).
         assert!(*hy < 3.0 && *hy < 0.3 * g, "{name}: hy {hy:.2} vs g {g:.2}");
     }
 }

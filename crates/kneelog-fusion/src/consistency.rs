@@ -76,18 +76,18 @@ pub struct GuardParams {
     pub slip_residual_deg: f64,
     /// Prior standard deviations of the angle added to `slip_residual_deg`.
     pub slip_sigma: f64,
-    /// Windowed mean of `|theta^- - theta_g| / sd0` (sd0: the spread of the nominal
-    /// calibration, `[filter] p0_*`) beyond which the fusion contradicts the goniometer's own
-    /// nominal model: the state returns to the nominal calibration and the accelerometers
-    /// are untrusted ([`PriorCheck`]); 0 disables.
+    /// Windowed mean of the departure of the angle from the prior check's anchor, in nominal
+    /// spreads (`[filter] p0_*`), beyond which the fusion contradicts its alignment's start:
+    /// the state returns to the anchor and the accelerometers are untrusted
+    /// ([`crate::prior_check::PriorCheck`]); 0 disables the check.
     pub prior_sigma: f64,
-    /// How long after an alignment the prior check is armed, s; 0 (the default) arms it for
-    /// the whole session. A wrong alignment drags the calibration away within its first
-    /// minute; later, a lasting departure may be the goniometer's own drift (a long sit
-    /// creeps its gain 10-20 %), which the filter should follow: 120 keeps a daily session
-    /// with the accelerometers, but is not the default while it costs the re-alignment after
-    /// a slip (docs/fusion.md).
-    pub prior_armed_s: f64,
+    /// Period of the prior check's re-anchoring, s: the anchor moves on to the state of one
+    /// period before, so a slow drift of the goniometer (a long sit creeps its gain 10-20 %)
+    /// is followed; 0 keeps the alignment's state as the anchor for the whole session.
+    pub prior_anchor_s: f64,
+    /// The limit of `prior_sigma` once the anchor has moved on: the departure within one to
+    /// two periods that is a step (a sensor slipped and absorbed), not a drift.
+    pub prior_step_sigma: f64,
 }
 
 impl Default for GuardParams {
@@ -115,7 +115,8 @@ impl Default for GuardParams {
             slip_residual_deg: 4.0,
             slip_sigma: 3.0,
             prior_sigma: 2.0,
-            prior_armed_s: 0.0,
+            prior_anchor_s: 120.0,
+            prior_step_sigma: 1.0,
         }
     }
 }
@@ -162,7 +163,8 @@ impl GuardParams {
         positive("kneelog.guard.slip_residual_deg", self.slip_residual_deg)?;
         non_negative("kneelog.guard.slip_sigma", self.slip_sigma)?;
         non_negative("kneelog.guard.prior_sigma", self.prior_sigma)?;
-        non_negative("kneelog.guard.prior_armed_s", self.prior_armed_s)?;
+        non_negative("kneelog.guard.prior_anchor_s", self.prior_anchor_s)?;
+        positive("kneelog.guard.prior_step_sigma", self.prior_step_sigma)?;
         for (field, lo, hi) in pairs {
             require(
                 lo.is_finite() && lo >= 0.0 && hi.is_finite() && hi > lo,
@@ -463,7 +465,7 @@ impl SlipLatch {
 /// Mean of a value over the frames of the last `span_s`: the window of the slip latch and of
 /// the prior check.
 #[derive(Debug, Clone, Default)]
-struct WindowedMean {
+pub(crate) struct WindowedMean {
     window: VecDeque<(u64, f64)>,
     sum: f64,
 }
@@ -471,7 +473,7 @@ struct WindowedMean {
 impl WindowedMean {
     /// Adds `v` at `t_ns` and drops the frames older than `span_s`; the mean once the window
     /// spans at least `min_s`.
-    fn push(&mut self, t_ns: u64, v: f64, span_s: f64, min_s: f64) -> Option<f64> {
+    pub(crate) fn push(&mut self, t_ns: u64, v: f64, span_s: f64, min_s: f64) -> Option<f64> {
         self.window.push_back((t_ns, v));
         self.sum += v;
         let span_ns = (span_s * 1e9) as u64;
@@ -491,63 +493,6 @@ impl WindowedMean {
             return None;
         }
         Some(self.sum / self.window.len() as f64)
-    }
-}
-
-/// Watches how far the fused angle strays from the goniometer's nominal calibration.
-///
-/// The filter starts at the nominal `(c1, c2)` with the spreads of `[filter] p0_*`, so the
-/// angle it may reach is `theta_g +- sd0`, `sd0^2 = phi^T P0 phi`. Accelerometers whose
-/// alignment is wrong by a rotation about the knee axis (a static window on a seated pose)
-/// stay consistent with the hinge and drag the calibration tens of degrees away; a windowed
-/// mean of `|theta^- - theta_g| / sd0` above `prior_sigma` says the data contradict the prior,
-/// and the goniometer alone is then the better angle.
-#[derive(Debug, Clone)]
-pub struct PriorCheck {
-    cfg: GuardParams,
-    /// `|theta^- - theta_g| / sd0` over the last `still_window_s`.
-    window: WindowedMean,
-    latched: bool,
-    /// Time of the first frame observed (the alignment's start of use), ns.
-    first_ns: Option<u64>,
-}
-
-impl PriorCheck {
-    /// An empty check with these settings.
-    pub fn new(cfg: &GuardParams) -> Self {
-        Self {
-            cfg: cfg.clone(),
-            window: WindowedMean::default(),
-            latched: false,
-            first_ns: None,
-        }
-    }
-
-    /// Whether the fusion has been found to contradict the nominal calibration.
-    pub fn latched(&self) -> bool {
-        self.latched
-    }
-
-    /// Adds a frame's deviation from the nominal angle and the nominal spread (deg); true
-    /// on the frame that latches.
-    pub fn observe(&mut self, t_ns: u64, deviation_deg: f64, sd0_deg: f64) -> bool {
-        let c = &self.cfg;
-        if self.latched || !c.enabled || c.prior_sigma <= 0.0 {
-            return false;
-        }
-        let first = *self.first_ns.get_or_insert(t_ns);
-        if c.prior_armed_s > 0.0 && t_ns.saturating_sub(first) as f64 * 1e-9 > c.prior_armed_s {
-            return false;
-        }
-        let z = deviation_deg.abs() / sd0_deg;
-        if !z.is_finite() {
-            return false;
-        }
-        let Some(mean) = self.window.push(t_ns, z, c.still_window_s, c.still_min_s) else {
-            return false;
-        };
-        self.latched = mean > c.prior_sigma;
-        self.latched
     }
 }
 
@@ -738,65 +683,5 @@ mod tests {
                 StillVerdict::NoVerdict
             );
         }
-    }
-
-    #[test]
-    fn a_lasting_departure_from_the_nominal_calibration_latches_a_brief_one_does_not() {
-        let cfg = GuardParams::default();
-        let mut c = PriorCheck::new(&cfg);
-        let ns = |i: u64| i * 10_000_000;
-        // Deviations in units of the threshold k = prior_sigma sd0 (sd0 = 5 deg): 0.5 k for
-        // 10 s, then 2 k for 0.5 s in every 2 s (mean over 2 s 0.875 k), then 1.25 k.
-        let k = cfg.prior_sigma * 5.0;
-        for i in 0..1000 {
-            assert!(!c.observe(ns(i), 0.5 * k, 5.0), "{i}");
-        }
-        for i in 1000..1600 {
-            let d = if i % 200 < 50 { 2.0 * k } else { 0.5 * k };
-            assert!(!c.observe(ns(i), d, 5.0), "{i}");
-        }
-        let mut at = None;
-        for i in 1600..2000 {
-            if c.observe(ns(i), -1.25 * k, 5.0) {
-                assert!(at.is_none());
-                at = Some(i);
-            }
-        }
-        let at = at.expect("latches");
-        assert!((1600..1800).contains(&at), "{at}");
-        assert!(c.latched());
-        let mut off = PriorCheck::new(&GuardParams {
-            prior_sigma: 0.0,
-            ..cfg
-        });
-        assert!((0..500).all(|i| !off.observe(ns(i), 100.0, 5.0)));
-    }
-
-    #[test]
-    fn the_prior_check_is_armed_only_after_an_alignment() {
-        // The goniometer's own drift: far from the nominal calibration, but only after
-        // `prior_armed_s` of use; a fresh check (a re-alignment) is armed again.
-        let cfg = GuardParams {
-            prior_armed_s: 120.0,
-            ..GuardParams::default()
-        };
-        let ns = |s: f64| (s * 1e9) as u64;
-        let k = cfg.prior_sigma * 5.0;
-        let mut c = PriorCheck::new(&cfg);
-        let late = (0..2000).map(|i| cfg.prior_armed_s + 1.0 + i as f64 * 0.01);
-        assert!(!c.observe(ns(0.0), 0.0, 5.0));
-        assert!(late.clone().all(|t| !c.observe(ns(t), 3.0 * k, 5.0)));
-        assert!(!c.latched());
-        let mut fresh = PriorCheck::new(&cfg);
-        assert!(late.clone().any(|t| fresh.observe(ns(t), 3.0 * k, 5.0)));
-        let mut always = PriorCheck::new(&GuardParams {
-            prior_armed_s: 0.0,
-            ..cfg
-        });
-        assert!(!always.observe(ns(0.0), 0.0, 5.0));
-        assert!(
-            late.into_iter()
-                .any(|t| always.observe(ns(t), 3.0 * k, 5.0))
-        );
     }
 }

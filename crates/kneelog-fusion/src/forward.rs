@@ -5,13 +5,14 @@
 
 use nalgebra::{Vector2, Vector3};
 
-use crate::consistency::{ConsistencyGuard, GuardInput, PriorCheck, SlipLatch, StillVerdict};
+use crate::consistency::{ConsistencyGuard, GuardInput, SlipLatch, StillVerdict};
 use crate::gyro_rate::{GyroLag, rate_observation};
 use crate::hinge::r21;
 use crate::kalman::{FilterParams, GateReason, InnovationRecord};
 use crate::kneelog_params::KneelogParams;
 use crate::model::{DEG, N_STATES, StateMatrix, StateVector, observation_matrix, regressor};
 use crate::pipeline::FusedFrame;
+use crate::prior_check::PriorCheck;
 use crate::smoother::Filtered;
 
 /// Rotational acceleration at a sensor a lever arm `l` from the knee predicted from the
@@ -92,10 +93,9 @@ pub(crate) struct ForwardFilter {
     latch: SlipLatch,
     /// State at the latest consistent still window: where a latched slip returns to.
     good_x: Option<StateVector>,
-    /// Departure of the angle from the nominal calibration.
+    /// Departure of the angle from its anchor (first the nominal calibration).
     prior_check: PriorCheck,
-    /// The initial (nominal) state and covariance, the prior the check measures against.
-    x0: StateVector,
+    /// The initial (nominal) covariance: the spread the check measures departures in.
     p0: StateMatrix,
     stats: ForwardStats,
 }
@@ -157,8 +157,10 @@ impl ForwardFilter {
             model_weight: 1.0,
             latch: SlipLatch::new(&k.guard),
             good_x: None,
-            prior_check: PriorCheck::new(&k.guard),
-            x0: StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
+            prior_check: PriorCheck::new(
+                &k.guard,
+                StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
+            ),
             p0: p,
             stats: ForwardStats::default(),
         }
@@ -166,12 +168,15 @@ impl ForwardFilter {
 
     /// A new alignment from the next frame: the guard's windows start afresh, so the new
     /// alignment has to pass the guard's warm-up before its corrections count; the slip
-    /// latch is lifted and stays off ([`SlipLatch::disarm`]).
+    /// latch is lifted and stays off ([`SlipLatch::disarm`]); the prior check starts afresh
+    /// from its anchor (the state from before any departure it had latched on, or from
+    /// before the last one to two re-anchoring periods: not a state the old alignment may
+    /// have been dragging).
     pub(crate) fn realigned(&mut self) {
         self.guard = ConsistencyGuard::new(&self.cfg.guard);
         self.latch.disarm();
         self.good_x = None;
-        self.prior_check = PriorCheck::new(&self.cfg.guard);
+        self.prior_check = PriorCheck::new(&self.cfg.guard, self.prior_check.anchor());
     }
 
     /// Random-walk rate of the state (per second).
@@ -408,7 +413,7 @@ impl ForwardFilter {
             StillVerdict::Slipped { new: true } => {
                 // The updates since the last consistent still window have started to absorb
                 // the step into the calibration: undo them. After a latched prior check the
-                // state is the nominal calibration and that window's state is no better: it
+                // state is the check's anchor and that window's state is no better: it
                 // holds the corrections the prior check rejected.
                 if let (Some(x), false) = (self.good_x, self.prior_check.latched()) {
                     self.x = x;
@@ -417,11 +422,11 @@ impl ForwardFilter {
             }
             _ => {}
         }
-        let deviation_deg = phi.dot(&(self.x - self.x0));
         let sd0_deg = (phi.transpose() * self.p0 * phi)[(0, 0)].max(0.0).sqrt();
-        if self.prior_check.observe(t_ns, deviation_deg, sd0_deg) {
-            // The nominal calibration is the goniometer alone: back to it.
-            self.x = self.x0;
+        if self.prior_check.observe(t_ns, &self.x, phi, sd0_deg) {
+            // The anchor is the calibration from before the departure: the goniometer alone
+            // with it.
+            self.x = self.prior_check.anchor();
             self.stats.slip_latched_ns.get_or_insert(t_ns);
         }
         let latched = self.latch.latched() || self.prior_check.latched();

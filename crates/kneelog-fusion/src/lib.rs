@@ -27,6 +27,7 @@ pub mod metrics;
 pub mod model;
 pub mod params;
 pub mod pipeline;
+pub mod prior_check;
 pub mod realign;
 pub mod seel;
 pub mod smoother;
