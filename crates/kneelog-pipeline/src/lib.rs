@@ -17,6 +17,7 @@ pub mod gait;
 pub mod hemisphere;
 /// Event labels of the recording protocol (defined in kneelog-types).
 pub use kneelog_types::labels;
+pub mod live_fusion;
 pub mod merge;
 pub mod output;
 pub mod report;

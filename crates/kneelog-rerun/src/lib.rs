@@ -12,7 +12,6 @@
 pub mod blueprint;
 pub mod day;
 pub mod live;
-pub mod live_fusion;
 mod load;
 pub mod log;
 pub use log::gait;

@@ -30,6 +30,9 @@ use crate::{Layout, Sink, ViewError, model};
 /// How long [`LiveViewer::finish`] waits for the viewer to take the last rows.
 pub const FINISH_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
+/// Entity of the live view's lines about the live fusion (beside the session's `events`).
+pub const FUSION_NOTES: &str = "events/live_fusion";
+
 /// Knobs of the live view.
 #[derive(Debug, Clone)]
 pub struct LiveOptions {
@@ -43,8 +46,6 @@ pub struct LiveOptions {
     pub max_buffered_rows: usize,
     /// Scale of the accelerometer arrows, m per m/s^2 (as the file view).
     pub arrow_scale: f64,
-    /// Parameters of the live fused angle (`kneelog fuse`'s defaults).
-    pub fusion_params: kneelog_fusion::params::Params,
 }
 
 impl Default for LiveOptions {
@@ -55,7 +56,6 @@ impl Default for LiveOptions {
             pose_hz: 20.0,
             max_buffered_rows: 20_000,
             arrow_scale: 0.02,
-            fusion_params: kneelog_fusion::params::Params::default(),
         }
     }
 }
@@ -186,9 +186,6 @@ pub struct LiveViewer {
     reference_deg: Option<f64>,
     /// Last 20 Hz bin each pose entity was sent in.
     pose_bins: BTreeMap<&'static str, i64>,
-    /// The fused angle once the calibration windows are marked (needs a calibration).
-    fusion: Option<crate::live_fusion::LiveFusion>,
-    fused: Vec<(u64, f64)>,
     summary: LiveSummary,
 }
 
@@ -274,11 +271,6 @@ impl LiveViewer {
         let gonio = record(meta::GONIOMETER_CALIBRATION)
             .as_ref()
             .and_then(nominal_coefficients);
-        let fusion = record(meta::GONIOMETER_CALIBRATION)
-            .as_ref()
-            .and_then(two_point)
-            .filter(|c| c.coefficients().is_ok())
-            .map(|c| crate::live_fusion::LiveFusion::new(c, opts.fusion_params.clone()));
         let s_thigh = record(meta::REFERENCE_ALIGNMENT)
             .and_then(|f| meta::ReferenceAlignment::from_fields(&f).ok())
             .map(|r| r.thigh_s)
@@ -321,8 +313,6 @@ impl LiveViewer {
             thigh_orientation: None,
             reference_deg: None,
             pose_bins: BTreeMap::new(),
-            fusion,
-            fused: Vec::new(),
             summary: LiveSummary::default(),
         })
     }
@@ -359,7 +349,6 @@ impl LiveViewer {
             self.fail(e);
             return;
         }
-        self.fuse(s, origin);
         self.summary.peak_buffered_rows = self.summary.peak_buffered_rows.max(self.buffered_rows);
         if self.clock.full(self.buffered_rows) {
             self.flush();
@@ -519,53 +508,39 @@ impl LiveViewer {
         Ok(())
     }
 
-    /// Runs the live fusion on `s` and buffers the fused angles it gives.
-    fn fuse(&mut self, s: &Sample, origin: u64) {
-        let Some(fusion) = self.fusion.as_mut() else {
+    /// Buffers fused angles `(sensor time ns, degrees)` computed by the caller (the live
+    /// fusion of kneelog-pipeline) for `angles/fused`.
+    pub fn log_fused(&mut self, rows: &[(u64, f64)]) {
+        let Some(origin) = self.origin_ns.filter(|_| self.rec.is_some()) else {
             return;
         };
-        let mut fused = std::mem::take(&mut self.fused);
-        let note = fusion.push(s, &mut fused);
-        let rel = |t: u64| ns_i64(t).saturating_sub(ns_i64(origin));
-        for &(t, theta) in &fused {
+        for &(t, theta) in rows {
+            let session = ns_i64(t).saturating_sub(ns_i64(origin));
             self.row(
                 paths::ANGLE_FUSED,
                 Kind::Scalars,
-                rel(t),
+                session,
                 ns_i64(t),
                 &[theta],
             );
         }
-        fused.clear();
-        self.fused = fused;
-        let (t, text, level) = match note {
-            None => return,
-            Some(crate::live_fusion::FusionNote::Started { from_ns, alpha_deg }) => (
-                from_ns,
-                format!(
-                    "fused angle (tognetti2015) from here: aligned on the marked windows, alpha thigh {:.1} deg, shank {:.1} deg",
-                    alpha_deg.0, alpha_deg.1
-                ),
-                TextLogLevel::INFO,
-            ),
-            Some(crate::live_fusion::FusionNote::Failed { at_ns, reason }) => (
-                at_ns,
-                format!(
-                    "no live fused angle: alignment on the marked windows failed ({reason}); mark them again"
-                ),
-                TextLogLevel::WARN,
-            ),
+    }
+
+    /// Buffers one line about the live fusion at sensor time `t_ns` in [`FUSION_NOTES`]
+    /// (a warning when `warning`).
+    pub fn log_fusion_note(&mut self, t_ns: u64, text: &str, warning: bool) {
+        let Some(origin) = self.origin_ns.filter(|_| self.rec.is_some()) else {
+            return;
         };
-        let pre = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-            "\r\x1b[K"
+        let session = ns_i64(t_ns).saturating_sub(ns_i64(origin));
+        self.row(FUSION_NOTES, Kind::Text, session, ns_i64(t_ns), &[]);
+        let level = if warning {
+            TextLogLevel::WARN
         } else {
-            ""
+            TextLogLevel::INFO
         };
-        eprintln!("{pre}kneelog: live view: {text}");
-        let path = crate::live_fusion::NOTE_ENTITY;
-        self.row(path, Kind::Text, rel(t), ns_i64(t), &[]);
-        if let Some(b) = self.buffers.get_mut(path) {
-            b.texts.push((text, level));
+        if let Some(b) = self.buffers.get_mut(FUSION_NOTES) {
+            b.texts.push((text.to_owned(), level));
         }
     }
 

@@ -171,6 +171,20 @@ fn session_inputs(
     Ok((calib, reference_s))
 }
 
+/// The goniometer's two-point calibration (Eq. 4) of a `kneelog.goniometer_calibration`
+/// record's fields.
+pub fn two_point_calibration(
+    fields: &std::collections::BTreeMap<String, String>,
+) -> std::result::Result<TwoPointCalibration, meta::MetaError> {
+    let c = meta::GoniometerCalibration::from_fields(fields)?;
+    Ok(TwoPointCalibration {
+        theta1_deg: c.theta1_deg,
+        delta_r1: c.delta_r1,
+        theta2_deg: c.theta2_deg,
+        delta_r2: c.delta_r2,
+    })
+}
+
 /// The session's goniometer calibration (Eq. 4) and the reference IMUs' sensor-to-segment
 /// rotations, from their metadata records: `None` for an absent record, an error for a
 /// calibration that does not parse (a reference alignment that does not parse is left out:
@@ -180,21 +194,13 @@ pub fn calibration_records(
 ) -> Result<(Option<TwoPointCalibration>, Option<ReferenceS>)> {
     let calib = match reader.metadata_record(meta::GONIOMETER_CALIBRATION)? {
         None => None,
-        Some(fields) => {
-            let c = meta::GoniometerCalibration::from_fields(&fields).map_err(|e| {
-                let kind = match e {
-                    meta::MetaError::Missing { .. } => ErrorKind::MissingInput,
-                    meta::MetaError::Invalid { .. } => ErrorKind::Failure,
-                };
-                Error::new(kind, e.to_string())
-            })?;
-            Some(TwoPointCalibration {
-                theta1_deg: c.theta1_deg,
-                delta_r1: c.delta_r1,
-                theta2_deg: c.theta2_deg,
-                delta_r2: c.delta_r2,
-            })
-        }
+        Some(fields) => Some(two_point_calibration(&fields).map_err(|e| {
+            let kind = match e {
+                meta::MetaError::Missing { .. } => ErrorKind::MissingInput,
+                meta::MetaError::Invalid { .. } => ErrorKind::Failure,
+            };
+            Error::new(kind, e.to_string())
+        })?),
     };
     let matrix = |m: &[[f64; 3]; 3]| Matrix3::from_row_slice(m.as_flattened());
     let reference_s = reader

@@ -6,13 +6,50 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::ExitCode;
 
+use kneelog_pipeline::live_fusion::LiveFusion;
 use kneelog_rerun::{INSTALL_HINT, Layout, LiveOptions, Sink, ViewError, ViewOptions};
 
 use super::shared::LiveViewArgs;
 use super::view::Args;
 use crate::exit;
 
-pub use kneelog_rerun::LiveViewer;
+/// The live view of a recording: what it shows of each sample, and the fused angle that
+/// kneelog-pipeline's live fusion computes once the calibration windows are marked.
+pub struct LiveViewer {
+    view: kneelog_rerun::LiveViewer,
+    /// Present when the session has a usable goniometer calibration.
+    fusion: Option<LiveFusion>,
+    fused: Vec<(u64, f64)>,
+}
+
+impl LiveViewer {
+    /// Takes one recorded sample (in the order it was written).
+    pub fn push(&mut self, s: &kneelog_mcap::Sample) {
+        self.view.push(s);
+        let Some(fusion) = self.fusion.as_mut().filter(|_| self.view.is_active()) else {
+            return;
+        };
+        self.fused.clear();
+        let note = fusion.push(s, &mut self.fused);
+        self.view.log_fused(&self.fused);
+        if let Some(n) = note {
+            let text = n.message();
+            // Over the recorder's progress line, when there is one.
+            let pre = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+                "\r\x1b[K"
+            } else {
+                ""
+            };
+            eprintln!("{pre}kneelog: live view: {text}");
+            self.view.log_fusion_note(n.t_ns(), &text, n.is_warning());
+        }
+    }
+
+    /// Sends every buffered row now.
+    pub fn flush(&mut self) {
+        self.view.flush();
+    }
+}
 
 /// `kneelog view`.
 pub fn view(args: Args) -> anyhow::Result<ExitCode> {
@@ -127,15 +164,19 @@ pub fn open_live(
     let name = output
         .file_name()
         .map_or_else(|| "live".to_owned(), |n| n.to_string_lossy().into_owned());
-    match LiveViewer::open(&sink, &name, metadata, LiveOptions::default()) {
-        Ok(v) => Ok(Some(v)),
+    match kneelog_rerun::LiveViewer::open(&sink, &name, metadata, LiveOptions::default()) {
+        Ok(view) => Ok(Some(LiveViewer {
+            view,
+            fusion: LiveFusion::from_metadata(metadata, Default::default()),
+            fused: Vec::new(),
+        })),
         Err(e) => Err(anyhow::Error::new(e).context("opening the live view")),
     }
 }
 
 /// Finishes the live view and prints one line saying what it sent.
 pub fn finish_live(v: LiveViewer) {
-    let sum = v.finish();
+    let sum = v.view.finish();
     let status = match &sum.error {
         Some(e) => format!(", stopped early: {e}"),
         None => String::new(),

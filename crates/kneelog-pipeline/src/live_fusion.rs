@@ -4,18 +4,19 @@
 //! on their frames, and from the later window's end the paper's causal filter
 //! (`--method tognetti2015`, `Fuser`) runs frame by frame. Nothing is fused before that
 //! end: the filter is causal, and the offline `kneelog fuse` (which also smooths) stays the
-//! reference; the live angle is shown, not written to the file.
+//! reference; the live angle is shown, not written to the file. The recorder's caller
+//! feeds it the samples it writes and hands what comes out to the live view.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 
 use kneelog_fusion::alignment::Checks;
 use kneelog_fusion::goniometer::TwoPointCalibration;
 use kneelog_fusion::params::Params;
 use kneelog_fusion::pipeline::{Fuser, SensorFrame, align_with};
-use kneelog_mcap::{AlignOptions, Aligner, EventKind, Frame, Sample, labels};
+use kneelog_mcap::{AlignOptions, Aligner, EventKind, Frame, Sample, labels, meta};
 
-/// Entity of the live view's lines about the live fusion (beside the session's `events`).
-pub const NOTE_ENTITY: &str = "events/live_fusion";
+use crate::fuse::two_point_calibration;
+use crate::fuse::windows::to_sensor_frame;
 
 /// Frames kept while waiting for the windows (10 min at 100 Hz, about 10 MB): a window
 /// longer than that is aligned on its last part.
@@ -38,6 +39,34 @@ pub enum FusionNote {
         /// Why.
         reason: String,
     },
+}
+
+impl FusionNote {
+    /// Session time the note is about, ns.
+    pub fn t_ns(&self) -> u64 {
+        match self {
+            FusionNote::Started { from_ns, .. } => *from_ns,
+            FusionNote::Failed { at_ns, .. } => *at_ns,
+        }
+    }
+
+    /// True for a failure (shown as a warning).
+    pub fn is_warning(&self) -> bool {
+        matches!(self, FusionNote::Failed { .. })
+    }
+
+    /// The one line the view's event log and the terminal show.
+    pub fn message(&self) -> String {
+        match self {
+            FusionNote::Started { alpha_deg, .. } => format!(
+                "fused angle (tognetti2015) from here: aligned on the marked windows, alpha thigh {:.1} deg, shank {:.1} deg",
+                alpha_deg.0, alpha_deg.1
+            ),
+            FusionNote::Failed { reason, .. } => format!(
+                "no live fused angle: alignment on the marked windows failed ({reason}); mark them again"
+            ),
+        }
+    }
 }
 
 /// A labelled window as marked so far: begin, and end once marked.
@@ -89,20 +118,6 @@ impl std::fmt::Debug for LiveFusion {
     }
 }
 
-/// The fusion's view of an aligned frame (as `kneelog fuse` builds it).
-fn to_sensor_frame(f: &Frame) -> SensorFrame {
-    SensorFrame {
-        t_ns: f.t_ns,
-        delta_r: f.delta_r.unwrap_or(f64::NAN),
-        acc_thigh: f.thigh_acc,
-        acc_shank: f.shank_acc,
-        q_thigh: f.thigh_q,
-        q_shank: f.shank_q,
-        gyro_thigh: f.thigh_gyro,
-        gyro_shank: f.shank_gyro,
-    }
-}
-
 impl LiveFusion {
     /// A live fusion with the goniometer's two-point calibration and the fusion parameters.
     pub fn new(calib: TwoPointCalibration, params: Params) -> Self {
@@ -117,6 +132,20 @@ impl LiveFusion {
             failed_at: None,
             frames: Vec::new(),
         }
+    }
+
+    /// A live fusion from a session's metadata records (the `kneelog.goniometer_calibration`
+    /// one); `None` without a usable calibration, since Eq. 4 is needed to fuse.
+    pub fn from_metadata(
+        metadata: &[(String, BTreeMap<String, String>)],
+        params: Params,
+    ) -> Option<Self> {
+        let (_, fields) = metadata
+            .iter()
+            .find(|(n, _)| n == meta::GONIOMETER_CALIBRATION)?;
+        let calib = two_point_calibration(fields).ok()?;
+        calib.coefficients().ok()?;
+        Some(Self::new(calib, params))
     }
 
     /// True once the filter runs.
