@@ -9,7 +9,7 @@ use std::process::Command;
 use kneelog_mcap::{Filter, SessionReader};
 use kneelog_schema::FusedFrames;
 use kneelog_schema::prost::Message as _;
-use kneelog_tests::{kneelog, kneelog_bin, kneelog_ok, repo_root};
+use kneelog_tests::{kneelog, kneelog_bin, kneelog_ok, record_sim, repo_root};
 use serde_json::Value;
 
 fn s(p: &Path) -> &str {
@@ -144,16 +144,7 @@ fn doctor_strict_passes_on_fresh_outputs() {
     let fused = dir.path().join("d.fused.mcap");
     // The daily protocol: sparse events (a 35 s interval, 10 s median) and trial ends at the
     // next trial's begin.
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "daily",
-        "--duration",
-        "90s",
-        "-o",
-        s(&raw),
-    ]);
+    record_sim(&raw, &["--protocol", "daily", "--duration", "90s"]);
     kneelog_ok(&["fuse", s(&raw), "-o", s(&fused)]);
     for p in [&raw, &fused] {
         let out = kneelog(&["doctor", "--strict", s(p)]);

@@ -13,12 +13,8 @@ use kneelog_mcap::{EventKind, Filter, SessionReader};
 use kneelog_schema::FusedFrames;
 use kneelog_schema::prost::Message;
 use kneelog_sim::{Protocol, SimConfig, Simulator};
-use kneelog_tests::kneelog_ok;
+use kneelog_tests::{arg as p, eval_json, kneelog_ok, record_sim};
 use serde_json::Value;
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("utf-8 path")
-}
 
 /// theta_hy of the whole session: (s since `t0`, degrees), time order, finite values.
 fn knee_series(fused: &Path, t0: u64) -> Vec<(f64, f64)> {
@@ -176,19 +172,9 @@ fn day_summary_matches_a_direct_computation_and_the_truth() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("d.raw.mcap");
     let fused = dir.path().join("d.fused.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "daily",
-        "--duration",
-        "2h",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(&raw, &["--protocol", "daily", "--duration", "2h"]);
     kneelog_ok(&["fuse", p(&raw), "-o", p(&fused)]);
-    let eval: Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&fused)])).expect("eval json");
+    let eval: Value = eval_json(&fused);
     let day = &eval["sessions"][0]["day"];
     let info: Value =
         serde_json::from_str(&kneelog_ok(&["info", "--json", p(&fused)])).expect("info json");

@@ -2,21 +2,10 @@
 
 use std::path::Path;
 
-use kneelog_tests::{kneelog, kneelog_ok};
+use kneelog_tests::{arg as p, eval_json, kneelog, kneelog_ok, record_sim};
 
 fn sim(subject: u32, out: &Path) {
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--subject",
-        &subject.to_string(),
-        "-o",
-        out.to_str().expect("utf-8 path"),
-    ]);
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("utf-8 path")
+    record_sim(out, &["--subject", &subject.to_string()]);
 }
 
 #[test]
@@ -115,8 +104,7 @@ fn the_papers_method_runs_and_is_recorded_in_the_metadata() {
     let paper = dir.path().join("s2.paper.mcap");
     sim(2, &raw);
     kneelog_ok(&["fuse", "--method", "tognetti2015", p(&raw), "-o", p(&paper)]);
-    let v: serde_json::Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&paper)])).expect("json");
+    let v: serde_json::Value = eval_json(&paper);
     assert_eq!(v["sessions"][0]["method"], "tognetti2015");
     // The paper's filter beats the nominal goniometer over the trials on average (S2's
     // goniometer is nearly right, 2.5 deg in the fastest walk, where the paper's filter is
@@ -172,8 +160,7 @@ fn alignment_failure_degrades_to_the_goniometer_or_exits_3_with_strict() {
         .collect();
     assert_eq!(events.len(), 1, "{events:?}");
     // Never worse than the goniometer it is left with; eval and report say what is weak.
-    let v: serde_json::Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+    let v: serde_json::Value = eval_json(&out);
     assert_eq!(v["sessions"][0]["quality"], "goniometer_only");
     assert!(
         v["sessions"][0]["warnings"][0]
@@ -327,8 +314,7 @@ fn real_xsens_walking_both_methods_against_the_reference() {
             "--params",
             p(&params),
         ]);
-        let json: serde_json::Value =
-            serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+        let json: serde_json::Value = eval_json(&out);
         let t = &json["trials"][0];
         assert_eq!(t["name"], "whole_session");
         hy.push(t["rmse"]["hy"].as_f64().expect("hy"));
@@ -395,22 +381,21 @@ fn a_slipped_sensor_is_realigned_and_the_event_logged() {
         "[realign]\nenabled = false\n[kneelog.guard]\nslip_latch = false\nprior_sigma = 0.0\n",
     )
     .expect("params");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "daily",
-        "--subject",
-        "1",
-        "--seed",
-        "7",
-        "--duration",
-        "1600s",
-        "--slip",
-        "thigh:0,12,9@600",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(
+        &raw,
+        &[
+            "--protocol",
+            "daily",
+            "--subject",
+            "1",
+            "--seed",
+            "7",
+            "--duration",
+            "1600s",
+            "--slip",
+            "thigh:0,12,9@600",
+        ],
+    );
     kneelog_ok(&["fuse", p(&raw), "-o", p(&fused)]);
     kneelog_ok(&[
         "fuse",
@@ -509,8 +494,7 @@ fn real_xsens_walking_fuses_unattended_with_defaults() {
             .expect("metadata")
             .expect("kneelog.fusion");
         assert_eq!(m["quality"], "degraded", "{side}");
-        let json: serde_json::Value =
-            serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+        let json: serde_json::Value = eval_json(&out);
         let t = &json["trials"][0];
         let hy = t["rmse"]["hy"].as_f64().expect("hy");
         let g = t["rmse"]["g"].as_f64().expect("g");
@@ -527,17 +511,16 @@ fn real_xsens_walking_fuses_unattended_with_defaults() {
 fn mid_segment_sensors_without_calibration_fuse_with_defaults() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("s4.raw.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--subject",
-        "4",
-        "--placement",
-        "mid-segment",
-        "--no-calibration",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(
+        &raw,
+        &[
+            "--subject",
+            "4",
+            "--placement",
+            "mid-segment",
+            "--no-calibration",
+        ],
+    );
     let no_gyro = dir.path().join("nogyro.toml");
     std::fs::write(&no_gyro, "[kneelog]\ngyro_rate = false\n").expect("params");
     for extra in [vec![], vec!["--params", p(&no_gyro)]] {
@@ -545,8 +528,7 @@ fn mid_segment_sensors_without_calibration_fuse_with_defaults() {
         let mut args = vec!["fuse", p(&raw), "-o", p(&out)];
         args.extend(extra.iter().copied());
         kneelog_ok(&args);
-        let v: serde_json::Value =
-            serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+        let v: serde_json::Value = eval_json(&out);
         let trials = v["trials"].as_array().expect("trials");
         assert_eq!(trials.len(), 6);
         let (mut shy, mut sg) = (0.0, 0.0);
@@ -569,22 +551,20 @@ fn tug_from_seated_without_calibration_fuses_with_defaults() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("tug.raw.mcap");
     let out = dir.path().join("tug.fused.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "tug",
-        "--subject",
-        "2",
-        "--placement",
-        "mid-segment",
-        "--no-calibration",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(
+        &raw,
+        &[
+            "--protocol",
+            "tug",
+            "--subject",
+            "2",
+            "--placement",
+            "mid-segment",
+            "--no-calibration",
+        ],
+    );
     kneelog_ok(&["fuse", p(&raw), "-o", p(&out)]);
-    let v: serde_json::Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+    let v: serde_json::Value = eval_json(&out);
     let trials = v["trials"].as_array().expect("trials");
     assert_eq!(trials.len(), 9);
     let (mut shy, mut sg) = (0.0, 0.0);
@@ -608,22 +588,20 @@ fn tug_without_a_stand_takes_the_straight_knee_between_rise_and_walk() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("tug3.raw.mcap");
     let out = dir.path().join("tug3.fused.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "tug",
-        "--subject",
-        "3",
-        "--placement",
-        "band",
-        "--no-calibration",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(
+        &raw,
+        &[
+            "--protocol",
+            "tug",
+            "--subject",
+            "3",
+            "--placement",
+            "band",
+            "--no-calibration",
+        ],
+    );
     kneelog_ok(&["fuse", p(&raw), "-o", p(&out)]);
-    let v: serde_json::Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(&out)])).expect("eval json");
+    let v: serde_json::Value = eval_json(&out);
     let trials = v["trials"].as_array().expect("trials");
     assert_eq!(trials.len(), 9);
     for t in trials {

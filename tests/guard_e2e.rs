@@ -5,16 +5,11 @@
 
 use std::path::Path;
 
-use kneelog_tests::kneelog_ok;
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("utf-8 path")
-}
+use kneelog_tests::{arg as p, eval_json, kneelog_ok, record_sim};
 
 /// Per trial (name, hy, g, mean weight, fraction below 0.5) from `eval --json`.
 fn trials(fused: &Path) -> Vec<(String, f64, f64, f64, f64)> {
-    let v: serde_json::Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(fused)])).expect("eval json");
+    let v: serde_json::Value = eval_json(fused);
     v["trials"]
         .as_array()
         .expect("trials")
@@ -36,16 +31,7 @@ fn trials(fused: &Path) -> Vec<(String, f64, f64, f64, f64)> {
 fn a_wrong_alignment_falls_back_on_the_goniometer_and_the_weight_says_so() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("tug.raw.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "tug",
-        "--subject",
-        "2",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(&raw, &["--protocol", "tug", "--subject", "2"]);
     // Its own windows: the accelerometers are trusted.
     let good = dir.path().join("good.mcap");
     kneelog_ok(&["fuse", p(&raw), "-o", p(&good)]);
@@ -105,8 +91,7 @@ fn a_wrong_alignment_falls_back_on_the_goniometer_and_the_weight_says_so() {
 /// Per trial (name, hy, g) against the simulator's truth: after a slip the reference
 /// orientations keep the pre-slip mounting, so `theta_r` is no longer the knee angle.
 fn trials_vs_truth(fused: &Path) -> Vec<(String, f64, f64)> {
-    let v: serde_json::Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(fused)])).expect("eval json");
+    let v: serde_json::Value = eval_json(fused);
     v["trials"]
         .as_array()
         .expect("trials")
@@ -127,19 +112,18 @@ fn a_sensor_turned_about_the_knee_axis_latches_and_the_angle_stays_with_the_goni
     let raw = dir.path().join("sport.raw.mcap");
     // The thigh sensor turns by 10 deg about the knee axis mid-session: the hinge model stays
     // consistent, the windowed figures let the filter take the step as a goniometer offset.
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "sport",
-        "--no-calibration",
-        "--subject",
-        "1",
-        "--slip",
-        "thigh:0,0,10@80",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(
+        &raw,
+        &[
+            "--protocol",
+            "sport",
+            "--no-calibration",
+            "--subject",
+            "1",
+            "--slip",
+            "thigh:0,0,10@80",
+        ],
+    );
     let fused = dir.path().join("fused.mcap");
     kneelog_ok(&["fuse", p(&raw), "-o", p(&fused)]);
     let t = trials_vs_truth(&fused);
@@ -175,19 +159,18 @@ fn a_sensor_turned_about_the_knee_axis_latches_and_the_angle_stays_with_the_goni
 fn a_wrong_alignment_about_the_knee_axis_is_caught_by_the_prior_check() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("sport.raw.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "sport",
-        "--placement",
-        "band",
-        "--no-calibration",
-        "--subject",
-        "2",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(
+        &raw,
+        &[
+            "--protocol",
+            "sport",
+            "--placement",
+            "band",
+            "--no-calibration",
+            "--subject",
+            "2",
+        ],
+    );
     let fuse = |out: &Path, params: Option<&Path>| {
         let mut a = vec![
             "fuse",
@@ -233,19 +216,18 @@ fn a_slip_latch_after_the_prior_check_keeps_the_nominal_calibration() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("tug.raw.mcap");
     let out = dir.path().join("tug.fused.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "tug",
-        "--placement",
-        "band",
-        "--no-calibration",
-        "--subject",
-        "3",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(
+        &raw,
+        &[
+            "--protocol",
+            "tug",
+            "--placement",
+            "band",
+            "--no-calibration",
+            "--subject",
+            "3",
+        ],
+    );
     kneelog_ok(&[
         "fuse",
         p(&raw),
@@ -275,16 +257,7 @@ fn a_long_sit_keeps_following_the_goniometer_drift() {
     let dir = tempfile::tempdir().expect("tempdir");
     let raw = dir.path().join("daily.raw.mcap");
     let out = dir.path().join("daily.fused.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--protocol",
-        "daily",
-        "--duration",
-        "20m",
-        "-o",
-        p(&raw),
-    ]);
+    record_sim(&raw, &["--protocol", "daily", "--duration", "20m"]);
     let params = dir.path().join("armed.toml");
     std::fs::write(&params, "[kneelog.guard]\nprior_armed_s = 120.0\n").expect("params");
     kneelog_ok(&["fuse", p(&raw), "-o", p(&out), "--params", p(&params)]);

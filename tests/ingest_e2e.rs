@@ -5,7 +5,6 @@
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -15,7 +14,9 @@ use std::time::{Duration, Instant};
 use kneelog_ingest::recorder::{GAP_LABEL, RecordReport, Recorder, RecorderOptions};
 use kneelog_ingest::udp::{self, ClockSkew, FaultPlan, LoopOptions, ReplayOptions, ReplayReport};
 use kneelog_mcap::{Filter, Sample, SessionReader, SessionWriter, WriterOptions, topics};
-use kneelog_tests::{kneelog_bin, kneelog_ok, repo_root};
+use kneelog_tests::{
+    kneelog_bin, kneelog_ok, replay_to, repo_root, sim_session, spawn_recorder, wait_bounded,
+};
 
 /// Topics the datagram protocol carries.
 const CARRIED: &[&str] = &[
@@ -27,19 +28,6 @@ const CARRIED: &[&str] = &[
     topics::THIGH_ORIENTATION,
     topics::SHANK_ORIENTATION,
 ];
-
-fn sim_session(dir: &Path, seconds: u32) -> PathBuf {
-    let p = dir.join("sim.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--duration",
-        &format!("{seconds}s"),
-        "-o",
-        p.to_str().unwrap(),
-    ]);
-    p
-}
 
 /// Samples of the carried topics, as bit-exact text (`{:?}` of f64 is round-trip exact and
 /// tells -0.0 from 0.0), sorted by (topic, time).
@@ -117,39 +105,12 @@ fn replay_at_100x_arrives_complete_and_bit_exact() {
     );
 }
 
-/// Spawns `kneelog record udp` on an ephemeral port; returns the child and its address.
-fn spawn_recorder(out: &Path, extra: &[&str]) -> (Child, SocketAddr) {
-    spawn_recorder_with(out, extra, Stdio::null())
-}
-
-/// [`spawn_recorder`] with the recorder's standard output going to `stdout`.
-fn spawn_recorder_with(out: &Path, extra: &[&str], stdout: Stdio) -> (Child, SocketAddr) {
-    let mut child = Command::new(kneelog_bin())
-        .args([
-            "record",
-            "udp",
-            "--bind",
-            "127.0.0.1:0",
-            "-o",
-            out.to_str().unwrap(),
-            "--quiet",
-        ])
-        .args(extra)
-        .stderr(Stdio::piped())
-        .stdout(stdout)
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let mut lines = BufReader::new(stderr).lines();
-    let first = lines.next().unwrap().unwrap();
-    // "kneelog: recording on 127.0.0.1:PORT (receive buffer ...".
-    let addr = first
-        .split_whitespace()
-        .nth(3)
-        .and_then(|a| a.parse().ok())
-        .unwrap_or_else(|| panic!("no address in {first:?}"));
-    // Keep draining stderr so the child never blocks on a full pipe.
-    std::thread::spawn(move || for _ in lines {});
+/// `kneelog record udp -o OUT EXTRA` on an ephemeral port (stderr drained); returns the
+/// child and its address.
+fn recorder_into(out: &Path, extra: &[&str], stdout: Stdio) -> (Child, SocketAddr) {
+    let mut args = vec!["-o", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let (child, addr, _stderr) = spawn_recorder(&args, stdout);
     (child, addr)
 }
 
@@ -162,34 +123,13 @@ fn signal(child: &Child, sig: &str) {
     assert!(ok, "kill {sig}");
 }
 
-fn wait_bounded(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            return s;
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            panic!("the recorder did not stop within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 #[test]
 fn cli_replay_at_10x_then_sigterm_finishes_a_complete_file() {
     let dir = tempfile::tempdir().unwrap();
     let src = sim_session(dir.path(), 20);
     let out = dir.path().join("rec.mcap");
-    let (mut child, addr) = spawn_recorder(&out, &["--gonio-cal", "0:10,90:-30"]);
-    kneelog_ok(&[
-        "replay",
-        src.to_str().unwrap(),
-        "--to",
-        &addr.to_string(),
-        "--speed",
-        "10",
-    ]);
+    let (mut child, addr) = recorder_into(&out, &["--gonio-cal", "0:10,90:-30"], Stdio::null());
+    replay_to(&src, addr, "10");
     // Give the recorder a moment to take the last datagrams, then ask it to stop.
     std::thread::sleep(Duration::from_millis(300));
     signal(&child, "-TERM");
@@ -220,8 +160,7 @@ fn record_udp_json_reports_what_was_recorded() {
     let dir = tempfile::tempdir().unwrap();
     let src = sim_session(dir.path(), 5);
     let out = dir.path().join("rec.mcap");
-    let (mut child, addr) =
-        spawn_recorder_with(&out, &["--json", "--idle-stop", "1s"], Stdio::piped());
+    let (mut child, addr) = recorder_into(&out, &["--json", "--idle-stop", "1s"], Stdio::piped());
     let sent = udp::replay(
         &src,
         addr,
@@ -435,7 +374,7 @@ fn kill_9_loses_at_most_the_last_second() {
     let dir = tempfile::tempdir().unwrap();
     let src = sim_session(dir.path(), 20);
     let out = dir.path().join("rec.mcap");
-    let (mut child, addr) = spawn_recorder(&out, &[]);
+    let (mut child, addr) = recorder_into(&out, &[], Stdio::null());
     // Real time: the recorder is killed about 4 s into the session.
     let sender = {
         let src = src.clone();
@@ -1048,7 +987,7 @@ fn a_hostile_sender_neither_stalls_nor_bloats_the_recorder() {
     use kneelog_mcap::Segment;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("rec.mcap");
-    let (mut child, addr) = spawn_recorder(&out, &[]);
+    let (mut child, addr) = recorder_into(&out, &[], Stdio::null());
     let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut buf = Vec::new();
     let send = |p: &Packet, buf: &mut Vec<u8>| {

@@ -1,8 +1,12 @@
 //! Shared helpers of the end-to-end tests in `tests/*.rs`: locating the `kneelog` binary
 //! that `cargo test --workspace` built, and running it.
 
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 /// Path of the `kneelog` binary built by the same `cargo test` invocation.
 ///
@@ -47,6 +51,92 @@ pub fn kneelog_ok(args: &[&str]) -> String {
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8(out.stdout).expect("utf-8 stdout")
+}
+
+/// A path as a command-line argument (the tests' temporary paths are UTF-8).
+pub fn arg(path: &Path) -> &str {
+    path.to_str().expect("utf-8 path")
+}
+
+/// `kneelog record sim ARGS -o RAW`: a simulated session written to `raw`.
+pub fn record_sim(raw: &Path, args: &[&str]) {
+    let mut a = vec!["record", "sim"];
+    a.extend_from_slice(args);
+    a.extend(["-o", arg(raw)]);
+    kneelog_ok(&a);
+}
+
+/// `kneelog eval --json FUSED`, parsed.
+pub fn eval_json(fused: &Path) -> serde_json::Value {
+    serde_json::from_str(&kneelog_ok(&["eval", "--json", arg(fused)])).expect("eval json")
+}
+
+/// `kneelog record sim --duration <seconds>s` into `dir/sim.mcap`: a session to replay.
+pub fn sim_session(dir: &Path, seconds: u32) -> PathBuf {
+    let p = dir.join("sim.mcap");
+    record_sim(&p, &["--duration", &format!("{seconds}s")]);
+    p
+}
+
+/// Spawns `kneelog record udp --bind 127.0.0.1:0 --quiet ARGS` (standard input piped,
+/// standard output to `stdout`) and waits for its `recording on ADDR` line; returns the
+/// child, that address and a thread collecting the rest of its stderr (so the child never
+/// blocks on a full pipe).
+pub fn spawn_recorder(
+    args: &[&str],
+    stdout: Stdio,
+) -> (Child, SocketAddr, JoinHandle<Vec<String>>) {
+    let mut child = Command::new(kneelog_bin())
+        .args(["record", "udp", "--bind", "127.0.0.1:0", "--quiet"])
+        .args(args)
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .stdout(stdout)
+        .spawn()
+        .expect("spawn kneelog record udp");
+    let mut lines = BufReader::new(child.stderr.take().expect("stderr")).lines();
+    let addr: SocketAddr = loop {
+        let l = lines
+            .next()
+            .expect("the recorder ended before saying its address")
+            .expect("stderr line");
+        // "kneelog: recording on 127.0.0.1:PORT (receive buffer ...".
+        if let Some(a) = l.split_whitespace().nth(3).and_then(|a| a.parse().ok())
+            && l.contains("recording on")
+        {
+            break a;
+        }
+    };
+    let rest = std::thread::spawn(move || lines.map_while(Result::ok).collect::<Vec<_>>());
+    (child, addr, rest)
+}
+
+/// `kneelog replay SRC --to ADDR --speed SPEED`.
+pub fn replay_to(src: &Path, addr: SocketAddr, speed: &str) {
+    kneelog_ok(&[
+        "replay",
+        arg(src),
+        "--to",
+        &addr.to_string(),
+        "--speed",
+        speed,
+    ]);
+}
+
+/// Waits for `child` to exit; past `limit` kills it and panics (a recorder that does not
+/// stop).
+pub fn wait_bounded(child: &mut Child, limit: Duration) -> ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().expect("try_wait") {
+            return s;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("the recorder did not stop within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// Environment variable carrying the arguments (one per line) of the command that

@@ -5,30 +5,18 @@
 
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
-use std::time::{Duration, Instant};
+use std::thread::JoinHandle;
+use std::time::Duration;
 
 use kneelog_ingest::recorder::{Recorder, RecorderOptions, SUMMARY_LABEL};
 use kneelog_ingest::udp::{self, LoopOptions, ReplayOptions};
 use kneelog_mcap::{Event, EventKind, SessionReader, SessionWriter, WriterOptions, labels, meta};
-use kneelog_tests::{kneelog_bin, kneelog_ok, rerun_cli};
-
-fn sim_session(dir: &Path, seconds: u32) -> PathBuf {
-    let p = dir.join("sim.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--duration",
-        &format!("{seconds}s"),
-        "-o",
-        p.to_str().unwrap(),
-    ]);
-    p
-}
+use kneelog_tests::{replay_to, rerun_cli, sim_session, spawn_recorder, wait_bounded};
 
 fn events(path: &Path) -> Vec<Event> {
     kneelog_mcap::events(&SessionReader::open(path).unwrap()).unwrap()
@@ -80,43 +68,11 @@ fn replay_then_record_reproduces_every_event_exactly() {
     assert_eq!(session_events(&out), want);
 }
 
-/// Spawns `kneelog record udp` on an ephemeral port with standard input piped; returns the
-/// child, its address and a thread collecting the rest of its stderr.
-fn spawn_recorder(args: &[&str]) -> (Child, SocketAddr, std::thread::JoinHandle<Vec<String>>) {
-    let mut child = Command::new(kneelog_bin())
-        .args(["record", "udp", "--bind", "127.0.0.1:0", "--quiet"])
-        .args(["--idle-stop", "1s"])
-        .args(args)
-        .stdin(Stdio::piped())
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr: SocketAddr = loop {
-        let l = lines.next().unwrap().unwrap();
-        if let Some(a) = l.split_whitespace().nth(3).and_then(|a| a.parse().ok())
-            && l.contains("recording on")
-        {
-            break a;
-        }
-    };
-    let rest = std::thread::spawn(move || lines.map_while(Result::ok).collect::<Vec<_>>());
-    (child, addr, rest)
-}
-
-fn wait_bounded(child: &mut Child) -> std::process::ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            return s;
-        }
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            panic!("the recorder did not stop by --idle-stop");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
+/// `kneelog record udp --idle-stop 1s ARGS` (see [`spawn_recorder`]).
+fn spawn_idle_stopping(args: &[&str]) -> (Child, SocketAddr, JoinHandle<Vec<String>>) {
+    let mut a = vec!["--idle-stop", "1s"];
+    a.extend_from_slice(args);
+    spawn_recorder(&a, Stdio::null())
 }
 
 #[test]
@@ -124,22 +80,15 @@ fn lines_on_standard_input_are_operator_marks() {
     let dir = tempfile::tempdir().unwrap();
     let src = sim_session(dir.path(), 5);
     let out = dir.path().join("rec.mcap");
-    let (mut child, addr, rest) = spawn_recorder(&["-o", out.to_str().unwrap()]);
+    let (mut child, addr, rest) = spawn_idle_stopping(&["-o", out.to_str().unwrap()]);
     {
         let mut stdin = child.stdin.take().unwrap();
         stdin
             .write_all(b"s\ns\nc\n\nc\nt walking_1\nt\nx\nm heel strike\n?\n")
             .unwrap();
     }
-    kneelog_ok(&[
-        "replay",
-        src.to_str().unwrap(),
-        "--to",
-        &addr.to_string(),
-        "--speed",
-        "10",
-    ]);
-    let status = wait_bounded(&mut child);
+    replay_to(&src, addr, "10");
+    let status = wait_bounded(&mut child, Duration::from_secs(60));
     let err = rest.join().unwrap().join("\n");
     assert!(status.success(), "{err}");
     // Echoed on the terminal.
@@ -263,7 +212,7 @@ fn live_view_shows_the_fused_angle_once_the_windows_are_marked() {
     );
     let out = dir.path().join("rec.mcap");
     let rrd = dir.path().join("live.rrd");
-    let (mut child, addr, rest) = spawn_recorder(&[
+    let (mut child, addr, rest) = spawn_idle_stopping(&[
         "--no-marks",
         "--gonio-cal",
         &gonio_cal,
@@ -272,15 +221,8 @@ fn live_view_shows_the_fused_angle_once_the_windows_are_marked() {
         "--view-save",
         rrd.to_str().unwrap(),
     ]);
-    kneelog_ok(&[
-        "replay",
-        src.to_str().unwrap(),
-        "--to",
-        &addr.to_string(),
-        "--speed",
-        "20",
-    ]);
-    let status = wait_bounded(&mut child);
+    replay_to(&src, addr, "20");
+    let status = wait_bounded(&mut child, Duration::from_secs(60));
     let err = rest.join().unwrap().join("\n");
     assert!(status.success(), "{err}");
     assert!(

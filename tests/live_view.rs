@@ -7,14 +7,14 @@
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
-use std::net::SocketAddr;
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use kneelog_mcap::{Filter, Sample, Segment, SessionReader};
-use kneelog_tests::{kneelog, kneelog_bin, kneelog_ok, rerun_cli};
+use kneelog_tests::{
+    kneelog, kneelog_ok, replay_to, rerun_cli, sim_session, spawn_recorder, wait_bounded,
+};
 
 /// Temporal rows per entity of an .rrd (`rerun rrd print`: one line per chunk), after
 /// `rerun rrd verify`; `None` without the CLI.
@@ -251,58 +251,24 @@ fn view_flags_are_exclusive_and_a_bad_address_stops_before_recording() {
 #[test]
 fn record_udp_view_save_streams_what_is_written() {
     let dir = tempfile::tempdir().unwrap();
-    let src = dir.path().join("src.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--duration",
-        "20s",
-        "-o",
-        src.to_str().unwrap(),
-    ]);
+    let src = sim_session(dir.path(), 20);
     let out = dir.path().join("rec.mcap");
     let rrd = dir.path().join("live.rrd");
-    let mut child = Command::new(kneelog_bin())
-        .args(["record", "udp", "--bind", "127.0.0.1:0", "--quiet"])
-        .args(["--idle-stop", "1s", "--gonio-cal", "0:10,90:-30"])
-        .arg("-o")
-        .arg(&out)
-        .arg("--view-save")
-        .arg(&rrd)
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr: SocketAddr = loop {
-        let l = lines.next().unwrap().unwrap();
-        // "kneelog: recording on 127.0.0.1:PORT (receive buffer ...".
-        if let Some(a) = l.split_whitespace().nth(3).and_then(|a| a.parse().ok())
-            && l.contains("recording on")
-        {
-            break a;
-        }
-    };
-    let rest = std::thread::spawn(move || lines.map_while(Result::ok).collect::<Vec<_>>());
-    kneelog_ok(&[
-        "replay",
-        src.to_str().unwrap(),
-        "--to",
-        &addr.to_string(),
-        "--speed",
-        "20",
-    ]);
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if t0.elapsed() > Duration::from_secs(30) {
-            let _ = child.kill();
-            panic!("the recorder did not stop by --idle-stop");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let (mut child, addr, rest) = spawn_recorder(
+        &[
+            "--idle-stop",
+            "1s",
+            "--gonio-cal",
+            "0:10,90:-30",
+            "-o",
+            out.to_str().unwrap(),
+            "--view-save",
+            rrd.to_str().unwrap(),
+        ],
+        Stdio::null(),
+    );
+    replay_to(&src, addr, "20");
+    let status = wait_bounded(&mut child, Duration::from_secs(30));
     let err = rest.join().unwrap().join("\n");
     assert!(status.success(), "{err}");
     let line = live_line(&err);

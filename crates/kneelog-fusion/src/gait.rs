@@ -501,34 +501,36 @@ pub fn analyse_bout(
     }
 }
 
+/// A knee-like flexion curve over one stride, degrees at `phase` (0..1 from a contact,
+/// wrapped): 5 deg at contact, an 18 deg loading peak at 12 %, 7 deg at 40 %, the 60 deg
+/// swing peak at 72 %, the 3 deg minimum at 97 %. The known shape the gait tests (here and
+/// in the viewer) build their walks from.
+pub fn synthetic_stride_deg(phase: f64) -> f64 {
+    let pts = [
+        (0.0, 5.0),
+        (12.0, 18.0),
+        (40.0, 7.0),
+        (60.0, 38.0),
+        (72.0, 60.0),
+        (90.0, 15.0),
+        (97.0, 3.0),
+        (100.0, 5.0),
+    ];
+    let x = phase.rem_euclid(1.0) * 100.0;
+    let k = pts
+        .windows(2)
+        .position(|w| x <= w[1].0)
+        .unwrap_or(pts.len() - 2);
+    let (a, b) = (pts[k], pts[k + 1]);
+    let u = (x - a.0) / (b.0 - a.0);
+    // Cosine easing keeps the extremes at the knots.
+    a.1 + (b.1 - a.1) * 0.5 * (1.0 - (std::f64::consts::PI * u).cos())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use std::f64::consts::TAU;
-
-    /// A knee-like curve: 5 deg at contact, 18 deg loading peak at 12 %, 7 deg at 40 %,
-    /// 60 deg swing peak at 72 %, minimum 3 deg at 97 %.
-    fn knee_at(ph: f64) -> f64 {
-        let pts = [
-            (0.0, 5.0),
-            (12.0, 18.0),
-            (40.0, 7.0),
-            (60.0, 38.0),
-            (72.0, 60.0),
-            (90.0, 15.0),
-            (97.0, 3.0),
-            (100.0, 5.0),
-        ];
-        let x = ph.rem_euclid(1.0) * 100.0;
-        let k = pts
-            .windows(2)
-            .position(|w| x <= w[1].0)
-            .unwrap_or(pts.len() - 2);
-        let (a, b) = (pts[k], pts[k + 1]);
-        let u = (x - a.0) / (b.0 - a.0);
-        // Cosine easing keeps the extremes at the knots.
-        a.1 + (b.1 - a.1) * 0.5 * (1.0 - (std::f64::consts::PI * u).cos())
-    }
 
     struct Walk {
         t: Vec<f64>,
@@ -570,7 +572,7 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             let e = ((rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * noise;
             w.t.push(t);
-            w.knee.push(knee_at(ph) + e);
+            w.knee.push(synthetic_stride_deg(ph) + e);
             let mut a = [9.81 + 2.0 * (TAU * ph).sin(), 1.0 * (TAU * ph).cos(), 0.3];
             for c in &contacts {
                 let s = t - c;
@@ -664,7 +666,7 @@ mod tests {
         let st = cycle_stats(&b.curves[0]).expect("test");
         assert_eq!(st.mean.len(), CYCLE_POINTS);
         let truth: Vec<f64> = (0..CYCLE_POINTS)
-            .map(|j| knee_at(j as f64 / 100.0))
+            .map(|j| synthetic_stride_deg(j as f64 / 100.0))
             .collect();
         let rms = rms_difference(&st.mean, &truth);
         assert!(rms < 1.0, "rms {rms}");

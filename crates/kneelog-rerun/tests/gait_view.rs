@@ -6,31 +6,9 @@
 
 use std::collections::BTreeSet;
 
+use kneelog_fusion::gait::synthetic_stride_deg;
 use kneelog_rerun::log::{paths, series};
 use kneelog_rerun::{Event, EventKind, LogOptions, SessionData, gait, log_session};
-
-/// A knee-like curve over the cycle (phase 0..1): 5 deg at contact, an 18 deg loading peak,
-/// 60 deg at 72 % of the stride, then extension before the next contact.
-fn knee_at(ph: f64) -> f64 {
-    let pts = [
-        (0.0, 5.0),
-        (12.0, 18.0),
-        (40.0, 7.0),
-        (60.0, 38.0),
-        (72.0, 60.0),
-        (90.0, 15.0),
-        (97.0, 3.0),
-        (100.0, 5.0),
-    ];
-    let x = ph.rem_euclid(1.0) * 100.0;
-    let k = pts
-        .windows(2)
-        .position(|w| x <= w[1].0)
-        .unwrap_or(pts.len() - 2);
-    let (a, b) = (pts[k], pts[k + 1]);
-    let u = (x - a.0) / (b.0 - a.0);
-    a.1 + (b.1 - a.1) * 0.5 * (1.0 - (std::f64::consts::PI * u).cos())
-}
 
 const STRIDE_S: f64 = 1.1;
 
@@ -43,7 +21,7 @@ fn walking_session(name: &str, walk_s: f64) -> SessionData {
         let t = i as f64 * 0.01;
         let walking = (5.0..5.0 + walk_s).contains(&t);
         let hy = if walking {
-            knee_at((t - 5.0) / STRIDE_S)
+            synthetic_stride_deg((t - 5.0) / STRIDE_S)
         } else {
             5.0
         };
@@ -104,7 +82,7 @@ fn walking_trial_gets_its_gait_cycles() {
     // Each mean is the curve it was made from (the contact sits at the terminal-swing minimum,
     // 3 % before the curve's phase 0: compare shifted).
     let expect: Vec<f64> = (0..101)
-        .map(|j| knee_at((j as f64 - 3.0) / 100.0))
+        .map(|j| synthetic_stride_deg((j as f64 - 3.0) / 100.0))
         .collect();
     let rms = |m: &[f64], off: f64| {
         (m.iter()

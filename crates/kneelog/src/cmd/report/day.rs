@@ -6,6 +6,8 @@ use std::fmt::Write as _;
 
 use kneelog_fusion::day::{HourSummary, TransitionKind};
 use kneelog_pipeline::day::Day;
+use plotters::coord::cartesian::Cartesian2d;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use kneelog_fusion::day::DAY_OVERVIEW_MIN_S;
@@ -74,59 +76,60 @@ fn svg_of(svg: String) -> String {
     }
 }
 
-fn steps_svg(hours: &[HourSummary]) -> anyhow::Result<String> {
+/// The drawing of an hourly bar chart (one lifetime: the chart and the SVG it writes to).
+type HourChart<'a> = ChartContext<'a, SVGBackend<'a>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// One hourly bar chart (576 x 260 px, the session's hours on x, `0..top` on y): the frame,
+/// captions and mesh both charts share; `bars` draws into it.
+fn hour_bars_svg(
+    caption: &str,
+    y_desc: Option<&str>,
+    hours: &[HourSummary],
+    top: f64,
+    bars: impl for<'a> FnOnce(&mut HourChart<'a>) -> anyhow::Result<()>,
+) -> anyhow::Result<String> {
     let n = hours.len().max(1) as f64;
-    let top = hours.iter().map(|h| h.steps).max().unwrap_or(0).max(10) as f64 * 1.1;
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (576, 260)).into_drawing_area();
         root.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(&root)
-            .caption("Steps per hour", ("sans-serif", 16))
+            .caption(caption, ("sans-serif", 16))
             .margin(8)
             .x_label_area_size(36)
             .y_label_area_size(56)
             .build_cartesian_2d(0.0..n, 0.0..top)?;
-        chart
-            .configure_mesh()
-            .x_desc("Hour of the session")
-            .x_label_formatter(&hour_label)
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc("Hour of the session");
+        if let Some(d) = y_desc {
+            mesh.y_desc(d);
+        }
+        mesh.x_label_formatter(&hour_label)
             .y_label_formatter(&|y| format!("{y:.0}"))
             .label_style(("sans-serif", 13))
             .axis_desc_style(("sans-serif", 14))
             .light_line_style(RGBColor(238, 238, 238))
             .draw()?;
-        chart.draw_series(hours.iter().map(|h| {
-            let x = h.hour as f64;
-            Rectangle::new([(x + 0.1, 0.0), (x + 0.9, h.steps as f64)], STEPS.filled())
-        }))?;
+        bars(&mut chart)?;
         root.present()?;
     }
     Ok(svg_of(svg))
 }
 
+fn steps_svg(hours: &[HourSummary]) -> anyhow::Result<String> {
+    let top = hours.iter().map(|h| h.steps).max().unwrap_or(0).max(10) as f64 * 1.1;
+    hour_bars_svg("Steps per hour", None, hours, top, |chart| {
+        chart.draw_series(hours.iter().map(|h| {
+            let x = h.hour as f64;
+            Rectangle::new([(x + 0.1, 0.0), (x + 0.9, h.steps as f64)], STEPS.filled())
+        }))?;
+        Ok(())
+    })
+}
+
 fn bands_svg(hours: &[HourSummary]) -> anyhow::Result<String> {
-    let n = hours.len().max(1) as f64;
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, (576, 260)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption("Time in knee-flexion bands per hour", ("sans-serif", 16))
-            .margin(8)
-            .x_label_area_size(36)
-            .y_label_area_size(56)
-            .build_cartesian_2d(0.0..n, 0.0..66.0)?;
-        chart
-            .configure_mesh()
-            .x_desc("Hour of the session")
-            .y_desc("Minutes")
-            .x_label_formatter(&hour_label)
-            .y_label_formatter(&|y| format!("{y:.0}"))
-            .label_style(("sans-serif", 13))
-            .axis_desc_style(("sans-serif", 14))
-            .light_line_style(RGBColor(238, 238, 238))
-            .draw()?;
+    let caption = "Time in knee-flexion bands per hour";
+    hour_bars_svg(caption, Some("Minutes"), hours, 66.0, |chart| {
         for (k, color) in BANDS.iter().enumerate() {
             chart
                 .draw_series(hours.iter().map(|h| {
@@ -149,9 +152,8 @@ fn bands_svg(hours: &[HourSummary]) -> anyhow::Result<String> {
             .background_style(WHITE.mix(0.85))
             .border_style(RGBColor(160, 160, 160))
             .draw()?;
-        root.present()?;
-    }
-    Ok(svg_of(svg))
+        Ok(())
+    })
 }
 
 fn timeline_svg(day: &Day) -> anyhow::Result<String> {
