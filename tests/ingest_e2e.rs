@@ -821,7 +821,9 @@ fn csv_written_by_export_imports_back() {
     };
     let (a, b) = (gonio(&src), gonio(&out));
     assert_eq!(a.len(), b.len());
-    // Export counts t_s from the session start (the earliest log time, as cat and trim do).
+    // Export counts t_s from the session start (the earliest log time, as cat and trim do)
+    // and writes that start as `# t0_ns`: the import puts every sample back at its own
+    // absolute time.
     let start = SessionReader::open(&src)
         .unwrap()
         .messages(&Filter::default())
@@ -830,15 +832,9 @@ fn csv_written_by_export_imports_back() {
         .unwrap()
         .unwrap()
         .log_time_ns;
-    let (a0, b0) = (a[0].0, b[0].0);
-    assert!(
-        b0.abs_diff(a0 - start) <= 1_000,
-        "first t_s {b0} ns, session start + {} ns",
-        a0 - start
-    );
+    assert!(start > 0, "a session start of 0 would not test the origin");
     for ((ta, ra), (tb, rb)) in a.iter().zip(&b) {
-        let (ta, tb) = (ta - a0, tb - b0);
-        assert!(ta.abs_diff(tb) <= 1_000, "time {ta} came back as {tb}");
+        assert!(ta.abs_diff(*tb) <= 1_000, "time {ta} came back as {tb}");
         assert!(
             (ra - rb).abs() <= 1e-9 * ra.abs().max(1.0),
             "dR {ra} came back as {rb}"

@@ -470,7 +470,8 @@ fn session_through_every_command() {
     assert_eq!(rows[3][8], "");
     // The NaN accelerometer sample is dropped and interpolated across (10 ms gap < 35 ms).
     assert_eq!(rows[500][2], "9.81");
-    // The CSV v1 importer reads the export back: same goniometer values, times from t0.
+    // The CSV v1 importer reads the export back: same goniometer values at the same times
+    // (`# t0_ns` + t_s).
     let back = Cursor::new(Vec::new());
     let mut w = SessionWriter::new(back, WriterOptions::default()).expect("writer");
     let rep = kneelog_ingest::csv::import(
@@ -498,7 +499,7 @@ fn session_through_every_command() {
     assert!(
         gon.iter()
             .enumerate()
-            .all(|(k, (t, r))| *t == k as u64 * 10_000_000 && *r == k as f64)
+            .all(|(k, (t, r))| *t == T0 + k as u64 * 10_000_000 && *r == k as f64)
     );
     // Without a goniometer: one row per thigh sample, the goniometer cell empty.
     let no_gonio = dir.path().join("imu.csv");

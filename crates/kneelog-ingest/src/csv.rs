@@ -141,6 +141,8 @@ struct Preamble {
     session: BTreeMap<String, String>,
     /// `# gonio_cal:`, when given.
     file_cal: Option<TwoPointCal>,
+    /// `# t0_ns:` (what `kneelog export` writes): the absolute time of `t_s = 0`, ns.
+    t0_ns: u64,
     /// Line number of the header row.
     header_line: usize,
     /// The header row.
@@ -151,6 +153,7 @@ struct Preamble {
 fn read_preamble<R: BufRead>(lines: &mut TextLines<R>, path: &str) -> Result<Preamble, Error> {
     let mut session = BTreeMap::new();
     let mut file_cal = None;
+    let mut t0_ns = 0;
     loop {
         let Some((i, line)) = lines.next_line().map_err(|(l, m)| err(path, l, m))? else {
             return Err(err(
@@ -170,6 +173,14 @@ fn read_preamble<R: BufRead>(lines: &mut TextLines<R>, path: &str) -> Result<Pre
                         crate::parse_gonio_cal(v)
                             .map_err(|m| err(path, i, format!("gonio_cal: {m}")))?,
                     );
+                } else if k == "t0_ns" {
+                    t0_ns = v.parse().map_err(|_| {
+                        err(
+                            path,
+                            i,
+                            format!("t0_ns: `{}` is not a whole number of ns", quote(v)),
+                        )
+                    })?;
                 } else if !k.is_empty() {
                     session.insert(k.to_string(), v.to_string());
                 }
@@ -179,6 +190,7 @@ fn read_preamble<R: BufRead>(lines: &mut TextLines<R>, path: &str) -> Result<Pre
         return Ok(Preamble {
             session,
             file_cal,
+            t0_ns,
             header_line: i,
             header: line.to_string(),
         });
@@ -318,8 +330,9 @@ impl RowCells<'_> {
             .map(Some)
     }
 
-    /// The row's time (s, ns), which must follow `prev` (s, ns).
-    fn time(&self, prev: Option<(f64, u64)>) -> Result<(f64, u64), Error> {
+    /// The row's time: `t_s` and the absolute ns (`t0_ns` + `t_s`), which must follow
+    /// `prev` (s, ns).
+    fn time(&self, t0_ns: u64, prev: Option<(f64, u64)>) -> Result<(f64, u64), Error> {
         let t_s = self.num(self.cols.present["t"][0], "t_s")?;
         // Session time is u64 nanoseconds: about 584 years at most.
         if !(t_s.is_finite() && t_s >= 0.0 && t_s * 1e9 < u64::MAX as f64) {
@@ -329,7 +342,15 @@ impl RowCells<'_> {
                 format!("t_s = {t_s} must be a number of seconds from 0 to 1.8e10"),
             ));
         }
-        let t_ns = (t_s * 1e9).round() as u64;
+        let t_ns = t0_ns
+            .checked_add((t_s * 1e9).round() as u64)
+            .ok_or_else(|| {
+                err(
+                    self.path,
+                    self.lineno,
+                    format!("t0_ns {t0_ns} + t_s = {t_s} is past the u64 ns clock (584 years)"),
+                )
+            })?;
         if let Some((pt, pns)) = prev
             && (t_s <= pt || t_ns <= pns)
         {
@@ -507,7 +528,7 @@ pub fn import<R: BufRead, W: Write + Seek>(
                 ),
             ));
         }
-        let (t_s, t_ns) = row.time(prev_t)?;
+        let (t_s, t_ns) = row.time(pre.t0_ns, prev_t)?;
         let dt_s = prev_t.map_or(0.0, |(pt, _)| t_s - pt);
         prev_t = Some((t_s, t_ns));
         let out = row.samples((t_s, t_ns, dt_s), seq, synth.as_mut())?;
@@ -597,6 +618,30 @@ mod tests {
             .collect();
         assert_eq!(g.len(), 200);
         assert!((g[199] - 59.7).abs() < 15.0, "{}", g[199]);
+    }
+
+    #[test]
+    fn the_t0_ns_line_of_an_export_is_the_time_origin() {
+        let h = "# gonio_cal: 0:1,90:2\n# t0_ns: 1700000000000000000\nt_s,gonio_delta_r,thigh_ax,thigh_ay,thigh_az,shank_ax,shank_ay,shank_az\n";
+        let (rep, s) = run(
+            &format!("{h}0,1,1,1,1,1,1,1\n0.5,1,1,1,1,1,1,1\n"),
+            CsvOptions::default(),
+        )
+        .unwrap();
+        let t0 = 1_700_000_000_000_000_000;
+        assert_eq!(rep.time_range_ns, Some((t0, t0 + 500_000_000)));
+        assert!(s.iter().all(|x| x.t_ns() >= t0), "{s:?}");
+        // A time base, not a session key.
+        assert!(!rep.session.contains_key("t0_ns"));
+        for bad in ["-1", "x", "1.5", "18446744073709551615"] {
+            let text = format!(
+                "{}# t0_ns: {bad}\n{}",
+                &h[..22],
+                &h[h.find("t_s").unwrap()..]
+            );
+            let e = run(&format!("{text}1,1,1,1,1,1,1,1\n"), CsvOptions::default()).unwrap_err();
+            assert!(e.to_string().contains("t0_ns"), "{bad}: {e}");
+        }
     }
 
     #[test]
