@@ -426,6 +426,23 @@ fn session_through_every_command() {
         .map(|c| c.1)
         .collect();
     assert_eq!(shifted.first(), Some(&(T0 - 500_000_000)));
+    // Warnings carry the prefix of every other command's, with --json too.
+    let m3 = dir.path().join("m3.mcap");
+    for json in [false, true] {
+        let mut args = vec!["merge", gs, is, "-o", m3.to_str().expect("u")];
+        args.extend(["--shift-b", "1000"]);
+        if json {
+            args.push("--json");
+        }
+        let o = kneelog(&args);
+        assert!(o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.lines()
+                .any(|l| l == "kneelog: warning: the two recordings do not overlap in time (clocks differ? see --shift-b)"),
+            "{err}"
+        );
+    }
 
     // export: one row per goniometer sample, fused column where valid.
     let csv_path = dir.path().join("s.csv");

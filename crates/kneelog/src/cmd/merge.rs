@@ -51,9 +51,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 .overlap_s
                 .map_or_else(|| "-".into(), |s| format!("{s:.3} s"))
         );
-        for wmsg in &report.warnings {
-            eprintln!("warning: {wmsg}");
-        }
+    }
+    // On stderr beside the JSON too (it also lists them), as the other commands do.
+    for wmsg in &report.warnings {
+        crate::ui::warning!("{wmsg}");
     }
     Ok(ExitCode::SUCCESS)
 }
