@@ -13,7 +13,7 @@ use std::sync::atomic::AtomicBool;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use kneelog_ingest::recorder::{Recorder, RecorderOptions, SUMMARY_LABEL};
+use kneelog_ingest::recorder::{RecordReport, Recorder, RecorderOptions, SUMMARY_LABEL};
 use kneelog_ingest::udp::{self, LoopOptions, ReplayOptions};
 use kneelog_mcap::{Event, EventKind, SessionReader, SessionWriter, WriterOptions, labels, meta};
 use kneelog_tests::{replay_to, rerun_cli, sim_session, spawn_recorder, wait_bounded};
@@ -30,14 +30,11 @@ fn session_events(path: &Path) -> Vec<Event> {
         .collect()
 }
 
-#[test]
-fn replay_then_record_reproduces_every_event_exactly() {
-    let dir = tempfile::tempdir().unwrap();
-    let src = sim_session(dir.path(), 40);
-    let out = dir.path().join("rec.mcap");
+/// Replays `src` (at 100x) into an in-process recorder writing `out`.
+fn replay_into(src: &Path, out: &Path) -> (udp::ReplayReport, RecordReport) {
     let (socket, _) = udp::bind("127.0.0.1:0".parse().unwrap(), 8 << 20).unwrap();
     let addr = socket.local_addr().unwrap();
-    let writer = SessionWriter::create(&out, WriterOptions::default()).unwrap();
+    let writer = SessionWriter::create(out, WriterOptions::default()).unwrap();
     let rec = Recorder::new(writer, RecorderOptions::default()).unwrap();
     let handle = std::thread::spawn(move || {
         let opts = LoopOptions {
@@ -51,8 +48,16 @@ fn replay_then_record_reproduces_every_event_exactly() {
         speed: Some(100.0),
         ..ReplayOptions::default()
     };
-    let sent = udp::replay(&src, addr, &opts, None).unwrap();
-    let rep = handle.join().unwrap();
+    let sent = udp::replay(src, addr, &opts, None).unwrap();
+    (sent, handle.join().unwrap())
+}
+
+#[test]
+fn replay_then_record_reproduces_every_event_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = sim_session(dir.path(), 40);
+    let out = dir.path().join("rec.mcap");
+    let (sent, rep) = replay_into(&src, &out);
     let want = events(&src);
     // The simulated protocol: stand, flexions and at least one trial, begin and end each.
     assert!(want.len() >= 6, "{want:?}");
@@ -66,6 +71,20 @@ fn replay_then_record_reproduces_every_event_exactly() {
     assert_eq!(rep.counts.devices[&4].written, want.len() as u64);
     // Kind, label, detail and time of every one, in order.
     assert_eq!(session_events(&out), want);
+    // Recorded again: the same events and one summary, the new recorder's (the earlier
+    // recorder's is not sent).
+    let again = dir.path().join("again.mcap");
+    let (sent, _) = replay_into(&out, &again);
+    assert_eq!(
+        (sent.events, sent.summaries_skipped),
+        (want.len() as u64, 1)
+    );
+    assert_eq!(session_events(&again), want);
+    let summaries = events(&again)
+        .into_iter()
+        .filter(|e| e.label == SUMMARY_LABEL)
+        .count();
+    assert_eq!(summaries, 1);
 }
 
 /// `kneelog record udp --idle-stop 1s ARGS` (see [`spawn_recorder`]).

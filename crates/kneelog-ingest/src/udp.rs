@@ -277,6 +277,9 @@ pub struct PacketSource<'r> {
     pub events: u64,
     /// Events whose label and detail were cut to fit a datagram (docs/protocol.md).
     pub events_cut: u64,
+    /// The earlier recorder's `ingest_summary` events, not sent: the recorder that receives
+    /// the replay writes its own.
+    pub summaries_skipped: u64,
 }
 
 impl<'r> PacketSource<'r> {
@@ -299,6 +302,7 @@ impl<'r> PacketSource<'r> {
             renumbered: 0,
             events: 0,
             events_cut: 0,
+            summaries_skipped: 0,
         })
     }
 
@@ -485,6 +489,9 @@ impl Iterator for PacketSource<'_> {
                     Sample::Orientation { segment, t_ns, q } => {
                         self.add_imu(segment, t_ns, ImuPart::Orientation(q), None)
                     }
+                    Sample::Event { label, .. } if label == crate::recorder::SUMMARY_LABEL => {
+                        self.summaries_skipped += 1;
+                    }
                     Sample::Event {
                         t_ns,
                         kind,
@@ -552,6 +559,8 @@ pub struct ReplayReport {
     pub events: u64,
     /// Events whose text was cut to fit a datagram.
     pub events_cut: u64,
+    /// The source's `ingest_summary` events (an earlier recorder's), not sent.
+    pub summaries_skipped: u64,
     /// First and last sequence sent intact, per device.
     pub sent_range: BTreeMap<u32, (u64, u64)>,
     /// Session time span replayed, s.
@@ -703,6 +712,7 @@ pub fn replay(
     report.renumbered = src.renumbered;
     report.events = src.events;
     report.events_cut = src.events_cut;
+    report.summaries_skipped = src.summaries_skipped;
     report.session_s = t_first.map_or(0.0, |t0| (t_last - t0) as f64 * 1e-9);
     report.wall_s = start.elapsed().as_secs_f64();
     Ok(report)

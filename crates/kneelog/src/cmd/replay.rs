@@ -95,6 +95,12 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     }
     let r = replay(&a.file, a.to, &opts, Some(&stop))
         .with_context(|| format!("replaying {}", a.file.display()))?;
+    if r.summaries_skipped > 0 {
+        crate::ui::say!(
+            "kneelog: {} ingest_summary event(s) of the earlier recording not sent (the receiving recorder writes its own)",
+            r.summaries_skipped
+        );
+    }
     if r.events_cut > 0 {
         eprintln!(
             "kneelog: {} event(s) had a label and detail longer than {} bytes: sent cut at a character boundary",
