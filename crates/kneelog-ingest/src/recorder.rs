@@ -21,6 +21,10 @@ pub const GAP_LABEL: &str = "gap";
 pub const RESTART_LABEL: &str = "device_restart";
 /// `/events` label of the end-of-recording counters (kind MARK).
 pub const SUMMARY_LABEL: &str = "ingest_summary";
+/// Detail of the END that closes an operator's window still open when the recording ends
+/// (written at the last sample's time, so the window has an end and says it was not marked).
+pub const CLOSED_AT_END_DETAIL: &str =
+    "not ended by the operator: closed at the end of the recording";
 /// `/events` label written once when a datagram of one device id too many came (kind MARK).
 pub const DEVICE_LIMIT_LABEL: &str = "device_limit";
 
@@ -243,6 +247,8 @@ pub struct Recorder<W: Write + Seek> {
     scratch: Vec<Release<Packet>>,
     tap: Option<SampleTap>,
     marks: Option<std::sync::mpsc::Receiver<crate::marks::OperatorMark>>,
+    /// Labels of the operator's windows begun and not yet ended.
+    open_windows: std::collections::BTreeSet<String>,
 }
 
 /// Sees every sample right after it is written (a live viewer); it must not block.
@@ -279,6 +285,7 @@ impl<W: Write + Seek> Recorder<W> {
             scratch: Vec::new(),
             tap: None,
             marks: None,
+            open_windows: Default::default(),
         })
     }
 
@@ -301,6 +308,15 @@ impl<W: Write + Seek> Recorder<W> {
             .session_time_at_host(host_ns)
             .unwrap_or(self.last_t_ns);
         self.counts.operator_marks += 1;
+        match m.kind {
+            EventKind::Begin => {
+                self.open_windows.insert(m.label.clone());
+            }
+            EventKind::End => {
+                self.open_windows.remove(&m.label);
+            }
+            EventKind::Mark => {}
+        }
         self.put(&Sample::Event {
             t_ns,
             kind: m.kind,
@@ -528,6 +544,14 @@ impl<W: Write + Seek> Recorder<W> {
         // Marks typed before any packet came, at the last time there is.
         let last_host = self.clock.latest_host().unwrap_or(0);
         self.take_marks(last_host)?;
+        for label in std::mem::take(&mut self.open_windows) {
+            self.put(&Sample::Event {
+                t_ns: self.last_t_ns,
+                kind: EventKind::End,
+                label,
+                detail: CLOSED_AT_END_DETAIL.into(),
+            })?;
+        }
         let counts = self.counts.clone();
         let summary = Sample::Event {
             t_ns: self.last_t_ns,
@@ -780,7 +804,7 @@ pub const RECORDED_TOPICS: &[&str] = &[
 mod tests {
     use super::*;
     use crate::protocol::Packet;
-    use kneelog_mcap::{Filter, Segment, SessionReader};
+    use kneelog_mcap::{Filter, Segment, SessionReader, labels};
     use std::io::Cursor;
 
     fn gonio(seq: u64, t: u64) -> Packet {
@@ -951,6 +975,52 @@ mod tests {
         assert_eq!(r.counts().devices[&1].conflicting, 1);
         let rep = r.finish().unwrap();
         assert_eq!(rep.counts.samples_written, 1);
+    }
+
+    #[test]
+    fn a_window_still_open_at_the_end_is_closed_at_the_last_sample() {
+        let mut r = recorder();
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let tap = std::sync::Arc::clone(&seen);
+        r.set_tap(Box::new(move |s: &Sample| {
+            tap.lock().unwrap().push(s.clone())
+        }));
+        let mark = |kind, label: &str| crate::marks::OperatorMark {
+            kind,
+            label: label.into(),
+            detail: String::new(),
+        };
+        r.packet(gonio(0, 1_000), 0).unwrap();
+        r.mark(mark(EventKind::Begin, labels::STATIC_STAND), 1)
+            .unwrap();
+        r.mark(mark(EventKind::End, labels::STATIC_STAND), 2)
+            .unwrap();
+        r.mark(mark(EventKind::Begin, "trial:walk"), 3).unwrap();
+        for s in 1..5 {
+            r.packet(gonio(s, 1_000 + s * 10), 4 + s).unwrap();
+        }
+        r.finish().unwrap();
+        let ends: Vec<(u64, String, String)> = seen
+            .lock()
+            .unwrap()
+            .iter()
+            .filter_map(|s| match s {
+                Sample::Event {
+                    t_ns,
+                    kind: EventKind::End,
+                    label,
+                    detail,
+                } => Some((*t_ns, label.clone(), detail.clone())),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(ends.len(), 2, "{ends:?}");
+        assert_eq!(ends[0].1, labels::STATIC_STAND);
+        assert_eq!(ends[0].2, "");
+        assert_eq!(
+            ends[1],
+            (1_040, "trial:walk".into(), CLOSED_AT_END_DETAIL.into())
+        );
     }
 
     #[test]
