@@ -5,30 +5,18 @@
 
 #![allow(clippy::unwrap_used)] // tests may unwrap
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
-use std::time::{Duration, Instant};
+use std::thread::JoinHandle;
+use std::time::Duration;
 
-use kneelog_ingest::recorder::{Recorder, RecorderOptions, SUMMARY_LABEL};
+use kneelog_ingest::recorder::{RecordReport, Recorder, RecorderOptions, SUMMARY_LABEL};
 use kneelog_ingest::udp::{self, LoopOptions, ReplayOptions};
 use kneelog_mcap::{Event, EventKind, SessionReader, SessionWriter, WriterOptions, labels, meta};
-use kneelog_tests::{kneelog_bin, kneelog_ok, rerun_cli};
-
-fn sim_session(dir: &Path, seconds: u32) -> PathBuf {
-    let p = dir.join("sim.mcap");
-    kneelog_ok(&[
-        "record",
-        "sim",
-        "--duration",
-        &format!("{seconds}s"),
-        "-o",
-        p.to_str().unwrap(),
-    ]);
-    p
-}
+use kneelog_tests::{replay_to, rerun_cli, sim_session, spawn_recorder, wait_bounded};
 
 fn events(path: &Path) -> Vec<Event> {
     kneelog_mcap::events(&SessionReader::open(path).unwrap()).unwrap()
@@ -42,14 +30,11 @@ fn session_events(path: &Path) -> Vec<Event> {
         .collect()
 }
 
-#[test]
-fn replay_then_record_reproduces_every_event_exactly() {
-    let dir = tempfile::tempdir().unwrap();
-    let src = sim_session(dir.path(), 40);
-    let out = dir.path().join("rec.mcap");
+/// Replays `src` (at 100x) into an in-process recorder writing `out`.
+fn replay_into(src: &Path, out: &Path) -> (udp::ReplayReport, RecordReport) {
     let (socket, _) = udp::bind("127.0.0.1:0".parse().unwrap(), 8 << 20).unwrap();
     let addr = socket.local_addr().unwrap();
-    let writer = SessionWriter::create(&out, WriterOptions::default()).unwrap();
+    let writer = SessionWriter::create(out, WriterOptions::default()).unwrap();
     let rec = Recorder::new(writer, RecorderOptions::default()).unwrap();
     let handle = std::thread::spawn(move || {
         let opts = LoopOptions {
@@ -63,8 +48,16 @@ fn replay_then_record_reproduces_every_event_exactly() {
         speed: Some(100.0),
         ..ReplayOptions::default()
     };
-    let sent = udp::replay(&src, addr, &opts, None).unwrap();
-    let rep = handle.join().unwrap();
+    let sent = udp::replay(src, addr, &opts, None).unwrap();
+    (sent, handle.join().unwrap())
+}
+
+#[test]
+fn replay_then_record_reproduces_every_event_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = sim_session(dir.path(), 40);
+    let out = dir.path().join("rec.mcap");
+    let (sent, rep) = replay_into(&src, &out);
     let want = events(&src);
     // The simulated protocol: stand, flexions and at least one trial, begin and end each.
     assert!(want.len() >= 6, "{want:?}");
@@ -78,45 +71,27 @@ fn replay_then_record_reproduces_every_event_exactly() {
     assert_eq!(rep.counts.devices[&4].written, want.len() as u64);
     // Kind, label, detail and time of every one, in order.
     assert_eq!(session_events(&out), want);
+    // Recorded again: the same events and one summary, the new recorder's (the earlier
+    // recorder's is not sent).
+    let again = dir.path().join("again.mcap");
+    let (sent, _) = replay_into(&out, &again);
+    assert_eq!(
+        (sent.events, sent.summaries_skipped),
+        (want.len() as u64, 1)
+    );
+    assert_eq!(session_events(&again), want);
+    let summaries = events(&again)
+        .into_iter()
+        .filter(|e| e.label == SUMMARY_LABEL)
+        .count();
+    assert_eq!(summaries, 1);
 }
 
-/// Spawns `kneelog record udp` on an ephemeral port with standard input piped; returns the
-/// child, its address and a thread collecting the rest of its stderr.
-fn spawn_recorder(args: &[&str]) -> (Child, SocketAddr, std::thread::JoinHandle<Vec<String>>) {
-    let mut child = Command::new(kneelog_bin())
-        .args(["record", "udp", "--bind", "127.0.0.1:0", "--quiet"])
-        .args(["--idle-stop", "1s"])
-        .args(args)
-        .stdin(Stdio::piped())
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr: SocketAddr = loop {
-        let l = lines.next().unwrap().unwrap();
-        if let Some(a) = l.split_whitespace().nth(3).and_then(|a| a.parse().ok())
-            && l.contains("recording on")
-        {
-            break a;
-        }
-    };
-    let rest = std::thread::spawn(move || lines.map_while(Result::ok).collect::<Vec<_>>());
-    (child, addr, rest)
-}
-
-fn wait_bounded(child: &mut Child) -> std::process::ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            return s;
-        }
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            panic!("the recorder did not stop by --idle-stop");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
+/// `kneelog record udp --idle-stop 1s ARGS` (see [`spawn_recorder`]).
+fn spawn_idle_stopping(args: &[&str]) -> (Child, SocketAddr, JoinHandle<Vec<String>>) {
+    let mut a = vec!["--idle-stop", "1s"];
+    a.extend_from_slice(args);
+    spawn_recorder(&a, Stdio::null())
 }
 
 #[test]
@@ -124,22 +99,15 @@ fn lines_on_standard_input_are_operator_marks() {
     let dir = tempfile::tempdir().unwrap();
     let src = sim_session(dir.path(), 5);
     let out = dir.path().join("rec.mcap");
-    let (mut child, addr, rest) = spawn_recorder(&["-o", out.to_str().unwrap()]);
+    let (mut child, addr, rest) = spawn_idle_stopping(&["-o", out.to_str().unwrap()]);
     {
         let mut stdin = child.stdin.take().unwrap();
         stdin
             .write_all(b"s\ns\nc\n\nc\nt walking_1\nt\nx\nm heel strike\n?\n")
             .unwrap();
     }
-    kneelog_ok(&[
-        "replay",
-        src.to_str().unwrap(),
-        "--to",
-        &addr.to_string(),
-        "--speed",
-        "10",
-    ]);
-    let status = wait_bounded(&mut child);
+    replay_to(&src, addr, "10");
+    let status = wait_bounded(&mut child, Duration::from_secs(60));
     let err = rest.join().unwrap().join("\n");
     assert!(status.success(), "{err}");
     // Echoed on the terminal.
@@ -263,7 +231,7 @@ fn live_view_shows_the_fused_angle_once_the_windows_are_marked() {
     );
     let out = dir.path().join("rec.mcap");
     let rrd = dir.path().join("live.rrd");
-    let (mut child, addr, rest) = spawn_recorder(&[
+    let (mut child, addr, rest) = spawn_idle_stopping(&[
         "--no-marks",
         "--gonio-cal",
         &gonio_cal,
@@ -272,15 +240,8 @@ fn live_view_shows_the_fused_angle_once_the_windows_are_marked() {
         "--view-save",
         rrd.to_str().unwrap(),
     ]);
-    kneelog_ok(&[
-        "replay",
-        src.to_str().unwrap(),
-        "--to",
-        &addr.to_string(),
-        "--speed",
-        "20",
-    ]);
-    let status = wait_bounded(&mut child);
+    replay_to(&src, addr, "20");
+    let status = wait_bounded(&mut child, Duration::from_secs(60));
     let err = rest.join().unwrap().join("\n");
     assert!(status.success(), "{err}");
     assert!(

@@ -426,6 +426,23 @@ fn session_through_every_command() {
         .map(|c| c.1)
         .collect();
     assert_eq!(shifted.first(), Some(&(T0 - 500_000_000)));
+    // Warnings carry the prefix of every other command's, with --json too.
+    let m3 = dir.path().join("m3.mcap");
+    for json in [false, true] {
+        let mut args = vec!["merge", gs, is, "-o", m3.to_str().expect("u")];
+        args.extend(["--shift-b", "1000"]);
+        if json {
+            args.push("--json");
+        }
+        let o = kneelog(&args);
+        assert!(o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.lines()
+                .any(|l| l == "kneelog: warning: the two recordings do not overlap in time (clocks differ? see --shift-b)"),
+            "{err}"
+        );
+    }
 
     // export: one row per goniometer sample, fused column where valid.
     let csv_path = dir.path().join("s.csv");
@@ -470,7 +487,8 @@ fn session_through_every_command() {
     assert_eq!(rows[3][8], "");
     // The NaN accelerometer sample is dropped and interpolated across (10 ms gap < 35 ms).
     assert_eq!(rows[500][2], "9.81");
-    // The CSV v1 importer reads the export back: same goniometer values, times from t0.
+    // The CSV v1 importer reads the export back: same goniometer values at the same times
+    // (`# t0_ns` + t_s).
     let back = Cursor::new(Vec::new());
     let mut w = SessionWriter::new(back, WriterOptions::default()).expect("writer");
     let rep = kneelog_ingest::csv::import(
@@ -498,7 +516,7 @@ fn session_through_every_command() {
     assert!(
         gon.iter()
             .enumerate()
-            .all(|(k, (t, r))| *t == k as u64 * 10_000_000 && *r == k as f64)
+            .all(|(k, (t, r))| *t == T0 + k as u64 * 10_000_000 && *r == k as f64)
     );
     // Without a goniometer: one row per thigh sample, the goniometer cell empty.
     let no_gonio = dir.path().join("imu.csv");
