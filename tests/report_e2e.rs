@@ -130,12 +130,139 @@ fn report_sections_walking_figures_determinism_and_browser() {
     // The overview, two plots per trial, one gait-cycle plot per walking trial.
     assert_eq!(html.matches("<svg").count(), 1 + 2 * trials + walking);
 
+    plots_fit_follow_the_data_and_keep_series_apart(&html);
+
     // An unfused file is refused with the missing-input exit code.
     let out = kneelog(&["report", p(&raw), "-o", p(&dir.path().join("x.html"))]);
     assert_eq!(out.status.code(), Some(4), "{:?}", out);
     assert!(String::from_utf8_lossy(&out.stderr).contains("kneelog fuse"));
 
     browser_check(&html_a, dir.path());
+}
+
+/// Value of attribute `name` in the tag `tag` (its text up to `>`).
+fn attr<'a>(tag: &'a str, name: &str) -> Option<&'a str> {
+    let key = format!(" {name}=\"");
+    let i = tag.find(&key)? + key.len();
+    Some(&tag[i..i + tag[i..].find('"')?])
+}
+
+/// Each `<svg ...>...</svg>` of `html` with its width.
+fn svgs(html: &str) -> Vec<(f64, &str)> {
+    html.match_indices("<svg")
+        .filter_map(|(i, _)| {
+            let body = &html[i..i + html[i..].find("</svg>")?];
+            Some((attr(body, "width")?.parse().ok()?, body))
+        })
+        .collect()
+}
+
+/// The `(tag, text)` of each `<text>` element of an SVG.
+fn texts(svg: &str) -> Vec<(&str, &str)> {
+    svg.split("<text")
+        .skip(1)
+        .filter_map(|t| {
+            let end = t.find('>')?;
+            Some((&t[..end], t[end + 1..t.find("</text>")?].trim()))
+        })
+        .collect()
+}
+
+/// Points of each polyline of an SVG, with its opening tag.
+fn polylines(svg: &str) -> Vec<(&str, Vec<(i64, i64)>)> {
+    svg.split("<polyline")
+        .skip(1)
+        .filter_map(|t| {
+            let tag = &t[..t.find('>')?];
+            let pts = attr(tag, "points")?
+                .split_whitespace()
+                .filter_map(|xy| {
+                    let (x, y) = xy.split_once(',')?;
+                    Some((x.parse().ok()?, y.parse().ok()?))
+                })
+                .collect();
+            Some((tag, pts))
+        })
+        .collect()
+}
+
+/// The report's plots as drawn: tick labels inside the figure, trial axes that end near the
+/// data, lines at the data's resolution (no stair steps), and the colour-blind-safe palette
+/// with dashed and dotted single-source lines.
+fn plots_fit_follow_the_data_and_keep_series_apart(html: &str) {
+    const PALETTE: [&str; 4] = ["#0072B2", "#000000", "#D55E00", "#56B4E9"];
+    for (width, svg) in svgs(html) {
+        for (tag, text) in texts(svg) {
+            if attr(tag, "text-anchor") != Some("middle") || tag.contains("transform=") {
+                continue;
+            }
+            let x: f64 = attr(tag, "x").and_then(|v| v.parse().ok()).expect("text x");
+            let size: f64 = attr(tag, "font-size")
+                .and_then(|v| v.parse().ok())
+                .expect("size");
+            // DejaVu Sans digits are 0.64 em wide; a label centred on x needs half its width.
+            let half = 0.64 * size * text.chars().count() as f64 / 2.0;
+            assert!(
+                x - half >= 0.0 && x + half <= width,
+                "label {text:?} at x {x} cut by the {width} px figure"
+            );
+        }
+    }
+    let mut trial_plots = 0;
+    for part in html.split("<div class=\"trial\"").skip(1) {
+        let stats = &part[part.find("peak flexion ").expect("peak") + 13..];
+        let peak: f64 = stats[..stats.find('°').expect("deg")]
+            .parse()
+            .expect("peak number");
+        for (_, svg) in svgs(part).into_iter().take(2) {
+            trial_plots += 1;
+            let top = texts(svg)
+                .into_iter()
+                .filter(|(tag, _)| attr(tag, "text-anchor") == Some("end"))
+                .filter_map(|(_, t)| t.parse::<f64>().ok())
+                .fold(f64::NEG_INFINITY, f64::max);
+            assert!(
+                top >= peak - 20.0 && top <= peak + 20.0,
+                "top y tick {top} for a {peak} deg peak"
+            );
+            // Stair steps put a series' rise on vertical segments (both extremes of a bin at
+            // one x); drawn at the data's times, only rises within one pixel column are.
+            let mut travel = 0i64;
+            let mut vertical = 0i64;
+            for (tag, pts) in polylines(svg) {
+                if pts.len() < 100 {
+                    continue;
+                }
+                let stroke = attr(tag, "stroke").expect("stroke");
+                assert!(PALETTE.contains(&stroke), "series colour {stroke}");
+                let dashed = attr(tag, "stroke-dasharray").is_some();
+                assert_eq!(
+                    dashed,
+                    stroke == PALETTE[2] || stroke == PALETTE[3],
+                    "{stroke}: dashed {dashed}"
+                );
+                for w in pts.windows(2) {
+                    let dy = (w[1].1 - w[0].1).abs();
+                    travel += dy;
+                    if w[0].0 == w[1].0 {
+                        vertical += dy;
+                    }
+                }
+            }
+            let share = vertical as f64 / travel.max(1) as f64;
+            assert!(
+                travel > 0 && share < 0.4,
+                "{vertical} of {travel} px of rise on vertical segments"
+            );
+        }
+    }
+    assert!(trial_plots >= 12, "{trial_plots} trial plots");
+    for style in ["solid", "dashed", "dotted"] {
+        assert!(
+            html.contains(&format!("border-top: 3px {style} ")),
+            "legend {style}"
+        );
+    }
 }
 
 fn on_path(cmd: &str) -> bool {

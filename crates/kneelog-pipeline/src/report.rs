@@ -71,21 +71,26 @@ impl Default for ReportOptions {
     }
 }
 
-/// One bin of a decimated series: the extreme values seen and whether a gap precedes it.
+/// One bin of a decimated series: the extreme values seen, when, and whether a gap precedes it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Bin {
     /// Smallest value in the bin.
     pub min: f64,
     /// Largest value in the bin.
     pub max: f64,
-    /// The minimum came before the maximum (so the drawn path keeps the order).
-    pub min_first: bool,
+    /// When the (first) minimum was seen, ns from the series start.
+    pub t_min_ns: u64,
+    /// When the (first) maximum was seen, ns from the series start.
+    pub t_max_ns: u64,
     /// A data gap ends inside this bin: the drawn line breaks before it.
     pub break_before: bool,
 }
 
-/// A time series kept as min/max per bin; bins double in width (pairs merge) whenever the
-/// series would need more than `max_bins`, so memory is bounded for any duration.
+/// A time series kept as min/max per bin, each at the time it was seen; bins double in
+/// width (pairs merge) whenever the series would need more than `max_bins`, so memory is
+/// bounded for any duration. Drawing the extremes at their own times (not both at the bin's
+/// centre) keeps a slope a slope: at one bin per pixel the path is the data's envelope, with
+/// no stair steps.
 #[derive(Debug, Clone)]
 pub struct MinMaxSeries {
     t0_ns: u64,
@@ -133,7 +138,8 @@ impl MinMaxSeries {
                 *b = Some(Bin {
                     min: v,
                     max: v,
-                    min_first: true,
+                    t_min_ns: rel,
+                    t_max_ns: rel,
                     break_before: brk,
                 })
             }
@@ -141,11 +147,11 @@ impl MinMaxSeries {
                 b.break_before |= brk;
                 if v < b.min {
                     b.min = v;
-                    b.min_first = false;
+                    b.t_min_ns = rel;
                 }
                 if v > b.max {
                     b.max = v;
-                    b.min_first = true;
+                    b.t_max_ns = rel;
                 }
             }
         }
@@ -171,26 +177,25 @@ impl MinMaxSeries {
         &self.bins
     }
 
-    /// Polylines in seconds from `t0`: each bin contributes its min and max in time order;
-    /// a line breaks where a gap was marked.
+    /// Polylines in seconds from `t0`: each bin contributes its min and max at the times
+    /// they were seen, in time order; a line breaks where a gap was marked.
     pub fn polylines(&self) -> Vec<Vec<(f64, f64)>> {
         let mut out: Vec<Vec<(f64, f64)>> = Vec::new();
-        let w = self.bin_ns as f64 * 1e-9;
-        for (i, b) in self.bins.iter().enumerate() {
-            let Some(b) = b else { continue };
+        let s = |t: u64| t as f64 * 1e-9;
+        for b in self.bins.iter().flatten() {
             if b.break_before || out.is_empty() {
                 out.push(Vec::new());
             }
-            let x = (i as f64 + 0.5) * w;
             if let Some(line) = out.last_mut() {
-                let (first, second) = if b.min_first {
-                    (b.min, b.max)
+                let (min, max) = ((s(b.t_min_ns), b.min), (s(b.t_max_ns), b.max));
+                let (first, second) = if b.t_min_ns <= b.t_max_ns {
+                    (min, max)
                 } else {
-                    (b.max, b.min)
+                    (max, min)
                 };
-                line.push((x, first));
+                line.push(first);
                 if second != first {
-                    line.push((x, second));
+                    line.push(second);
                 }
             }
         }
@@ -212,25 +217,22 @@ fn merge_bins(a: Option<Bin>, b: Option<Bin>) -> Option<Bin> {
         (None, x) | (x, None) => return x,
         (Some(a), Some(b)) => (a, b),
     };
-    let (min, min_t) = if b.min < a.min {
-        (b.min, 1)
+    // Ties keep the earlier bin's extreme, as `push` keeps the first of equal values.
+    let (min, t_min_ns) = if b.min < a.min {
+        (b.min, b.t_min_ns)
     } else {
-        (a.min, 0)
+        (a.min, a.t_min_ns)
     };
-    let (max, max_t) = if b.max > a.max {
-        (b.max, 1)
+    let (max, t_max_ns) = if b.max > a.max {
+        (b.max, b.t_max_ns)
     } else {
-        (a.max, 0)
-    };
-    let min_first = if min_t == max_t {
-        if min_t == 0 { a.min_first } else { b.min_first }
-    } else {
-        min_t < max_t
+        (a.max, a.t_max_ns)
     };
     Some(Bin {
         min,
         max,
-        min_first,
+        t_min_ns,
+        t_max_ns,
         break_before: a.break_before || b.break_before,
     })
 }
@@ -1063,6 +1065,28 @@ mod tests {
         let pts: Vec<(f64, f64)> = s.polylines().concat();
         assert!(pts.iter().any(|p| p.1 == hi));
         assert_eq!(s.polylines().len(), 1);
+    }
+
+    #[test]
+    fn minmax_path_runs_through_samples_without_stair_steps() {
+        // 60 s of a 0.9 Hz swing at 100 Hz into 560 bins: bins coarsen to 16 samples.
+        let f = |i: u64| (i as f64 * 0.009 * std::f64::consts::TAU).sin() * 45.0 + 45.0;
+        let mut s = MinMaxSeries::new(0, 10_000_000, 560);
+        for i in 0..6000u64 {
+            s.push(i * 10_000_000, f(i));
+        }
+        assert!(s.bin_ns() > 10_000_000, "bins did not coarsen");
+        let line = s.polylines().concat();
+        // Every point is a sample, drawn at its own time...
+        for &(x, v) in &line {
+            let i = (x * 100.0).round() as u64;
+            assert!(
+                (x - i as f64 * 0.01).abs() < 1e-9 && v == f(i),
+                "({x}, {v})"
+            );
+        }
+        // ...so time only moves forward: no vertical min-max pairs (the stair steps).
+        assert!(line.windows(2).all(|w| w[1].0 > w[0].0));
     }
 
     #[test]

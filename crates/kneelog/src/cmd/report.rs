@@ -7,6 +7,7 @@
 
 mod day;
 mod gait;
+mod style;
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -105,28 +106,8 @@ fn f2(v: Option<f64>) -> String {
     v.map_or_else(|| "&ndash;".to_string(), |x| fixed(x, 2))
 }
 
-const COLORS: [RGBColor; 4] = [
-    RGBColor(31, 119, 180), // theta_hy: blue
-    RGBColor(20, 20, 20),   // theta_r: black
-    RGBColor(230, 120, 20), // theta_g: orange
-    RGBColor(44, 160, 44),  // theta_acc: green
-];
-const NAMES: [&str; 4] = [
-    "θhy fused (Kalman)",
-    "θr reference (IMUs)",
-    "θg goniometer only",
-    "θacc accelerometers only",
-];
-
-fn nice_range(lo: f64, hi: f64) -> (f64, f64) {
-    let lo = ((lo - 5.0) / 10.0).floor() * 10.0;
-    let hi = ((hi + 5.0) / 10.0).ceil() * 10.0;
-    if hi - lo < 20.0 {
-        (lo, lo + 20.0)
-    } else {
-        (lo, hi)
-    }
-}
+/// Room right of the plot area, px: the last x tick label is centred on the axis end.
+const RIGHT_MARGIN_PX: u32 = 24;
 
 /// What one plot shows.
 struct Plot<'a> {
@@ -134,12 +115,11 @@ struct Plot<'a> {
     size: (u32, u32),
     x_max: f64,
     y: (f64, f64),
-    /// Series, which of [`NAMES`] it is, and whether it is drawn thin.
+    /// Series, which of [`style::SERIES`] it is, and whether it is drawn thin.
     series: &'a [(&'a MinMaxSeries, usize, bool)],
     x_desc: &'a str,
     /// Shaded time spans with a label (the trials on the overview).
     bands: &'a [(f64, f64, String)],
-    legend: bool,
 }
 
 /// Draws one plot, series clipped to its y range; returns inline SVG.
@@ -152,7 +132,6 @@ fn plot_svg(p: &Plot<'_>) -> anyhow::Result<String> {
         series,
         x_desc,
         bands,
-        legend,
     } = *p;
     let mut svg = String::new();
     {
@@ -161,12 +140,15 @@ fn plot_svg(p: &Plot<'_>) -> anyhow::Result<String> {
         let mut chart = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 16))
             .margin(8)
+            .margin_right(RIGHT_MARGIN_PX)
             .x_label_area_size(40)
             .y_label_area_size(52)
             .build_cartesian_2d(0.0..x_max.max(1e-3), y.0..y.1)?;
         chart
             .configure_mesh()
             .x_desc(x_desc)
+            .x_label_formatter(&|x| style::tick(*x))
+            .y_label_formatter(&|y| style::tick(*y))
             .y_desc("Knee flexion (deg)")
             .label_style(("sans-serif", 13))
             .axis_desc_style(("sans-serif", 14))
@@ -190,9 +172,8 @@ fn plot_svg(p: &Plot<'_>) -> anyhow::Result<String> {
             )))?;
         }
         for &(s, which, thin) in series {
-            let color = COLORS[which];
             let style = ShapeStyle {
-                color: color.to_rgba(),
+                color: style::SERIES[which].color.to_rgba(),
                 filled: false,
                 stroke_width: if thin { 1 } else { 2 },
             };
@@ -201,29 +182,16 @@ fn plot_svg(p: &Plot<'_>) -> anyhow::Result<String> {
                 .into_iter()
                 .map(|l| l.into_iter().map(|(x, v)| (x, v.clamp(y.0, y.1))).collect())
                 .collect();
-            chart
-                .draw_series(lines.into_iter().map(|l| PathElement::new(l, style)))?
-                .label(NAMES[which])
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 22, y)], style.stroke_width(3))
-                });
-        }
-        if legend && !series.is_empty() {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .label_font(("sans-serif", 13))
-                .background_style(WHITE.mix(0.85))
-                .border_style(RGBColor(160, 160, 160))
-                .draw()?;
+            chart.draw_series(lines.into_iter().map(|l| PathElement::new(l, style)))?;
         }
         root.present()?;
     }
     // Drop the XML prolog so the SVG can sit inside the HTML.
-    Ok(match svg.find("<svg") {
-        Some(i) => svg[i..].to_string(),
-        None => svg,
-    })
+    let svg = match svg.find("<svg") {
+        Some(i) => &svg[i..],
+        None => &svg,
+    };
+    Ok(style::dash_lines(svg))
 }
 
 /// Runs `kneelog report`.
@@ -303,6 +271,9 @@ td.name, th.name {{ text-align: left; }}
 .box ul {{ margin: 4px 0; padding-left: 22px; }}
 .note {{ color: #555; font-size: 13px; margin-top: 6px; }}
 .plots {{ display: flex; gap: 8px; flex-wrap: wrap; }}
+.legend {{ font-size: 13px; margin: 6px 0 2px 0; }}
+.legend span {{ margin-right: 18px; white-space: nowrap; }}
+.legend i {{ display: inline-block; width: 30px; vertical-align: middle; margin-right: 6px; }}
 .stats {{ font-size: 14px; color: #333; }}
 </style>
 </head>
@@ -589,11 +560,10 @@ fn overview_section(h: &mut String, data: &ReportData) -> anyhow::Result<()> {
             title: "Fused knee angle θhy over the session (shaded: trials)",
             size: (1160, 260),
             x_max,
-            y: nice_range(lo, hi),
+            y: style::y_limits(lo, hi),
             series: &[(o, HY, true)],
             x_desc: "Time from session start (s)",
             bands: &bands,
-            legend: false,
         })?;
         h.push_str(&svg);
     } else {
@@ -604,7 +574,7 @@ fn overview_section(h: &mut String, data: &ReportData) -> anyhow::Result<()> {
 }
 
 /// The y range of a trial's two plots: theta_hy, theta_r and theta_g (theta_acc is
-/// clipped to it), with head room above the data for the legend.
+/// clipped to it); the legend sits above the plots, so it needs no head room.
 fn trial_y_range(tr: &Trial) -> (f64, f64) {
     let mut lo = f64::INFINITY;
     let mut hi = f64::NEG_INFINITY;
@@ -614,12 +584,7 @@ fn trial_y_range(tr: &Trial) -> (f64, f64) {
             hi = hi.max(b);
         }
     }
-    if !lo.is_finite() {
-        lo = 0.0;
-        hi = 90.0;
-    }
-    let y = nice_range(lo, hi);
-    (y.0, y.1 + ((y.1 - y.0) * 0.35 / 10.0).ceil() * 10.0)
+    style::y_limits(lo, hi)
 }
 
 /// One trial: its line of figures and its two plots.
@@ -664,6 +629,11 @@ fn trial_section(h: &mut String, data: &ReportData, tr: &Trial) -> anyhow::Resul
         rg = f2(e.and_then(|e| e.reference.g)),
         ra = f2(e.and_then(|e| e.reference.acc)),
     );
+    let shown: Vec<usize> = [R, HY, G, ACC]
+        .into_iter()
+        .filter(|&i| present(i))
+        .collect();
+    h.push_str(&style::legend_html(&shown));
     h.push_str("<div class=\"plots\">");
     h.push_str(&plot_svg(&Plot {
         title: &format!("{}: fused angle and reference", f.name),
@@ -673,7 +643,6 @@ fn trial_section(h: &mut String, data: &ReportData, tr: &Trial) -> anyhow::Resul
         series: &first,
         x_desc: "Time from trial start (s)",
         bands: &[],
-        legend: true,
     })?);
     h.push_str(&plot_svg(&Plot {
         title: &format!("{}: goniometer only and accelerometers only", f.name),
@@ -683,7 +652,6 @@ fn trial_section(h: &mut String, data: &ReportData, tr: &Trial) -> anyhow::Resul
         series: &second,
         x_desc: "Time from trial start (s)",
         bands: &[],
-        legend: true,
     })?);
     h.push_str("</div></div>\n");
     Ok(())

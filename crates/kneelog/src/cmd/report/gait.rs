@@ -5,11 +5,14 @@ use std::fmt::Write as _;
 
 use kneelog_fusion::gait::{BOVI2011_SOURCE, Characteristics, Corridor, characteristics};
 use kneelog_pipeline::gait::{Curve, GaitTrial};
+use kneelog_pipeline::report::{G, HY, R};
 use plotters::prelude::*;
 
-const FUSED: RGBColor = RGBColor(31, 119, 180);
-const REFERENCE: RGBColor = RGBColor(20, 20, 20);
-const GONIOMETER: RGBColor = RGBColor(230, 120, 20);
+use super::style::{self, SERIES};
+
+const FUSED: RGBColor = SERIES[HY].color;
+const REFERENCE: RGBColor = SERIES[R].color;
+const GONIOMETER: RGBColor = SERIES[G].color;
 const BAND: RGBColor = RGBColor(215, 215, 215);
 const NORM: RGBColor = RGBColor(120, 120, 120);
 
@@ -203,8 +206,9 @@ fn cycle_svg(g: &GaitTrial, corridor: &Corridor) -> anyhow::Result<String> {
             .draw()?;
         root.present()?;
     }
-    Ok(match svg.find("<svg") {
-        Some(i) => svg[i..].to_string(),
-        None => svg,
-    })
+    let svg = match svg.find("<svg") {
+        Some(i) => &svg[i..],
+        None => &svg,
+    };
+    Ok(style::dash_lines(svg))
 }
