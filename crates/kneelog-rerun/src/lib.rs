@@ -19,6 +19,7 @@ pub use log::gait;
 pub mod model;
 pub mod session;
 pub mod synth;
+pub mod view_props;
 
 use std::path::{Path, PathBuf};
 
@@ -176,6 +177,25 @@ pub fn resolve_window(
     Ok(window)
 }
 
+/// Opens a recording stream for `sink` showing a whole session: the layout's blueprint with
+/// every plot opened on the whole timeline ([`view_props`]). A live stream keeps
+/// [`open_stream`], whose plots follow the newest data.
+pub fn open_session_stream(
+    sink: &Sink,
+    application: &'static str,
+    recording_name: &str,
+    bp: &rerun::blueprint::Blueprint,
+) -> Result<rerun::RecordingStream, ViewError> {
+    let b = rerun::RecordingStreamBuilder::new(application).recording_name(recording_name);
+    let rec = match sink {
+        Sink::Spawn => b.spawn()?,
+        Sink::Save(p) => b.save(p)?,
+        Sink::Connect(url) => b.connect_grpc_opts(url.clone())?,
+    };
+    view_props::send_blueprint(&rec, application, bp)?;
+    Ok(rec)
+}
+
 /// Opens a recording stream for `sink` with the layout's blueprint.
 pub fn open_stream(
     sink: &Sink,
@@ -202,11 +222,11 @@ pub fn view_file(path: &Path, sink: &Sink, opts: &ViewOptions) -> Result<LogSumm
         || "session".to_owned(),
         |n| n.to_string_lossy().into_owned(),
     );
-    let rec = open_stream(
+    let rec = open_session_stream(
         sink,
         "kneelog",
         &name,
-        match (&opts.day, opts.layout) {
+        &match (&opts.day, opts.layout) {
             (Some(_), Layout::Clinician) => day::day_blueprint(window),
             _ => {
                 blueprint::blueprint_with_gait(opts.layout, window, !gait::cycles(&data).is_empty())

@@ -44,10 +44,14 @@ pub mod paths {
     pub const SHANK: &str = "world/leg/thigh/shank";
     /// Shank capsule.
     pub const SHANK_BODY: &str = "world/leg/thigh/shank/body";
+    /// The shank's name, down the shank (at the knee it sat under the knee axis's).
+    pub const SHANK_LABEL: &str = "world/leg/thigh/shank/label";
     /// Faint shank at the reference angle.
     pub const SHANK_REFERENCE: &str = "world/leg/thigh/shank_reference";
     /// Its capsule.
     pub const SHANK_REFERENCE_BODY: &str = "world/leg/thigh/shank_reference/body";
+    /// Its name, further down than the fused shank's, so that the two do not overlap.
+    pub const SHANK_REFERENCE_LABEL: &str = "world/leg/thigh/shank_reference/label";
     /// Thigh accelerometer mount point (axes = segment frame, i.e. after alignment).
     pub const THIGH_ACCEL: &str = "world/leg/thigh/thigh_accel";
     /// Thigh accelerometer's own frame (before alignment).
@@ -203,8 +207,29 @@ pub struct LogOptions {
     pub overview_bins: i64,
     /// Pose rate of the 3D model outside `window` when decimating, Hz.
     pub overview_pose_hz: f64,
-    /// Scale of the accelerometer arrows, m per m/s^2.
+    /// Scale of the accelerometer arrows, m per m/s^2 (1 g is 0.08 m at the default, a little
+    /// shorter than the 0.1 m segment axes); arrows are at most [`ARROW_MAX_M`] long.
     pub arrow_scale: f64,
+}
+
+/// Where the fused and the reference shank are named, as fractions of the shank length
+/// from the knee: well below the knee axis's name (0.13 m left of the knee) and apart from
+/// each other when the two angles agree.
+pub const SHANK_LABEL_AT: [f64; 2] = [0.45, 0.75];
+
+/// Longest accelerometer arrow drawn, m (1.5 g at the default scale): impacts reach 6 g, and
+/// an arrow that long would leave the close-up views. Longer arrows keep their direction.
+pub const ARROW_MAX_M: f64 = 0.12;
+
+/// `v` scaled by `k`, shortened to [`ARROW_MAX_M`] if longer.
+pub fn arrow(v: DVec3, k: f64) -> DVec3 {
+    let a = v * k;
+    let len = a.length();
+    if len > ARROW_MAX_M {
+        a * (ARROW_MAX_M / len)
+    } else {
+        a
+    }
 }
 
 impl Default for LogOptions {
@@ -214,7 +239,7 @@ impl Default for LogOptions {
             full_rate_limit_ns: 10 * 60 * 1_000_000_000,
             overview_bins: 4000,
             overview_pose_hz: 10.0,
-            arrow_scale: 0.02,
+            arrow_scale: 0.008,
         }
     }
 }
@@ -483,14 +508,23 @@ pub(crate) fn log_static_scene(
             [Vec3::new(-l2 as f32, 0.0, 0.0)],
             [r2 as f32],
         )
-        .with_colors([faint(colors::FUSED, 220)])
-        .with_labels([if data.is_fused() {
-            "shank (fused angle)"
-        } else {
-            "shank (accelerometers)"
-        }]),
+        .with_colors([faint(colors::FUSED, 220)]),
     )?;
     sum.add_static(paths::SHANK_BODY);
+    // Named down the shank, not at the knee (where the capsule's label sits, under the
+    // knee axis's name): see `SHANK_LABEL_AT`.
+    rec.log_static(
+        paths::SHANK_LABEL,
+        &Points3D::new([Vec3::new((-l2 * SHANK_LABEL_AT[0]) as f32, 0.0, 0.0)])
+            .with_radii([0.004_f32])
+            .with_colors([faint(colors::FUSED, 220)])
+            .with_labels([if data.is_fused() {
+                "shank (fused angle)"
+            } else {
+                "shank (accelerometers)"
+            }]),
+    )?;
+    sum.add_static(paths::SHANK_LABEL);
 
     if !reference_angle(data).is_empty() {
         rec.log_static(
@@ -500,10 +534,17 @@ pub(crate) fn log_static_scene(
                 [Vec3::new(-l2 as f32, 0.0, 0.0)],
                 [(r2 * 1.02) as f32],
             )
-            .with_colors([faint(colors::REFERENCE, 70)])
-            .with_labels(["reference"]),
+            .with_colors([faint(colors::REFERENCE, 70)]),
         )?;
         sum.add_static(paths::SHANK_REFERENCE_BODY);
+        rec.log_static(
+            paths::SHANK_REFERENCE_LABEL,
+            &Points3D::new([Vec3::new((-l2 * SHANK_LABEL_AT[1]) as f32, 0.0, 0.0)])
+                .with_radii([0.004_f32])
+                .with_colors([faint(colors::REFERENCE, 160)])
+                .with_labels(["reference"]),
+        )?;
+        sum.add_static(paths::SHANK_REFERENCE_LABEL);
     }
 
     // Accelerometers on the front (y, anterior) surface, just above and below the knee.
@@ -708,7 +749,7 @@ fn log_model(
         let vectors: Vec<Vec3> = (0..s.len())
             .map(|i| {
                 let v = s.row(i);
-                Vec3::new((v[0] * k) as f32, (v[1] * k) as f32, (v[2] * k) as f32)
+                v3(arrow(DVec3::new(v[0], v[1], v[2]), k))
             })
             .collect();
         rec.send_columns(

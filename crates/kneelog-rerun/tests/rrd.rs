@@ -189,11 +189,12 @@ fn saved_rrd_verifies_with_the_rerun_cli() {
             duration_s: 20.0,
             ..SynthOptions::default()
         });
-        let rec = kneelog_rerun::open_stream(
+        // The blueprint with the view properties `kneelog view` adds (view_props).
+        let rec = kneelog_rerun::open_session_stream(
             &Sink::Save(out.clone()),
             "kneelog",
             "test",
-            blueprint::blueprint(layout, Some((1_000_000_000, 5_000_000_000))),
+            &blueprint::blueprint(layout, Some((1_000_000_000, 5_000_000_000))),
         )
         .unwrap();
         log_session(&rec, &data, &LogOptions::default()).unwrap();
