@@ -39,8 +39,8 @@ pub use info::{AttachmentSummary, ChannelSummary, MetadataSummary, SchemaSummary
 pub use reader::messages::{Filter, MessageIter, RawMessage};
 pub use reader::{AttachmentInfo, OpenOptions, ReadMode, SessionReader};
 pub use sample::{
-    Event, EventKind, EventKindProto, Sample, SampleExt, SampleIter, Segment, decode_sample,
-    decode_sample_view, events,
+    Event, EventKind, EventKindProto, Sample, SampleDecoder, SampleExt, SampleIter, Segment,
+    decode_sample, decode_sample_view, events,
 };
 pub use wcore::{Compression, WriterOptions};
 pub use writer::{SessionWriter, WriteStats};

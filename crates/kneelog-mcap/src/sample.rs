@@ -235,18 +235,90 @@ enum Decoded {
     Invalid,
 }
 
+/// Which input topic a channel carries: what [`decode_inner`] dispatches on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Goniometer,
+    Accel(Segment),
+    Gyro(Segment),
+    Orientation(Segment),
+    Reference,
+    Truth,
+    Events,
+}
+
+impl Kind {
+    /// The kind of an input topic; `None` for any other topic.
+    fn of(topic: &str) -> Option<Self> {
+        let seg = |t: &str| {
+            if t.starts_with("/thigh/") {
+                Segment::Thigh
+            } else {
+                Segment::Shank
+            }
+        };
+        Some(match topic {
+            topics::GONIOMETER => Kind::Goniometer,
+            topics::THIGH_ACCEL | topics::SHANK_ACCEL => Kind::Accel(seg(topic)),
+            topics::THIGH_GYRO | topics::SHANK_GYRO => Kind::Gyro(seg(topic)),
+            topics::THIGH_ORIENTATION | topics::SHANK_ORIENTATION => Kind::Orientation(seg(topic)),
+            topics::REFERENCE_KNEE_ANGLE => Kind::Reference,
+            topics::TRUTH_KNEE_ANGLE => Kind::Truth,
+            topics::EVENTS => Kind::Events,
+            _ => return None,
+        })
+    }
+
+    /// Whether `ch` has the schema and encoding this kind is decoded with.
+    fn schema_matches(self, ch: &ChannelSpec) -> bool {
+        let name = match self {
+            Kind::Goniometer => GoniometerSample::FULL_NAME,
+            Kind::Accel(_) => Acceleration::FULL_NAME,
+            Kind::Gyro(_) => AngularVelocity::FULL_NAME,
+            Kind::Orientation(_) => FrameTransform::FULL_NAME,
+            Kind::Reference | Kind::Truth => KneeAngle::FULL_NAME,
+            Kind::Events => SessionEvent::FULL_NAME,
+        };
+        ch.schema_name == name && ch.message_encoding == kneelog_schema::MESSAGE_ENCODING
+    }
+}
+
 fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
-    let topic = m.channel.topic.as_str();
-    let seg = |t: &str| {
-        if t.starts_with("/thigh/") {
-            Segment::Thigh
-        } else {
-            Segment::Shank
-        }
-    };
-    let s = match topic {
-        topics::GONIOMETER => {
-            let g = decode_with(m, wire::goniometer, |g: GoniometerSample| {
+    match Kind::of(m.channel.topic.as_str()) {
+        Some(kind) => decode_kind(kind, Checked::No, m),
+        None => Ok(Decoded::UnknownTopic),
+    }
+}
+
+/// Whether the channel's schema was already checked against the kind (once per channel
+/// instead of once per message, in [`SampleDecoder`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Checked {
+    Yes,
+    No,
+}
+
+/// Decodes with `fast` when it understands the bytes, else with prost: [`decode_with`]
+/// after a schema check made once for the channel.
+fn decode_checked<M: SchemaMessage, T>(
+    checked: Checked,
+    m: &Parts<'_>,
+    fast: impl FnOnce(&[u8]) -> Option<T>,
+    slow: impl FnOnce(M) -> T,
+) -> Result<T> {
+    if checked == Checked::No {
+        return decode_with(m, fast, slow);
+    }
+    match fast(m.data) {
+        Some(v) => Ok(v),
+        None => decode::<M>(m).map(slow),
+    }
+}
+
+fn decode_kind(kind: Kind, checked: Checked, m: &Parts<'_>) -> Result<Decoded> {
+    let s = match kind {
+        Kind::Goniometer => {
+            let g = decode_checked(checked, m, wire::goniometer, |g: GoniometerSample| {
                 wire::Goniometer {
                     timestamp: g.timestamp,
                     delta_r: g.delta_r,
@@ -259,47 +331,51 @@ fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
                 sequence: g.sequence,
             }
         }
-        topics::THIGH_ACCEL | topics::SHANK_ACCEL => {
-            let a = decode_with(m, wire::vector, |a: Acceleration| wire::Vector {
+        Kind::Accel(segment) => {
+            let a = decode_checked(checked, m, wire::vector, |a: Acceleration| wire::Vector {
                 timestamp: a.timestamp,
                 v: [a.x, a.y, a.z],
                 sequence: a.sequence,
             })?;
             Sample::Accel {
-                segment: seg(topic),
+                segment,
                 t_ns: time_of(a.timestamp.as_ref(), m.log_time_ns),
                 v: a.v,
                 sequence: a.sequence,
             }
         }
-        topics::THIGH_GYRO | topics::SHANK_GYRO => {
-            let a = decode_with(m, wire::vector, |a: AngularVelocity| wire::Vector {
-                timestamp: a.timestamp,
-                v: [a.x, a.y, a.z],
-                sequence: a.sequence,
+        Kind::Gyro(segment) => {
+            let a = decode_checked(checked, m, wire::vector, |a: AngularVelocity| {
+                wire::Vector {
+                    timestamp: a.timestamp,
+                    v: [a.x, a.y, a.z],
+                    sequence: a.sequence,
+                }
             })?;
             Sample::Gyro {
-                segment: seg(topic),
+                segment,
                 t_ns: time_of(a.timestamp.as_ref(), m.log_time_ns),
                 v: a.v,
                 sequence: a.sequence,
             }
         }
-        topics::THIGH_ORIENTATION | topics::SHANK_ORIENTATION => {
-            let f = decode_with(m, wire::transform, |f: FrameTransform| wire::Transform {
-                timestamp: f.timestamp,
-                rotation: f.rotation.map(|r| [r.w, r.x, r.y, r.z]),
+        Kind::Orientation(segment) => {
+            let f = decode_checked(checked, m, wire::transform, |f: FrameTransform| {
+                wire::Transform {
+                    timestamp: f.timestamp,
+                    rotation: f.rotation.map(|r| [r.w, r.x, r.y, r.z]),
+                }
             })?;
             // A missing rotation is the identity in protobuf's default-value sense, but a
             // transform without one carries no orientation: treat it as non-finite data.
             Sample::Orientation {
-                segment: seg(topic),
+                segment,
                 t_ns: time_of(f.timestamp.as_ref(), m.log_time_ns),
                 q: f.rotation.unwrap_or([f64::NAN; 4]),
             }
         }
-        topics::REFERENCE_KNEE_ANGLE | topics::TRUTH_KNEE_ANGLE => {
-            let k = decode_with(m, wire::angle, |k: KneeAngle| wire::Angle {
+        Kind::Reference | Kind::Truth => {
+            let k = decode_checked(checked, m, wire::angle, |k: KneeAngle| wire::Angle {
                 timestamp: k.timestamp,
                 degrees: k.degrees,
                 valid: k.valid,
@@ -308,7 +384,7 @@ fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
                 return Ok(Decoded::Invalid);
             }
             let t_ns = time_of(k.timestamp.as_ref(), m.log_time_ns);
-            if topic == topics::REFERENCE_KNEE_ANGLE {
+            if kind == Kind::Reference {
                 Sample::ReferenceAngle {
                     t_ns,
                     degrees: k.degrees,
@@ -320,7 +396,7 @@ fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
                 }
             }
         }
-        topics::EVENTS => {
+        Kind::Events => {
             let e: SessionEvent = decode(m)?;
             Sample::Event {
                 t_ns: time_of(e.timestamp.as_ref(), m.log_time_ns),
@@ -329,9 +405,51 @@ fn decode_inner(m: &Parts<'_>) -> Result<Decoded> {
                 detail: e.detail,
             }
         }
-        _ => return Ok(Decoded::UnknownTopic),
     };
     Ok(Decoded::Sample(s))
+}
+
+/// [`decode_sample_view`] with the topic and schema resolved once for a channel: a reader
+/// of many messages of few channels (fuse's) looks each channel up once, not each message.
+/// Decodes exactly as [`decode_sample_view`] (values, `None`s and errors).
+#[derive(Debug, Clone, Copy)]
+pub struct SampleDecoder {
+    kind: Option<Kind>,
+    checked: Checked,
+}
+
+impl SampleDecoder {
+    /// The decoder of the messages of `channel`.
+    pub fn new(channel: &ChannelSpec) -> Self {
+        let kind = Kind::of(&channel.topic);
+        let checked = match kind {
+            Some(k) if k.schema_matches(channel) => Checked::Yes,
+            _ => Checked::No,
+        };
+        Self { kind, checked }
+    }
+
+    /// Whether the channel is an input topic (its messages may decode to samples).
+    pub fn is_input(&self) -> bool {
+        self.kind.is_some()
+    }
+
+    /// Decodes `v`, a message of the channel this decoder was made for.
+    pub fn decode(&self, v: &crate::MessageView<'_>, chunk_offset: u64) -> Result<Option<Sample>> {
+        let Some(kind) = self.kind else {
+            return Ok(None);
+        };
+        let parts = Parts {
+            channel: v.channel,
+            log_time_ns: v.log_time_ns,
+            offset: chunk_offset,
+            data: v.data,
+        };
+        Ok(match decode_kind(kind, self.checked, &parts)? {
+            Decoded::Sample(s) => Some(s),
+            Decoded::UnknownTopic | Decoded::Invalid => None,
+        })
+    }
 }
 
 /// Decodes one raw message of an input topic into a [`Sample`]; `Ok(None)` for topics that

@@ -2,5 +2,6 @@
 //! test binary (each separate binary was another link: CI time).
 
 mod doctor;
+mod sample_decoder;
 mod session_io;
 mod wcore;

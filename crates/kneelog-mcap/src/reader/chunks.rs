@@ -347,6 +347,23 @@ impl SessionReader {
         }
     }
 
+    /// The chunks of [`chunks`](Self::chunks) whose log-time range meets the inclusive
+    /// window `[start_ns, end_ns]` (the blocks [`messages`](Self::messages) would read for
+    /// that window), in file order; the others are not read.
+    pub fn chunks_between(&self, start_ns: u64, end_ns: u64) -> ChunkIter<'_> {
+        let mut order = self.chunk_blocks_in_file_order();
+        order.retain(|i| {
+            let b = &self.blocks[*i];
+            b.end_ns >= start_ns && b.start_ns <= end_ns
+        });
+        ChunkIter {
+            reader: self,
+            order,
+            next: 0,
+            failed: false,
+        }
+    }
+
     /// True when every message is in a chunk and the chunks, in file order, cover disjoint,
     /// increasing log-time ranges (touching ends allowed): then reading
     /// [`chunks`](Self::chunks) one after the other yields the messages in the same order

@@ -40,12 +40,17 @@ pub(crate) fn frames_in(reader: &SessionReader, start: u64, end: u64) -> Result<
             out.push(to_sensor_frame(&f));
         }
     };
-    for s in reader.samples(&Filter {
-        topics: None,
-        start_ns: Some(start.saturating_sub(margin)),
-        end_ns: Some(end.saturating_add(margin)),
-    })? {
-        aligner.push(s?, &mut keep);
+    let (from, to) = (start.saturating_sub(margin), end.saturating_add(margin));
+    if reader.chunks_in_time_order() {
+        super::read::window_samples(reader, from, to, &mut |s| aligner.push(s, &mut keep))?;
+    } else {
+        for s in reader.samples(&Filter {
+            topics: None,
+            start_ns: Some(from),
+            end_ns: Some(to),
+        })? {
+            aligner.push(s?, &mut keep);
+        }
     }
     aligner.finish(&mut keep);
     Ok(out)
@@ -554,7 +559,45 @@ pub(crate) fn align_windows(
 
 #[cfg(test)]
 mod tests {
-    use super::window_end;
+    use super::*;
+    use std::path::Path;
+
+    /// The frames of a window as the merged, owned-copy reader gives them (what `frames_in`
+    /// read before it went chunk by chunk).
+    fn frames_merged(reader: &SessionReader, start: u64, end: u64) -> Vec<SensorFrame> {
+        let mut aligner = Aligner::new(AlignOptions::default());
+        let mut out = Vec::new();
+        let mut keep = |f: Frame| {
+            if f.t_ns >= start && f.t_ns < end {
+                out.push(to_sensor_frame(&f));
+            }
+        };
+        let filter = Filter::default().between(start - 200_000_000, end + 200_000_000);
+        for s in reader.samples(&filter).expect("samples") {
+            aligner.push(s.expect("sample"), &mut keep);
+        }
+        aligner.finish(&mut keep);
+        out
+    }
+
+    #[test]
+    fn frames_in_reads_chunk_by_chunk_what_the_merged_reader_gives() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../samples/S1-45s.raw.mcap");
+        let reader = SessionReader::open(&path).expect("golden sample");
+        assert!(reader.chunks_in_time_order());
+        let t0 = reader.start_ns().expect("start").expect("messages");
+        let s = 1_000_000_000;
+        // Window edges inside chunks and on chunk boundaries (chunks are one second).
+        for (a, b) in [(0, 45 * s), (s / 2, 3 * s + s / 3), (10 * s, 11 * s)] {
+            let (start, end) = (t0 + a, t0 + b);
+            let fast = frames_in(&reader, start, end).expect("frames");
+            assert!(!fast.is_empty());
+            assert_eq!(
+                format!("{fast:?}"),
+                format!("{:?}", frames_merged(&reader, start, end))
+            );
+        }
+    }
 
     #[test]
     fn fallback_window_spans_its_length_and_the_minimum_frame_count() {
