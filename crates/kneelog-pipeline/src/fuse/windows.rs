@@ -590,6 +590,18 @@ mod tests {
         // Window edges inside chunks and on chunk boundaries (chunks are one second).
         for (a, b) in [(0, 45 * s), (s / 2, 3 * s + s / 3), (10 * s, 11 * s)] {
             let (start, end) = (t0 + a, t0 + b);
+            // The samples too: the frames alone hide a lost sample at an edge, where the
+            // margin and the shared sample times make the frames come out the same.
+            let mut samples = Vec::new();
+            super::super::read::window_samples(&reader, start, end, &mut |s| samples.push(s))
+                .expect("window samples");
+            let merged: Vec<_> = reader
+                .samples(&Filter::default().between(start, end))
+                .expect("samples")
+                .map(|s| s.expect("sample"))
+                .filter(|s| !matches!(s, kneelog_mcap::Sample::TruthAngle { .. }))
+                .collect();
+            assert_eq!(format!("{samples:?}"), format!("{merged:?}"));
             let fast = frames_in(&reader, start, end).expect("frames");
             assert!(!fast.is_empty());
             assert_eq!(
