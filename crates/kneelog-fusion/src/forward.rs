@@ -95,7 +95,9 @@ pub(crate) struct ForwardFilter {
     good_x: Option<StateVector>,
     /// Departure of the angle from its anchor (first the nominal calibration).
     prior_check: PriorCheck,
-    /// The initial (nominal) covariance: the spread the check measures departures in.
+    /// The initial (nominal) state, where a latched prior check returns to, and covariance,
+    /// the spread the check measures departures in.
+    x0: StateVector,
     p0: StateMatrix,
     stats: ForwardStats,
 }
@@ -161,6 +163,7 @@ impl ForwardFilter {
                 &k.guard,
                 StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
             ),
+            x0: StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
             p0: p,
             stats: ForwardStats::default(),
         }
@@ -169,14 +172,19 @@ impl ForwardFilter {
     /// A new alignment from the next frame: the guard's windows start afresh, so the new
     /// alignment has to pass the guard's warm-up before its corrections count; the slip
     /// latch is lifted and stays off ([`SlipLatch::disarm`]); the prior check starts afresh
-    /// from its anchor (the state from before any departure it had latched on, or from
+    /// from the nominal state it returned to if it had latched, else from its anchor (from
     /// before the last one to two re-anchoring periods: not a state the old alignment may
     /// have been dragging).
     pub(crate) fn realigned(&mut self) {
         self.guard = ConsistencyGuard::new(&self.cfg.guard);
         self.latch.disarm();
         self.good_x = None;
-        self.prior_check = PriorCheck::new(&self.cfg.guard, self.prior_check.anchor());
+        let anchor = if self.prior_check.latched() {
+            self.x0
+        } else {
+            self.prior_check.anchor()
+        };
+        self.prior_check = PriorCheck::new(&self.cfg.guard, anchor);
     }
 
     /// Random-walk rate of the state (per second).
@@ -413,7 +421,7 @@ impl ForwardFilter {
             StillVerdict::Slipped { new: true } => {
                 // The updates since the last consistent still window have started to absorb
                 // the step into the calibration: undo them. After a latched prior check the
-                // state is the check's anchor and that window's state is no better: it
+                // state is the nominal calibration and that window's state is no better: it
                 // holds the corrections the prior check rejected.
                 if let (Some(x), false) = (self.good_x, self.prior_check.latched()) {
                     self.x = x;
@@ -424,9 +432,10 @@ impl ForwardFilter {
         }
         let sd0_deg = (phi.transpose() * self.p0 * phi)[(0, 0)].max(0.0).sqrt();
         if self.prior_check.observe(t_ns, &self.x, phi, sd0_deg) {
-            // The anchor is the calibration from before the departure: the goniometer alone
-            // with it.
-            self.x = self.prior_check.anchor();
+            // The nominal calibration is the goniometer alone. Not the anchor: a state
+            // anchored in a long sit is right only at that angle (gain and offset trade
+            // along the direction one posture leaves unobserved).
+            self.x = self.x0;
             self.stats.slip_latched_ns.get_or_insert(t_ns);
         }
         let latched = self.latch.latched() || self.prior_check.latched();

@@ -14,9 +14,9 @@
 //! judged then is the departure within the last one to two periods, a rate. A long sit creeps
 //! the textile goniometer's gain by 10-20 % over a quarter of an hour (a quarter of a spread
 //! per period); an accelerometer that slips in its pocket is absorbed into the calibration
-//! within a minute or two (a spread or more). On a latch the state returns to the anchor, the
-//! last calibration from before the departure, and the accelerometers are untrusted until
-//! the next alignment.
+//! within a minute or two (a spread or more). On a latch the caller returns the state to the
+//! nominal calibration (the goniometer alone) and untrusts the accelerometers until the next
+//! alignment.
 
 use crate::consistency::{GuardParams, WindowedMean};
 use crate::model::StateVector;
@@ -60,7 +60,7 @@ impl PriorCheck {
         self.latched
     }
 
-    /// The state departures are measured from: where a latch returns the filter to.
+    /// The state departures are measured from.
     pub fn anchor(&self) -> StateVector {
         self.anchor
     }
@@ -145,7 +145,7 @@ mod tests {
         assert_eq!(
             c.anchor(),
             offset(0.0),
-            "a latch returns to the nominal state"
+            "the anchor is still the alignment state"
         );
         let mut off = PriorCheck::new(
             &GuardParams {
@@ -192,7 +192,7 @@ mod tests {
         let expected = cfg.prior_sigma * 5.0 / rate;
         assert!((t - expected).abs() < 5.0, "{t} vs {expected}");
         // The same drift with a step of 1.5 sd0 over 60 s in its ninth period (a slipped
-        // sensor absorbed into the offset): a latch, back to an anchor from before the step.
+        // sensor absorbed into the offset): a latch, and an anchor from before the step.
         let t_step = 8.5 * cfg.prior_anchor_s;
         let slipped = |t: f64| drift(t) + 7.5 * ((t - t_step) / 60.0).clamp(0.0, 1.0);
         let (c, at) = run(&cfg, 20.0 * cfg.prior_anchor_s, slipped);
