@@ -21,6 +21,7 @@ mod outputs;
 mod python_client;
 mod report_e2e;
 mod sensbiotk_e2e;
+mod slip_step_e2e;
 mod tidy;
 mod tools_e2e;
 mod view;

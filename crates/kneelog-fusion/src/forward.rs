@@ -12,6 +12,7 @@ use crate::kalman::{FilterParams, GateReason, InnovationRecord};
 use crate::kneelog_params::KneelogParams;
 use crate::model::{DEG, N_STATES, StateMatrix, StateVector, observation_matrix, regressor};
 use crate::pipeline::FusedFrame;
+use crate::slip_step::{SlipStepWatch, StepInput};
 use crate::smoother::Filtered;
 
 /// Rotational acceleration at a sensor a lever arm `l` from the knee predicted from the
@@ -94,6 +95,8 @@ pub(crate) struct ForwardFilter {
     good_x: Option<StateVector>,
     /// Departure of the angle from the nominal calibration.
     prior_check: PriorCheck,
+    /// Step watch of the out-of-plane level (a slip about a segment's long axis).
+    slip_step: SlipStepWatch<StateVector>,
     /// The initial (nominal) state and covariance, the prior the check measures against.
     x0: StateVector,
     p0: StateMatrix,
@@ -158,6 +161,7 @@ impl ForwardFilter {
             latch: SlipLatch::new(&k.guard),
             good_x: None,
             prior_check: PriorCheck::new(&k.guard),
+            slip_step: SlipStepWatch::new(&k.slip_step),
             x0: StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
             p0: p,
             stats: ForwardStats::default(),
@@ -172,6 +176,7 @@ impl ForwardFilter {
         self.latch.disarm();
         self.good_x = None;
         self.prior_check = PriorCheck::new(&self.cfg.guard);
+        self.slip_step = SlipStepWatch::new(&self.cfg.slip_step);
     }
 
     /// Random-walk rate of the state (per second).
@@ -417,6 +422,19 @@ impl ForwardFilter {
             }
             _ => {}
         }
+        let step = StepInput {
+            t_ns,
+            zeta_z: zeta3.z,
+            eta_y: [eta1.y, eta2.y],
+            dynamic_mps2: gdev,
+        };
+        if let Some(x) = self.slip_step.observe(&step, self.x) {
+            // As for the still-frame latch: the blocks since the step absorbed it.
+            if !self.prior_check.latched() {
+                self.x = x;
+            }
+            self.stats.slip_latched_ns.get_or_insert(t_ns);
+        }
         let deviation_deg = phi.dot(&(self.x - self.x0));
         let sd0_deg = (phi.transpose() * self.p0 * phi)[(0, 0)].max(0.0).sqrt();
         if self.prior_check.observe(t_ns, deviation_deg, sd0_deg) {
@@ -424,7 +442,8 @@ impl ForwardFilter {
             self.x = self.x0;
             self.stats.slip_latched_ns.get_or_insert(t_ns);
         }
-        let latched = self.latch.latched() || self.prior_check.latched();
+        let latched =
+            self.latch.latched() || self.prior_check.latched() || self.slip_step.latched();
         let weight = if latched { 0.0 } else { figures.weight };
         self.model_weight = if latched { 0.0 } else { figures.model_weight };
         let gate = if d > k.norm_difference_gate_mps2 {

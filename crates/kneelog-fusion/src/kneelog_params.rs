@@ -112,6 +112,8 @@ pub struct KneelogParams {
     pub gyro_lag_max_s: f64,
     /// The consistency guard's weight of the accelerometer correction (`[kneelog.guard]`).
     pub guard: GuardParams,
+    /// The out-of-plane step watch of a slip about a long axis (`[kneelog.slip_step]`).
+    pub slip_step: crate::slip_step::SlipStepParams,
 }
 
 impl Default for KneelogParams {
@@ -158,6 +160,7 @@ impl Default for KneelogParams {
             gyro_lag_initial_s: 0.0,
             gyro_lag_max_s: 0.05,
             guard: GuardParams::default(),
+            slip_step: crate::slip_step::SlipStepParams::default(),
         }
     }
 }
@@ -166,6 +169,7 @@ impl KneelogParams {
     /// Checks ranges (called by `Params::validate`).
     pub fn validate(&self) -> Result<(), ParamsError> {
         self.guard.validate()?;
+        self.slip_step.validate()?;
         // The local fits hold at most 64 points (no allocation per frame).
         require(
             self.smooth_reading_half_frames <= 31,

@@ -29,6 +29,7 @@ pub mod params;
 pub mod pipeline;
 pub mod realign;
 pub mod seel;
+pub mod slip_step;
 pub mod smoother;
 pub mod validate;
 

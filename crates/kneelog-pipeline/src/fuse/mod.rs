@@ -28,6 +28,7 @@ use crate::{Context, Error, ErrorKind, Result, derived};
 mod derived_writer;
 mod foxglove;
 mod imu_only;
+mod pose;
 mod read;
 mod step;
 pub mod windows;

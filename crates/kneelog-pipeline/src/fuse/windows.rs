@@ -14,6 +14,7 @@ use kneelog_mcap::{AlignOptions, Aligner, EventKind, Filter, Frame, SessionReade
 use kneelog_schema as schema;
 
 use super::FuseOptions;
+use super::pose;
 use crate::{Context, Error, ErrorKind, Result};
 
 /// The fusion's view of an aligned frame.
@@ -96,26 +97,8 @@ fn fallback_windows(
     if frames.len() < a.min_static_frames.max(2) {
         return Ok(None);
     }
-    // Prefix sums of each accelerometer axis and its square: every window's mean and
-    // spread in O(1).
     let n = frames.len();
-    let mut pre = vec![[0.0f64; 13]; n + 1];
-    for (k, f) in frames.iter().enumerate() {
-        // Both are there: the filter above kept only such frames.
-        let (a1, a2) = (
-            f.acc_thigh.unwrap_or_default(),
-            f.acc_shank.unwrap_or_default(),
-        );
-        let mut row = pre[k];
-        for i in 0..3 {
-            row[i] += a1[i];
-            row[3 + i] += a1[i] * a1[i];
-            row[6 + i] += a2[i];
-            row[9 + i] += a2[i] * a2[i];
-        }
-        row[12] += nominal.theta_deg(f.delta_r).abs();
-        pre[k + 1] = row;
-    }
+    let pre = prefix_sums(&frames, &nominal);
     let times: Vec<u64> = frames.iter().map(|f| f.t_ns).collect();
     let scan = |len_s: f64| quietest(&times, &pre, len_s, a, params.gravity_mps2);
     // The longer window averages more, but only a quiet one is a pose: a session without
@@ -129,27 +112,41 @@ fn fallback_windows(
             _ => long,
         },
     };
-    let Some(Quiet {
+    let s = |t: u64| t.saturating_sub(t0) as f64 / 1e9;
+    let Some(q) = best else {
+        return Ok(None);
+    };
+    let Quiet {
         rank,
         score,
         i,
         j,
         len_s,
         ..
-    }) = best
-    else {
-        return Ok(None);
-    };
-    let static_frames = frames[i..j].to_vec();
+    } = q;
+    let picks = pose::merged_pose(&times, &pre, &q, a, params.gravity_mps2);
+    let static_frames: Vec<SensorFrame> = picks
+        .iter()
+        .flat_map(|&(pi, pj)| frames[pi..pj].iter().copied())
+        .collect();
+    let merged = picks
+        .iter()
+        .filter(|&&(pi, _)| pi != i)
+        .map(|&(pi, pj)| format!("{:.2}..{:.2} s", s(frames[pi].t_ns), s(frames[pj - 1].t_ns)))
+        .collect::<Vec<_>>();
     let static_w = (frames[i].t_ns, frames[j - 1].t_ns);
     let step = frames.len().div_ceil(FALLBACK_MAX_DYNAMIC_FRAMES);
     let flex_frames: Vec<SensorFrame> = frames.iter().step_by(step).copied().collect();
     let flex_w = (frames[0].t_ns, frames[n - 1].t_ns);
-    let s = |t: u64| t.saturating_sub(t0) as f64 / 1e9;
     warnings.push(format!(
-        "no calibration windows recorded or found (static stand then slow flexions): static pose from the quietest {len_s} s at {:.2}..{:.2} s (accelerometer spread {score:.3} m/s^2{}), robust Eq. 6 over the session's movement {:.2}..{:.2} s",
+        "no calibration windows recorded or found (static stand then slow flexions): static pose from the quietest {len_s} s at {:.2}..{:.2} s (accelerometer spread {score:.3} m/s^2{}{}), robust Eq. 6 over the session's movement {:.2}..{:.2} s",
         s(static_w.0),
         s(static_w.1),
+        if merged.is_empty() {
+            String::new()
+        } else {
+            format!("; averaged with the near-tied {}", merged.join(", "))
+        },
         match rank {
             2 => "",
             1 => "; seated: no quiet stretch with a straight knee",
@@ -172,23 +169,23 @@ fn fallback_windows(
 
 /// A candidate static pose of [`fallback_windows`]: frames `i..j`.
 #[derive(Debug, Clone, Copy)]
-struct Quiet {
+pub(super) struct Quiet {
     /// Upright 2, seated 1, anything else 0.
-    rank: u8,
+    pub rank: u8,
     /// Sum of the two accelerometers' spreads, m/s^2.
-    score: f64,
+    pub score: f64,
     /// The larger of the two spreads, m/s^2.
-    max_std: f64,
-    i: usize,
-    j: usize,
+    pub max_std: f64,
+    pub i: usize,
+    pub j: usize,
     /// The window length asked for, s.
-    len_s: f64,
+    pub len_s: f64,
 }
 
 /// The best window of `len_s` (at least `min_static_frames`): the best pose rank, then the
 /// smallest spread. `pre` holds prefix sums per frame: each accelerometer's axes and their
 /// squares, then `|theta_g|`.
-fn quietest(
+pub(super) fn quietest(
     times: &[u64],
     pre: &[[f64; 13]],
     len_s: f64,
@@ -205,31 +202,7 @@ fn quietest(
         if m < a.min_static_frames {
             continue;
         }
-        let mf = m as f64;
-        let seg = |o: usize| {
-            let mean: [f64; 3] = std::array::from_fn(|q| (pre[j][o + q] - pre[i][o + q]) / mf);
-            let var: f64 = (0..3)
-                .map(|q| {
-                    ((pre[j][o + 3 + q] - pre[i][o + 3 + q]) / mf - mean[q] * mean[q]).max(0.0)
-                })
-                .sum();
-            let norm = (mean[0] * mean[0] + mean[1] * mean[1] + mean[2] * mean[2]).sqrt();
-            (var.sqrt(), (norm - g).abs())
-        };
-        let (s1, d1) = seg(0);
-        let (s2, d2) = seg(6);
-        let knee = (pre[j][12] - pre[i][12]) / mf;
-        // A quiet, gravity-sized stretch ranks by its pose: upright (Eq. 5), then seated
-        // (the goniometer's angle in the model), then anything else.
-        let usable = d1 <= a.max_static_gravity_deviation_mps2
-            && d2 <= a.max_static_gravity_deviation_mps2
-            && s1 <= a.max_static_std_mps2
-            && s2 <= a.max_static_std_mps2;
-        let rank = match usable {
-            true if knee < 20.0 => 2u8,
-            true if knee > SEATED_MIN_DEG => 1,
-            _ => 0,
-        };
+        let (rank, s1, s2) = window_quiet(pre, i, j, a, g);
         let better = match best {
             None => true,
             Some(b) => rank > b.rank || (rank == b.rank && s1 + s2 < b.score),
@@ -248,9 +221,76 @@ fn quietest(
     best
 }
 
+/// Pose rank (upright 2, seated 1, else 0) and the two accelerometers' spreads (m/s^2) of
+/// frames `i..j` from the prefix sums of [`prefix_sums`].
+pub(super) fn window_quiet(
+    pre: &[[f64; 13]],
+    i: usize,
+    j: usize,
+    a: &kneelog_fusion::alignment::AlignmentParams,
+    g: f64,
+) -> (u8, f64, f64) {
+    let mf = (j - i).max(1) as f64;
+    let seg = |o: usize| {
+        let mean: [f64; 3] = std::array::from_fn(|q| (pre[j][o + q] - pre[i][o + q]) / mf);
+        let var: f64 = (0..3)
+            .map(|q| ((pre[j][o + 3 + q] - pre[i][o + 3 + q]) / mf - mean[q] * mean[q]).max(0.0))
+            .sum();
+        let norm = (mean[0] * mean[0] + mean[1] * mean[1] + mean[2] * mean[2]).sqrt();
+        (var.sqrt(), (norm - g).abs())
+    };
+    let (s1, d1) = seg(0);
+    let (s2, d2) = seg(6);
+    let knee = (pre[j][12] - pre[i][12]) / mf;
+    // A quiet, gravity-sized stretch ranks by its pose: upright (Eq. 5), then seated
+    // (the goniometer's angle in the model), then anything else.
+    let usable = d1 <= a.max_static_gravity_deviation_mps2
+        && d2 <= a.max_static_gravity_deviation_mps2
+        && s1 <= a.max_static_std_mps2
+        && s2 <= a.max_static_std_mps2;
+    let rank = match usable {
+        true if knee < 20.0 => 2u8,
+        true if knee > SEATED_MIN_DEG => 1,
+        _ => 0,
+    };
+    (rank, s1, s2)
+}
+
+/// Prefix sums per frame (row `k` sums frames `0..k`): each accelerometer's axes and their
+/// squares, then `|theta_g|` at the nominal calibration; every window's mean and spread in
+/// O(1). The frames must hold both accelerations.
+pub(super) fn prefix_sums(
+    frames: &[SensorFrame],
+    nominal: &kneelog_fusion::goniometer::Coefficients,
+) -> Vec<[f64; 13]> {
+    let mut pre = vec![[0.0f64; 13]; frames.len() + 1];
+    for (k, f) in frames.iter().enumerate() {
+        let (a1, a2) = (
+            f.acc_thigh.unwrap_or_default(),
+            f.acc_shank.unwrap_or_default(),
+        );
+        let mut row = pre[k];
+        for i in 0..3 {
+            row[i] += a1[i];
+            row[3 + i] += a1[i] * a1[i];
+            row[6 + i] += a2[i];
+            row[9 + i] += a2[i] * a2[i];
+        }
+        row[12] += nominal.theta_deg(f.delta_r).abs();
+        pre[k + 1] = row;
+    }
+    pre
+}
+
 /// End (exclusive) of the window starting at `i`: it spans `win_ns` and at least `min_frames`
 /// frames where the session has them; `j` is the previous window's end (ends never move back).
-fn window_end(times: &[u64], i: usize, j: usize, win_ns: u64, min_frames: usize) -> usize {
+pub(super) fn window_end(
+    times: &[u64],
+    i: usize,
+    j: usize,
+    win_ns: u64,
+    min_frames: usize,
+) -> usize {
     let mut j = j.max(i);
     while j < times.len() && (times[j] < times[i].saturating_add(win_ns) || j - i < min_frames) {
         j += 1;
