@@ -13,6 +13,7 @@ use crate::kneelog_params::KneelogParams;
 use crate::model::{DEG, N_STATES, StateMatrix, StateVector, observation_matrix, regressor};
 use crate::pipeline::FusedFrame;
 use crate::prior_check::PriorCheck;
+use crate::slip_step::{SlipStepWatch, StepInput};
 use crate::smoother::Filtered;
 
 /// Rotational acceleration at a sensor a lever arm `l` from the knee predicted from the
@@ -95,6 +96,8 @@ pub(crate) struct ForwardFilter {
     good_x: Option<StateVector>,
     /// Departure of the angle from its anchor (first the nominal calibration).
     prior_check: PriorCheck,
+    /// Step watch of the out-of-plane level (a slip about a segment's long axis).
+    slip_step: SlipStepWatch<StateVector>,
     /// The initial (nominal) state, where a latched prior check returns to, and covariance,
     /// the spread the check measures departures in.
     x0: StateVector,
@@ -163,6 +166,7 @@ impl ForwardFilter {
                 &k.guard,
                 StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
             ),
+            slip_step: SlipStepWatch::new(&k.slip_step),
             x0: StateVector::from([nominal.c1, nominal.c2, 0.0, 0.0, 0.0, 0.0, 0.0]),
             p0: p,
             stats: ForwardStats::default(),
@@ -185,6 +189,7 @@ impl ForwardFilter {
             self.prior_check.anchor()
         };
         self.prior_check = PriorCheck::new(&self.cfg.guard, anchor);
+        self.slip_step = SlipStepWatch::new(&self.cfg.slip_step);
     }
 
     /// Random-walk rate of the state (per second).
@@ -430,6 +435,19 @@ impl ForwardFilter {
             }
             _ => {}
         }
+        let step = StepInput {
+            t_ns,
+            zeta_z: zeta3.z,
+            eta_y: [eta1.y, eta2.y],
+            dynamic_mps2: gdev,
+        };
+        if let Some(x) = self.slip_step.observe(&step, self.x) {
+            // As for the still-frame latch: the blocks since the step absorbed it.
+            if !self.prior_check.latched() {
+                self.x = x;
+            }
+            self.stats.slip_latched_ns.get_or_insert(t_ns);
+        }
         let sd0_deg = (phi.transpose() * self.p0 * phi)[(0, 0)].max(0.0).sqrt();
         if self.prior_check.observe(t_ns, &self.x, phi, sd0_deg) {
             // The nominal calibration is the goniometer alone. Not the anchor: a state
@@ -438,7 +456,8 @@ impl ForwardFilter {
             self.x = self.x0;
             self.stats.slip_latched_ns.get_or_insert(t_ns);
         }
-        let latched = self.latch.latched() || self.prior_check.latched();
+        let latched =
+            self.latch.latched() || self.prior_check.latched() || self.slip_step.latched();
         let weight = if latched { 0.0 } else { figures.weight };
         self.model_weight = if latched { 0.0 } else { figures.model_weight };
         let gate = if d > k.norm_difference_gate_mps2 {

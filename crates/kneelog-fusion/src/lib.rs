@@ -30,6 +30,7 @@ pub mod pipeline;
 pub mod prior_check;
 pub mod realign;
 pub mod seel;
+pub mod slip_step;
 pub mod smoother;
 pub mod validate;
 
