@@ -80,6 +80,8 @@ fn inconsistent_accelerometers_lose_their_weight_and_the_angle_stays_with_the_go
     // Without the guard the same frames pull theta_hy off the goniometer.
     let mut off = p.clone();
     off.kneelog.guard.enabled = false;
+    // The out-of-plane step watch would see the turn too: it has its own switch.
+    off.kneelog.slip_step.enabled = false;
     let (hy_off, g_off, w_off) = figures(&s, &fuse(&s, &bad, &off));
     println!("unguarded: hy {hy_off:.2} g {g_off:.2} mean weight {w_off:.3}");
     assert!(
