@@ -178,6 +178,7 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
     let dir = tempfile::tempdir().expect("tmp");
     let fused = fused_sample(dir.path());
     let frames = check_against_foxglove(&fused, topics::FUSION_TF, "FrameTransforms");
+    check_against_foxglove(&fused, topics::FUSION_TF_STATIC, "FrameTransforms");
     assert!(check_against_foxglove(&fused, topics::FUSION_LOG, "Log") >= 4);
     assert_eq!(
         check_against_foxglove(&fused, topics::FUSION_SCENE, "SceneUpdate"),
@@ -212,13 +213,28 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
         theta_hy.len(),
         "one transform message per fused angle"
     );
+    // The fixed frames once, at or before the first moving ones.
+    let fixed = messages(&fused, topics::FUSION_TF_STATIC).1;
+    assert_eq!(fixed.len(), 1, "one /fusion/tf_static message");
+    let (t_fixed, fixed) = (
+        fixed[0].0,
+        FrameTransforms::decode(&fixed[0].1[..]).expect("tf"),
+    );
+    let moving = messages(&fused, topics::FUSION_TF).1;
+    assert!(moving.first().is_some_and(|(t, _)| *t >= t_fixed));
+    // The tree as Foxglove builds it: each frame's latest transform at or before the time
+    // (playback), and the latest message of each channel alone (what it loads after a seek).
+    let mut played: BTreeMap<String, String> = BTreeMap::new();
+    for x in &fixed.transforms {
+        played.insert(x.child_frame_id.clone(), x.parent_frame_id.clone());
+    }
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     let mut with_reference = 0;
-    for (t, data) in messages(&fused, topics::FUSION_TF).1 {
+    for (t, data) in moving {
         let tf = FrameTransforms::decode(&data[..]).expect("decodes");
-        // One tree: every frame has one parent, every frame reaches `world`.
+        // After a seek: one parent per frame, every frame reaches `world`.
         let mut parent = BTreeMap::new();
-        for x in &tf.transforms {
+        for x in fixed.transforms.iter().chain(&tf.transforms) {
             assert!(
                 parent
                     .insert(x.child_frame_id.clone(), x.parent_frame_id.clone())
@@ -229,28 +245,35 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
             let q = x.rotation.expect("rotation");
             let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
             assert!((n - 1.0).abs() < 1e-9, "{t}: |q| = {n}");
-            assert_eq!(x.timestamp, Some(kneelog_schema::timestamp_from_ns(t)));
         }
-        // The reference chain is there wherever theta_r is (nearly every frame here).
+        for x in &tf.transforms {
+            assert_eq!(x.timestamp, Some(kneelog_schema::timestamp_from_ns(t)));
+            played.insert(x.child_frame_id.clone(), x.parent_frame_id.clone());
+        }
+        // The reference shank is there wherever theta_r is (nearly every frame here).
         assert!(
-            matches!(parent.len(), 3 | 6),
+            matches!(parent.len(), 5 | 6),
             "{t}: {} frames",
             parent.len()
         );
         with_reference += usize::from(parent.len() == 6);
-        for child in parent.keys() {
-            let mut f = child.as_str();
-            for _ in 0..=parent.len() {
-                match parent.get(f) {
-                    Some(p) => f = p,
-                    None => break,
+        for tree in [&parent, &played] {
+            for child in tree.keys() {
+                let mut f = child.as_str();
+                for _ in 0..=tree.len() {
+                    match tree.get(f) {
+                        Some(p) => f = p,
+                        None => break,
+                    }
                 }
+                assert_eq!(f, "world", "{t}: {child} does not reach world");
             }
-            assert_eq!(f, "world", "{t}: {child} does not reach world");
         }
         let by_child = |c: &str| {
-            tf.transforms
+            fixed
+                .transforms
                 .iter()
+                .chain(&tf.transforms)
                 .find(|x| x.child_frame_id == c)
                 .unwrap_or_else(|| panic!("{t}: no {c}"))
         };
@@ -269,6 +292,7 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
         lo = lo.min(angle);
         hi = hi.max(angle);
     }
+    assert_eq!(played.len(), 6, "the whole tree once played: {played:?}");
     assert!(hi - lo > 30.0, "the leg moves: knee from {lo} to {hi} deg");
     assert!(
         with_reference * 10 > frames * 9,
@@ -276,31 +300,91 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
     );
 }
 
-/// Decodes a CDR `sensor_msgs/msg/JointState`: (stamp ns, names, positions).
-fn joint_state(d: &[u8]) -> (u64, Vec<String>, Vec<f64>) {
-    let mut at = 4;
-    let u32_ = |at: &mut usize| {
-        *at += (4 - (*at - 4) % 4) % 4;
-        let v = u32::from_le_bytes(d[*at..*at + 4].try_into().expect("4"));
-        *at += 4;
+/// A CDR reader (little endian; alignment counted from after the 4-byte header).
+struct Cdr<'a> {
+    d: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Cdr<'a> {
+    fn new(d: &'a [u8]) -> Self {
+        assert_eq!(&d[..4], &[0, 1, 0, 0], "CDR little endian");
+        Self { d, at: 4 }
+    }
+    fn align(&mut self, n: usize) {
+        self.at += (n - (self.at - 4) % n) % n;
+    }
+    fn u32(&mut self) -> u32 {
+        self.align(4);
+        let v = u32::from_le_bytes(self.d[self.at..self.at + 4].try_into().expect("4"));
+        self.at += 4;
         v
-    };
-    let string = |at: &mut usize| {
-        let n = u32_(at) as usize;
-        let s = String::from_utf8(d[*at..*at + n - 1].to_vec()).expect("utf-8");
-        *at += n;
+    }
+    fn string(&mut self) -> String {
+        let n = self.u32() as usize;
+        let s = String::from_utf8(self.d[self.at..self.at + n - 1].to_vec()).expect("utf-8");
+        self.at += n;
         s
+    }
+    fn f64s(&mut self) -> Vec<f64> {
+        let n = self.u32() as usize;
+        if n > 0 {
+            self.align(8);
+        }
+        (0..n)
+            .map(|_| {
+                let v = f64::from_le_bytes(self.d[self.at..self.at + 8].try_into().expect("8"));
+                self.at += 8;
+                v
+            })
+            .collect()
+    }
+    fn done(&self) {
+        assert_eq!(self.at, self.d.len(), "trailing bytes");
+    }
+}
+
+/// A decoded `sensor_msgs/msg/JointState`.
+struct JointState {
+    stamp_ns: u64,
+    names: Vec<String>,
+    position: Vec<f64>,
+    velocity: Vec<f64>,
+    effort: Vec<f64>,
+}
+
+/// Decodes a CDR `sensor_msgs/msg/JointState`.
+fn joint_state(d: &[u8]) -> JointState {
+    let mut c = Cdr::new(d);
+    let stamp_ns = u64::from(c.u32()) * 1_000_000_000 + u64::from(c.u32());
+    c.string();
+    let names = (0..c.u32()).map(|_| c.string()).collect();
+    let js = JointState {
+        stamp_ns,
+        names,
+        position: c.f64s(),
+        velocity: c.f64s(),
+        effort: c.f64s(),
     };
-    assert_eq!(&d[..4], &[0, 1, 0, 0], "CDR little endian");
-    let t = u64::from(u32_(&mut at)) * 1_000_000_000 + u64::from(u32_(&mut at));
-    string(&mut at);
-    let names = (0..u32_(&mut at)).map(|_| string(&mut at)).collect();
-    let n = u32_(&mut at) as usize;
-    at += (8 - (at - 4) % 8) % 8;
-    let pos = (0..n)
-        .map(|i| f64::from_le_bytes(d[at + 8 * i..at + 8 * i + 8].try_into().expect("8")))
+    c.done();
+    js
+}
+
+/// Decodes a CDR `std_msgs/msg/Float64MultiArray`: (dimension labels, data).
+fn float64_multi_array(d: &[u8]) -> (Vec<String>, Vec<f64>) {
+    let mut c = Cdr::new(d);
+    let labels = (0..c.u32())
+        .map(|_| {
+            let label = c.string();
+            c.u32();
+            c.u32();
+            label
+        })
         .collect();
-    (t, names, pos)
+    c.u32();
+    let data = c.f64s();
+    c.done();
+    (labels, data)
 }
 
 #[test]
@@ -328,36 +412,47 @@ fn every_derived_angle_is_one_plottable_series_per_frame() {
         })
         .collect();
     assert_eq!(angles.len(), hy.len(), "one JointState per frame");
-    for ((t, (stamp, names, pos)), (t_hy, a)) in angles.iter().zip(&hy) {
-        assert_eq!((t, stamp), (t_hy, t_hy));
-        assert_eq!(names[0], "theta_hy_deg");
-        assert_eq!(names.len(), 5);
+    let mut previous: Option<(u64, Vec<f64>)> = None;
+    let mut rates = 0;
+    for ((t, js), (t_hy, a)) in angles.iter().zip(&hy) {
+        assert_eq!((t, &js.stamp_ns), (t_hy, t_hy));
+        assert_eq!(js.names[0], "theta_hy_deg");
+        assert_eq!((js.names.len(), js.position.len()), (5, 5));
         if a.valid {
-            assert_eq!(pos[0], a.degrees, "{t}");
+            assert_eq!(js.position[0], a.degrees, "{t}");
         }
+        // Velocities are the angles' rates (deg/s); no efforts, so no empty series.
+        assert_eq!((js.velocity.len(), js.effort.len()), (5, 0), "{t}");
+        if let Some((t0, p0)) = &previous {
+            let want = (js.position[0] - p0[0]) / ((t - t0) as f64 * 1e-9);
+            if want.is_finite() {
+                assert!((js.velocity[0] - want).abs() < 1e-9, "{t}: rate");
+                rates += 1;
+            }
+        }
+        previous = Some((*t, js.position.clone()));
     }
+    assert!(rates * 10 > angles.len() * 9, "rates in {rates} frames");
     let reference = angles
         .iter()
-        .filter(|(_, (_, _, p))| p[3].is_finite())
+        .filter(|(_, js)| js.position[3].is_finite())
         .count();
     assert!(
         reference * 10 > angles.len() * 9,
         "theta_r is in the sample"
     );
+    let ch = r.channel(topics::FUSION_FILTER).expect("filter");
+    assert_eq!(ch.schema_name, topics::FLOAT64_MULTI_ARRAY_SCHEMA);
     let filter: Vec<_> = r
         .messages(&Filter::topics([topics::FUSION_FILTER]))
         .expect("read")
-        .map(|m| joint_state(&m.expect("message").data))
+        .map(|m| float64_multi_array(&m.expect("message").data))
         .collect();
     assert_eq!(filter.len(), hy.len());
-    assert_eq!(
-        filter[0].1,
-        ["c1_deg_per_ohm", "c2_deg", "nis", "acc_weight"]
-    );
+    assert_eq!(filter[0].0, ["c1_deg_per_ohm,c2_deg,nis,acc_weight"]);
+    assert!(filter.iter().all(|(_, d)| d.len() == 4));
     assert!(
-        filter
-            .iter()
-            .any(|(_, _, p)| p[2].is_finite() && p[2] > 0.0),
+        filter.iter().any(|(_, d)| d[2].is_finite() && d[2] > 0.0),
         "NIS"
     );
 }
@@ -408,8 +503,10 @@ fn rerun_expectations(printed: &str) {
     };
     for (entity, component) in [
         ("/fusion/tf", "Transform3D"),
+        ("/fusion/tf_static", "Transform3D"),
         ("/fusion/angles/position", "Scalars"),
-        ("/fusion/filter/position", "Scalars"),
+        ("/fusion/angles/velocity", "Scalars"),
+        ("/fusion/filter", "Scalars"),
         ("/fusion/log", "TextLog"),
         ("/fusion/model/shank", "Points3D"),
         ("/fusion/model/thigh", "Points3D"),

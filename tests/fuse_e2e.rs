@@ -95,6 +95,7 @@ fn fuse_is_byte_identical_and_refusing_replaces_derived_channels() {
             "/fusion/model/thigh",
             "/fusion/scene",
             "/fusion/tf",
+            "/fusion/tf_static",
             "/fusion/theta_hy"
         ],
         "derived channels"

@@ -64,7 +64,12 @@ mod tests {
     #[test]
     fn every_contract_schema_has_a_descriptor() {
         for (topic, schema) in topics::ALL {
-            if *schema == topics::JOINT_STATE_SCHEMA {
+            if [
+                topics::JOINT_STATE_SCHEMA,
+                topics::FLOAT64_MULTI_ARRAY_SCHEMA,
+            ]
+            .contains(schema)
+            {
                 continue; // a ROS 2 message: its schema is text, not a descriptor
             }
             assert!(

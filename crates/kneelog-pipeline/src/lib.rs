@@ -30,18 +30,20 @@ pub mod derived {
         FUSION_ALIGNMENT as ALIGNMENT, FUSION_ANGLES as ANGLES, FUSION_EVENTS as EVENTS,
         FUSION_FILTER as FILTER, FUSION_FRAMES as FRAMES, FUSION_LOG as LOG,
         FUSION_MISALIGNMENT as MISALIGNMENT, FUSION_MODEL_PREFIX as MODEL_PREFIX,
-        FUSION_SCENE as SCENE, FUSION_TF as TF, FUSION_THETA_HY as THETA_HY,
+        FUSION_SCENE as SCENE, FUSION_TF as TF, FUSION_TF_STATIC as TF_STATIC,
+        FUSION_THETA_HY as THETA_HY,
     };
 
     /// Every derived topic: these are replaced, never copied, when a fused file is fused
     /// again.
-    pub const ALL: [&str; 10] = [
+    pub const ALL: [&str; 11] = [
         THETA_HY,
         FRAMES,
         EVENTS,
         ALIGNMENT,
         MISALIGNMENT,
         TF,
+        TF_STATIC,
         ANGLES,
         FILTER,
         LOG,

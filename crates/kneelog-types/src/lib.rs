@@ -213,10 +213,17 @@ pub mod topics {
     /// The leg's segment frames per fused frame, world -> thigh -> knee -> shank and the
     /// reference leg beside it (`foxglove.FrameTransforms`).
     pub const FUSION_TF: &str = "/fusion/tf";
+    /// The leg's fixed frames (thigh -> knee, reference_thigh -> reference_knee), once
+    /// (`foxglove.FrameTransforms`): a channel of its own, so that the latest message of
+    /// each channel (what Foxglove loads after a seek) gives the whole tree.
+    pub const FUSION_TF_STATIC: &str = "/fusion/tf_static";
     /// The knee angles per frame as a ROS 2 `sensor_msgs/msg/JointState` (CDR), one
-    /// position per angle, degrees: what Foxglove's Plot panel and Rerun's importer draw.
+    /// position (degrees) and velocity (deg/s) per angle: what Foxglove's Plot panel and
+    /// Rerun's importer draw.
     pub const FUSION_ANGLES: &str = "/fusion/angles";
-    /// The filter's state per frame (c1, c2, NIS, accelerometer weight), the same way.
+    /// The filter's state per frame (c1, c2, NIS, accelerometer weight) as a ROS 2
+    /// `std_msgs/msg/Float64MultiArray` (CDR): plottable like the angles, with no empty
+    /// velocity and effort series.
     pub const FUSION_FILTER: &str = "/fusion/filter";
     /// `/events` and `/fusion/events` as `foxglove.Log` lines.
     pub const FUSION_LOG: &str = "/fusion/log";
@@ -227,6 +234,8 @@ pub mod topics {
     pub const FUSION_MODEL_PREFIX: &str = "/fusion/model/";
     /// Schema name of the JointState channels (ROS 2 `ros2msg` schema, CDR messages).
     pub const JOINT_STATE_SCHEMA: &str = "sensor_msgs/msg/JointState";
+    /// Schema name of `/fusion/filter` (ROS 2 `ros2msg` schema, CDR messages).
+    pub const FLOAT64_MULTI_ARRAY_SCHEMA: &str = "std_msgs/msg/Float64MultiArray";
 
     /// Parent frame id of the orientation channels.
     pub const WORLD_FRAME: &str = "world";
@@ -253,8 +262,9 @@ pub mod topics {
         (FUSION_ALIGNMENT, "kneelog.v1.Alignment"),
         (FUSION_MISALIGNMENT, "kneelog.v1.Misalignment"),
         (FUSION_TF, "foxglove.FrameTransforms"),
+        (FUSION_TF_STATIC, "foxglove.FrameTransforms"),
         (FUSION_ANGLES, JOINT_STATE_SCHEMA),
-        (FUSION_FILTER, JOINT_STATE_SCHEMA),
+        (FUSION_FILTER, FLOAT64_MULTI_ARRAY_SCHEMA),
         (FUSION_LOG, "foxglove.Log"),
         (FUSION_SCENE, "foxglove.SceneUpdate"),
     ];

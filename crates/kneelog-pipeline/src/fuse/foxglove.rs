@@ -1,6 +1,8 @@
 //! The derived channels that tools other than kneelog draw (docs/format.md, "Channels for
-//! Foxglove and Rerun"): the leg's frames per fused frame (`/fusion/tf`), the angles and
-//! the filter state as ROS 2 JointStates (`/fusion/angles`, `/fusion/filter`), the events
+//! Foxglove and Rerun"): the leg's moving frames per fused frame (`/fusion/tf`) and its
+//! fixed ones once (`/fusion/tf_static`), the angles as a ROS 2 JointState
+//! (`/fusion/angles`) and the filter state as a ROS 2 Float64MultiArray (`/fusion/filter`),
+//! the events
 //! as `foxglove.Log` (`/fusion/log`), and the leg model once, as a `foxglove.SceneUpdate`
 //! (`/fusion/scene`, Foxglove) and as point clouds (`/fusion/model/*`, which Rerun's
 //! importer draws; it ignores SceneUpdate).
@@ -51,8 +53,8 @@ pub const ANGLE_NAMES: [&str; 5] = [
     "theta_r_deg",
     "theta_gyro_deg",
 ];
-/// Names of the `/fusion/filter` positions.
-pub const FILTER_NAMES: [&str; 4] = ["c1_deg_per_ohm", "c2_deg", "nis", "acc_weight"];
+/// What the `/fusion/filter` values are, in order: the label of its one array dimension.
+pub const FILTER_LABEL: &str = "c1_deg_per_ohm,c2_deg,nis,acc_weight";
 
 /// The ROS 2 message definition of `sensor_msgs/msg/JointState` with its dependencies, as
 /// ROS 2 bag writers store it (`ros2msg` schema encoding).
@@ -69,6 +71,19 @@ string frame_id\n\
 MSG: builtin_interfaces/Time\n\
 int32 sec\n\
 uint32 nanosec\n";
+
+/// The ROS 2 message definition of `std_msgs/msg/Float64MultiArray` with its dependencies.
+const FLOAT64_MULTI_ARRAY_DEFINITION: &str = "std_msgs/MultiArrayLayout layout\n\
+float64[] data\n\
+================================================================================\n\
+MSG: std_msgs/MultiArrayLayout\n\
+std_msgs/MultiArrayDimension[] dim\n\
+uint32 data_offset\n\
+================================================================================\n\
+MSG: std_msgs/MultiArrayDimension\n\
+string label\n\
+uint32 size\n\
+uint32 stride\n";
 
 /// Segment lengths of the leg model, m.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -110,7 +125,10 @@ pub(super) struct ToolChannels {
     filter: Arc<ChannelSpec>,
     /// `/events` entries not yet written as `/fusion/log` lines, in time order.
     pending_log: VecDeque<(u64, schema::SessionEvent)>,
+    /// The model and the fixed transforms are written (before the first frame's).
     model_written: bool,
+    /// The previous frame's time and angles: the angle rates are backward differences.
+    previous: Option<(u64, [f64; 5])>,
     cdr: Vec<u8>,
 }
 
@@ -119,16 +137,25 @@ impl ToolChannels {
     pub fn new(lengths: LegLengths, events: Vec<(u64, schema::SessionEvent)>) -> Self {
         Self {
             lengths,
-            angles: Arc::new(joint_state_channel(derived::ANGLES)),
-            filter: Arc::new(joint_state_channel(derived::FILTER)),
+            angles: Arc::new(ros2_channel(
+                derived::ANGLES,
+                kneelog_mcap::topics::JOINT_STATE_SCHEMA,
+                JOINT_STATE_DEFINITION,
+            )),
+            filter: Arc::new(ros2_channel(
+                derived::FILTER,
+                kneelog_mcap::topics::FLOAT64_MULTI_ARRAY_SCHEMA,
+                FLOAT64_MULTI_ARRAY_DEFINITION,
+            )),
             pending_log: events.into(),
             model_written: false,
+            previous: None,
             cdr: Vec::with_capacity(256),
         }
     }
 
-    /// Writes one fused frame's transforms and JointStates, the model before the first, and
-    /// the `/events` lines up to `row.t_ns`.
+    /// Writes one fused frame's transforms, angles and filter state, the model and the fixed
+    /// transforms before the first, and the `/events` lines up to `row.t_ns`.
     pub fn frame<W: std::io::Write>(
         &mut self,
         w: &mut SessionWriter<W>,
@@ -139,6 +166,7 @@ impl ToolChannels {
         if !self.model_written {
             self.model_written = true;
             self.model(w, t)?;
+            w.write(derived::TF_STATIC, t, &fixed_transforms(&self.lengths, t))?;
         }
         if row.theta_hy_deg.is_finite() {
             let tf = leg_transforms(&self.lengths, row);
@@ -151,10 +179,12 @@ impl ToolChannels {
             row.theta_r_deg,
             row.theta_gyro_deg,
         ];
-        encode_joint_state(&mut self.cdr, t, &ANGLE_NAMES, &a);
+        let rates = angle_rates(self.previous, t, &a);
+        self.previous = Some((t, a));
+        encode_joint_state(&mut self.cdr, t, &ANGLE_NAMES, &a, &rates);
         w.write_raw(&self.angles, t, t, &self.cdr)?;
         let f = [row.c1, row.c2, row.nis, row.acc_weight];
-        encode_joint_state(&mut self.cdr, t, &FILTER_NAMES, &f);
+        encode_float64_multi_array(&mut self.cdr, FILTER_LABEL, &f);
         w.write_raw(&self.filter, t, t, &self.cdr)?;
         Ok(())
     }
@@ -245,19 +275,16 @@ pub fn event_log(e: &schema::SessionEvent, name: &str, level: Level) -> schema::
     }
 }
 
-/// The fused and the reference leg's transforms at one frame (the reference chain only
-/// when theta_r is known). Without a thigh pose the thigh stands upright.
-pub fn leg_transforms(l: &LegLengths, row: &schema::FusedRow) -> schema::FrameTransforms {
-    let stamp = Some(schema::timestamp_from_ns(row.t_ns));
-    let q = row.thigh_q;
-    let thigh = if q.iter().all(|v| v.is_finite()) {
-        UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]))
-    } else {
-        upright()
-    };
-    let hip_z = l.thigh_m + l.shank_m;
-    let tf = |parent: &str, child: &str, p: Vector3<f64>, r: UnitQuaternion<f64>| FrameTransform {
-        timestamp: stamp,
+/// A transform stamped `t_ns`: the child frame's origin `p` and rotation `r` in the parent.
+fn transform(
+    t_ns: u64,
+    parent: &str,
+    child: &str,
+    p: Vector3<f64>,
+    r: UnitQuaternion<f64>,
+) -> FrameTransform {
+    FrameTransform {
+        timestamp: Some(schema::timestamp_from_ns(t_ns)),
         parent_frame_id: parent.into(),
         child_frame_id: child.into(),
         translation: Some(schema::Vector3 {
@@ -271,31 +298,67 @@ pub fn leg_transforms(l: &LegLengths, row: &schema::FusedRow) -> schema::FrameTr
             z: r.k,
             w: r.w,
         }),
-    };
+    }
+}
+
+/// The leg's fixed frames, stamped `t_ns`: the knee joint centre in the thigh, for the
+/// fused and the reference leg (`/fusion/tf_static`, once: a tool keeps a frame's last
+/// transform until a newer one comes).
+pub fn fixed_transforms(l: &LegLengths, t_ns: u64) -> schema::FrameTransforms {
     let knee_in_thigh = Vector3::new(-l.thigh_m, 0.0, 0.0);
     let id = UnitQuaternion::identity();
+    schema::FrameTransforms {
+        transforms: vec![
+            transform(t_ns, THIGH, KNEE, knee_in_thigh, id),
+            transform(t_ns, REF_THIGH, REF_KNEE, knee_in_thigh, id),
+        ],
+    }
+}
+
+/// The fused and the reference leg's moving frames at one frame (the reference shank only
+/// when theta_r is known: a tool then keeps its last pose); with [`fixed_transforms`] they
+/// make one tree rooted at `world`. Without a thigh pose the thigh stands upright.
+pub fn leg_transforms(l: &LegLengths, row: &schema::FusedRow) -> schema::FrameTransforms {
+    let t = row.t_ns;
+    let q = row.thigh_q;
+    let thigh = if q.iter().all(|v| v.is_finite()) {
+        UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]))
+    } else {
+        upright()
+    };
+    let hip_z = l.thigh_m + l.shank_m;
+    let reference_hip = Vector3::new(0.0, -REFERENCE_OFFSET_M, hip_z);
     let mut transforms = vec![
-        tf(WORLD, THIGH, Vector3::new(0.0, 0.0, hip_z), thigh),
-        tf(THIGH, KNEE, knee_in_thigh, id),
-        tf(
+        transform(t, WORLD, THIGH, Vector3::new(0.0, 0.0, hip_z), thigh),
+        transform(
+            t,
             KNEE,
             SHANK,
             Vector3::zeros(),
             knee_rotation(row.theta_hy_deg),
         ),
+        transform(t, WORLD, REF_THIGH, reference_hip, thigh),
     ];
     if row.theta_r_deg.is_finite() {
-        let hip = Vector3::new(0.0, -REFERENCE_OFFSET_M, hip_z);
-        transforms.push(tf(WORLD, REF_THIGH, hip, thigh));
-        transforms.push(tf(REF_THIGH, REF_KNEE, knee_in_thigh, id));
-        transforms.push(tf(
-            REF_KNEE,
-            REF_SHANK,
-            Vector3::zeros(),
-            knee_rotation(row.theta_r_deg),
-        ));
+        let shank = knee_rotation(row.theta_r_deg);
+        transforms.push(transform(t, REF_KNEE, REF_SHANK, Vector3::zeros(), shank));
     }
     schema::FrameTransforms { transforms }
+}
+
+/// The angles' rates, deg/s: backward differences against the previous frame, NaN on the
+/// first frame and wherever either angle is unknown (a rate over a gap would be made up).
+fn angle_rates(previous: Option<(u64, [f64; 5])>, t_ns: u64, a: &[f64; 5]) -> [f64; 5] {
+    let mut rates = [f64::NAN; 5];
+    if let Some((t0, a0)) = previous
+        && t_ns > t0
+    {
+        let dt_s = (t_ns - t0) as f64 * 1e-9;
+        for ((r, x), x0) in rates.iter_mut().zip(a).zip(a0) {
+            *r = (x - x0) / dt_s;
+        }
+    }
+    rates
 }
 
 /// The shank in the knee frame: `Rz(+theta)` (docs/fusion.md: the transpose of R21).
@@ -379,52 +442,91 @@ fn segment_points(t: u64, frame: &str, len: f64) -> schema::PointCloud {
     }
 }
 
-/// The channel of a JointState topic: ROS 2 schema text, CDR messages.
-fn joint_state_channel(topic: &str) -> ChannelSpec {
+/// The channel of a ROS 2 topic: `schema` named, its definition text, CDR messages.
+fn ros2_channel(topic: &str, schema: &str, definition: &str) -> ChannelSpec {
     ChannelSpec {
         topic: topic.into(),
         message_encoding: "cdr".into(),
-        schema_name: kneelog_mcap::topics::JOINT_STATE_SCHEMA.into(),
+        schema_name: schema.into(),
         schema_encoding: "ros2msg".into(),
-        schema_data: Arc::from(JOINT_STATE_DEFINITION.as_bytes()),
+        schema_data: Arc::from(definition.as_bytes()),
         metadata: BTreeMap::new(),
     }
 }
 
-/// Encodes a `sensor_msgs/msg/JointState` in CDR (little endian, XCDR1): stamp `t_ns`, an
-/// empty frame id, one position per name, no velocities or efforts. CDR aligns each
-/// primitive to its size, counted from after the 4-byte encapsulation header.
-pub fn encode_joint_state(out: &mut Vec<u8>, t_ns: u64, names: &[&str], positions: &[f64]) {
-    out.clear();
-    out.extend_from_slice(&[0x00, 0x01, 0x00, 0x00]);
-    let align = |out: &mut Vec<u8>, n: usize| {
-        while !(out.len() - 4).is_multiple_of(n) {
-            out.push(0);
+/// A CDR buffer (little endian, XCDR1). CDR aligns each primitive to its size, counted from
+/// after the 4-byte encapsulation header.
+struct Cdr<'a>(&'a mut Vec<u8>);
+
+impl<'a> Cdr<'a> {
+    /// Clears `out` and starts it with the encapsulation header.
+    fn start(out: &'a mut Vec<u8>) -> Self {
+        out.clear();
+        out.extend_from_slice(&[0x00, 0x01, 0x00, 0x00]);
+        Self(out)
+    }
+
+    fn align(&mut self, n: usize) {
+        while !(self.0.len() - 4).is_multiple_of(n) {
+            self.0.push(0);
         }
-    };
-    let u32_ = |out: &mut Vec<u8>, v: u32| {
-        align(out, 4);
-        out.extend_from_slice(&v.to_le_bytes());
-    };
-    let string = |out: &mut Vec<u8>, s: &str| {
-        u32_(out, s.len() as u32 + 1);
-        out.extend_from_slice(s.as_bytes());
-        out.push(0);
-    };
-    u32_(out, (t_ns / 1_000_000_000) as u32);
-    u32_(out, (t_ns % 1_000_000_000) as u32);
-    string(out, "");
-    u32_(out, names.len() as u32);
+    }
+
+    fn u32(&mut self, v: u32) {
+        self.align(4);
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+
+    fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.0.extend_from_slice(s.as_bytes());
+        self.0.push(0);
+    }
+
+    /// A `float64[]`: its length, then the values aligned to 8.
+    fn f64s(&mut self, v: &[f64]) {
+        self.u32(v.len() as u32);
+        if !v.is_empty() {
+            self.align(8);
+        }
+        for x in v {
+            self.0.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+}
+
+/// Encodes a `sensor_msgs/msg/JointState` in CDR: stamp `t_ns`, an empty frame id, one
+/// position and one velocity per name, no efforts.
+pub fn encode_joint_state(
+    out: &mut Vec<u8>,
+    t_ns: u64,
+    names: &[&str],
+    positions: &[f64],
+    velocities: &[f64],
+) {
+    let mut c = Cdr::start(out);
+    c.u32((t_ns / 1_000_000_000) as u32);
+    c.u32((t_ns % 1_000_000_000) as u32);
+    c.string("");
+    c.u32(names.len() as u32);
     for n in names {
-        string(out, n);
+        c.string(n);
     }
-    u32_(out, positions.len() as u32);
-    align(out, 8);
-    for p in positions {
-        out.extend_from_slice(&p.to_le_bytes());
-    }
-    u32_(out, 0);
-    u32_(out, 0);
+    c.f64s(positions);
+    c.f64s(velocities);
+    c.f64s(&[]);
+}
+
+/// Encodes a `std_msgs/msg/Float64MultiArray` in CDR: one dimension labelled `label` over
+/// `data`, no data offset.
+pub fn encode_float64_multi_array(out: &mut Vec<u8>, label: &str, data: &[f64]) {
+    let mut c = Cdr::start(out);
+    c.u32(1);
+    c.string(label);
+    c.u32(data.len() as u32);
+    c.u32(data.len() as u32);
+    c.u32(0);
+    c.f64s(data);
 }
 
 #[cfg(test)]
@@ -434,10 +536,11 @@ mod tests {
     #[test]
     fn joint_state_cdr_layout() {
         let mut b = Vec::new();
-        encode_joint_state(&mut b, 1_500_000_000, &["a"], &[2.5]);
+        encode_joint_state(&mut b, 1_500_000_000, &["a"], &[2.5], &[-4.0]);
         // header, sec 1, nanosec 5e8, frame_id "" (len 1, NUL, 3 bytes padding), 1 name,
         // "a" (len 2, "a", NUL, padding), the position count (ending at offset 32 after the
-        // header, so no padding before the double), then empty velocities and efforts.
+        // header, so no padding before the double), the velocity count (ending at 44, so 4
+        // bytes pad its double to 48), then empty efforts.
         let mut want = vec![0, 1, 0, 0];
         want.extend_from_slice(&1u32.to_le_bytes());
         want.extend_from_slice(&500_000_000u32.to_le_bytes());
@@ -446,13 +549,66 @@ mod tests {
         want.extend_from_slice(&[2, 0, 0, 0, b'a', 0, 0, 0]);
         want.extend_from_slice(&1u32.to_le_bytes());
         want.extend_from_slice(&2.5f64.to_le_bytes());
-        want.extend_from_slice(&[0; 8]);
+        want.extend_from_slice(&1u32.to_le_bytes());
+        want.extend_from_slice(&[0; 4]);
+        want.extend_from_slice(&(-4.0f64).to_le_bytes());
+        want.extend_from_slice(&[0; 4]);
         assert_eq!(b, want);
         // "abcd" takes 12 bytes: the position count ends at offset 36 after the header, so
         // 4 bytes pad the double to 40.
-        encode_joint_state(&mut b, 0, &["abcd"], &[1.0]);
+        encode_joint_state(&mut b, 0, &["abcd"], &[1.0], &[]);
         assert_eq!(&b[40..44], &[0; 4]);
         assert_eq!(&b[44..52], &1.0f64.to_le_bytes());
+    }
+
+    #[test]
+    fn float64_multi_array_cdr_layout() {
+        let mut b = Vec::new();
+        encode_float64_multi_array(&mut b, "ab", &[1.5, 2.0]);
+        // header; one dimension: label "ab" (len 3, "ab", NUL, 1 byte padding), size 2,
+        // stride 2; data offset 0; 2 values (the count ends at offset 28 after the header:
+        // 4 bytes pad the first double to 32).
+        let mut want = vec![0, 1, 0, 0];
+        for v in [1u32, 3] {
+            want.extend_from_slice(&v.to_le_bytes());
+        }
+        want.extend_from_slice(&[b'a', b'b', 0, 0]);
+        for v in [2u32, 2, 0, 2, 0] {
+            want.extend_from_slice(&v.to_le_bytes());
+        }
+        want.extend_from_slice(&1.5f64.to_le_bytes());
+        want.extend_from_slice(&2.0f64.to_le_bytes());
+        assert_eq!(b, want);
+    }
+
+    #[test]
+    fn angle_rates_are_backward_differences_unknown_across_gaps() {
+        let nan = f64::NAN;
+        assert!(angle_rates(None, 10, &[1.0; 5]).iter().all(|r| r.is_nan()));
+        let a0 = [10.0, 0.0, nan, 5.0, 1.0];
+        let r = angle_rates(Some((0, a0)), 10_000_000, &[11.0, -0.5, 3.0, nan, 1.0]);
+        assert_eq!((r[0], r[1], r[4]), (100.0, -50.0, 0.0));
+        assert!(r[2].is_nan() && r[3].is_nan());
+    }
+
+    #[test]
+    fn the_fixed_transforms_hang_each_knee_below_its_thigh() {
+        let l = LegLengths {
+            thigh_m: 0.4,
+            shank_m: 0.38,
+            from_session: true,
+        };
+        let f = fixed_transforms(&l, 7);
+        let pairs: Vec<_> = f
+            .transforms
+            .iter()
+            .map(|x| (x.parent_frame_id.as_str(), x.child_frame_id.as_str()))
+            .collect();
+        assert_eq!(pairs, [(THIGH, KNEE), (REF_THIGH, REF_KNEE)]);
+        for x in &f.transforms {
+            assert_eq!(x.translation.expect("translation").x, -0.4);
+            assert_eq!(x.timestamp, Some(schema::timestamp_from_ns(7)));
+        }
     }
 
     #[test]
@@ -480,13 +636,13 @@ mod tests {
             ..schema::FusedRow::default()
         };
         let tf = leg_transforms(&l, &row);
-        assert_eq!(tf.transforms.len(), 3, "no reference chain without theta_r");
+        assert_eq!(tf.transforms.len(), 3, "no reference shank without theta_r");
         // Upright thigh; a 90 deg flexion points the shank's distal end (-x_2) backwards.
         let q = |t: &FrameTransform| {
             let r = t.rotation.expect("rotation");
             UnitQuaternion::from_quaternion(Quaternion::new(r.w, r.x, r.y, r.z))
         };
-        let shank_to_world = q(&tf.transforms[0]) * q(&tf.transforms[2]);
+        let shank_to_world = q(&tf.transforms[0]) * q(&tf.transforms[1]);
         let foot = shank_to_world * Vector3::new(-1.0, 0.0, 0.0);
         assert!(
             (foot - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-9,
