@@ -244,7 +244,7 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
             );
             let q = x.rotation.expect("rotation");
             let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
-            assert!((n - 1.0).abs() < 1e-9, "{t}: |q| = {n}");
+            assert!((n - 1.0).abs() < 1e-6, "{t}: |q| = {n}");
         }
         for x in &tf.transforms {
             assert_eq!(x.timestamp, Some(kneelog_schema::timestamp_from_ns(t)));
@@ -278,15 +278,15 @@ fn tool_channels_follow_foxglove_schemas_and_the_tree_is_connected_per_frame() {
                 .unwrap_or_else(|| panic!("{t}: no {c}"))
         };
         let knee = by_child("knee").translation.expect("translation");
-        assert!((knee.x + thigh_m).abs() < 1e-12, "{t}: thigh length");
+        assert!((knee.x + thigh_m).abs() < 1e-7, "{t}: thigh length");
         let hip = by_child("thigh").translation.expect("translation");
-        assert!((hip.z - thigh_m - shank_m).abs() < 1e-12, "{t}: hip height");
+        assert!((hip.z - thigh_m - shank_m).abs() < 1e-7, "{t}: hip height");
         // The knee's rotation is the fused angle about z.
         let r = by_child("shank").rotation.expect("rotation");
         let angle = 2.0 * r.z.atan2(r.w).to_degrees();
         let want = theta_hy[&t];
         assert!(
-            (angle - want).abs() < 1e-6,
+            (angle - want).abs() < 1e-4,
             "{t}: knee {angle} vs theta_hy {want}"
         );
         lo = lo.min(angle);
@@ -418,15 +418,24 @@ fn every_derived_angle_is_one_plottable_series_per_frame() {
         assert_eq!((t, &js.stamp_ns), (t_hy, t_hy));
         assert_eq!(js.names[0], "theta_hy_deg");
         assert_eq!((js.names.len(), js.position.len()), (5, 5));
+        // Float32 precision (a double rounded to it: the low mantissa bits zero).
+        assert!(
+            js.position
+                .iter()
+                .all(|p| f64::from(*p as f32).to_bits() == p.to_bits())
+        );
         if a.valid {
-            assert_eq!(js.position[0], a.degrees, "{t}");
+            assert_eq!(js.position[0], f64::from(a.degrees as f32), "{t}");
         }
         // Velocities are the angles' rates (deg/s); no efforts, so no empty series.
         assert_eq!((js.velocity.len(), js.effort.len()), (5, 0), "{t}");
         if let Some((t0, p0)) = &previous {
             let want = (js.position[0] - p0[0]) / ((t - t0) as f64 * 1e-9);
             if want.is_finite() {
-                assert!((js.velocity[0] - want).abs() < 1e-9, "{t}: rate");
+                assert!(
+                    (js.velocity[0] - want).abs() < 1e-5 * want.abs().max(1.0),
+                    "{t}: rate"
+                );
                 rates += 1;
             }
         }

@@ -178,12 +178,13 @@ impl ToolChannels {
             row.theta_acc_deg,
             row.theta_r_deg,
             row.theta_gyro_deg,
-        ];
-        let rates = angle_rates(self.previous, t, &a);
+        ]
+        .map(f32_precision);
+        let rates = angle_rates(self.previous, t, &a).map(f32_precision);
         self.previous = Some((t, a));
         encode_joint_state(&mut self.cdr, t, &ANGLE_NAMES, &a, &rates);
         w.write_raw(&self.angles, t, t, &self.cdr)?;
-        let f = [row.c1, row.c2, row.nis, row.acc_weight];
+        let f = [row.c1, row.c2, row.nis, row.acc_weight].map(f32_precision);
         encode_float64_multi_array(&mut self.cdr, FILTER_LABEL, &f);
         w.write_raw(&self.filter, t, t, &self.cdr)?;
         Ok(())
@@ -275,6 +276,14 @@ pub fn event_log(e: &schema::SessionEvent, name: &str, level: Level) -> schema::
     }
 }
 
+/// `x` rounded to float32 precision (kept a double, as the schemas have it). What these
+/// channels show needs no more: 1e-7 relative is 1e-5 deg of a knee angle and 0.1 um of a
+/// leg; the low 29 mantissa bits of every value are then zero, which zstd stores for next to
+/// nothing (docs/format.md). `/fusion/frames` keeps full precision for programs.
+fn f32_precision(x: f64) -> f64 {
+    f64::from(x as f32)
+}
+
 /// A transform stamped `t_ns`: the child frame's origin `p` and rotation `r` in the parent.
 fn transform(
     t_ns: u64,
@@ -288,15 +297,15 @@ fn transform(
         parent_frame_id: parent.into(),
         child_frame_id: child.into(),
         translation: Some(schema::Vector3 {
-            x: p.x,
-            y: p.y,
-            z: p.z,
+            x: f32_precision(p.x),
+            y: f32_precision(p.y),
+            z: f32_precision(p.z),
         }),
         rotation: Some(schema::Quaternion {
-            x: r.i,
-            y: r.j,
-            z: r.k,
-            w: r.w,
+            x: f32_precision(r.i),
+            y: f32_precision(r.j),
+            z: f32_precision(r.k),
+            w: f32_precision(r.w),
         }),
     }
 }
@@ -606,7 +615,7 @@ mod tests {
             .collect();
         assert_eq!(pairs, [(THIGH, KNEE), (REF_THIGH, REF_KNEE)]);
         for x in &f.transforms {
-            assert_eq!(x.translation.expect("translation").x, -0.4);
+            assert_eq!(x.translation.expect("translation").x, f64::from(-0.4f32));
             assert_eq!(x.timestamp, Some(schema::timestamp_from_ns(7)));
         }
     }
@@ -645,7 +654,7 @@ mod tests {
         let shank_to_world = q(&tf.transforms[0]) * q(&tf.transforms[1]);
         let foot = shank_to_world * Vector3::new(-1.0, 0.0, 0.0);
         assert!(
-            (foot - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-9,
+            (foot - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-6,
             "{foot}"
         );
     }
