@@ -35,14 +35,41 @@ pub fn day_of_session(reader: &SessionReader) -> Result<Option<Day>> {
     if reader.channel(derived::FRAMES).is_none() {
         return Ok(None);
     }
-    let mut acc = DayAccumulator::new(DayParams::default());
-    let mut start: Option<u64> = None;
-    let rel = |start: u64, t: u64| (t as f64 - start as f64) * 1e-9;
-    let want = [derived::FRAMES, topics::THIGH_ACCEL, topics::SHANK_ACCEL];
-    for m in reader.messages(&Filter::topics(want))? {
-        let m = m?;
-        let t0 = *start.get_or_insert(m.log_time_ns);
+    let mut day = DayCollector::default();
+    for m in reader.messages(&Filter::topics(DayCollector::TOPICS))? {
+        day.push(&m?)?;
+    }
+    Ok(day.finish())
+}
+
+/// The day summary fed one message at a time (so it can share a pass over the file).
+pub struct DayCollector {
+    acc: DayAccumulator,
+    start: Option<u64>,
+}
+
+impl Default for DayCollector {
+    fn default() -> Self {
+        Self {
+            acc: DayAccumulator::new(DayParams::default()),
+            start: None,
+        }
+    }
+}
+
+impl DayCollector {
+    /// The channels [`DayCollector::push`] reads.
+    pub const TOPICS: [&'static str; 3] =
+        [derived::FRAMES, topics::THIGH_ACCEL, topics::SHANK_ACCEL];
+
+    /// One message of the file, in log-time order; other topics are ignored.
+    pub fn push(&mut self, m: &kneelog_mcap::RawMessage) -> Result<()> {
         let topic = m.channel.topic.as_str();
+        if !Self::TOPICS.contains(&topic) {
+            return Ok(());
+        }
+        let t0 = *self.start.get_or_insert(m.log_time_ns);
+        let rel = |t: u64| (t as f64 - t0 as f64) * 1e-9;
         let t_log = m.log_time_ns;
         let ctx = || format!("decoding {topic} at {t_log} ns");
         if topic == derived::FRAMES {
@@ -51,18 +78,23 @@ pub fn day_of_session(reader: &SessionReader) -> Result<Option<Day>> {
                 .rows()
                 .map_err(|e| Error::msg(format!("{topic} at {t_log} ns: {e}")))?;
             for r in rows {
-                acc.push_knee(rel(t0, r.t_ns), r.theta_hy_deg);
+                self.acc.push_knee(rel(r.t_ns), r.theta_hy_deg);
             }
         } else if let Some(Sample::Accel {
             segment, t_ns, v, ..
-        }) = kneelog_mcap::decode_sample(&m).with_context(ctx)?
+        }) = kneelog_mcap::decode_sample(m).with_context(ctx)?
         {
             let sensor = usize::from(segment != kneelog_mcap::Segment::Thigh);
-            acc.push_accel(sensor, rel(t0, t_ns), v);
+            self.acc.push_accel(sensor, rel(t_ns), v);
         }
+        Ok(())
     }
-    Ok(start.map(|start_ns| Day {
-        start_ns,
-        summary: acc.finish(),
-    }))
+
+    /// The summary; `None` when no message was read.
+    pub fn finish(self) -> Option<Day> {
+        self.start.map(|start_ns| Day {
+            start_ns,
+            summary: self.acc.finish(),
+        })
+    }
 }

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use kneelog_fusion::metrics::RmseAccumulator;
-use kneelog_mcap::{EventKind, Filter, SessionReader};
+use kneelog_mcap::{EventKind, Filter, RawMessage, SessionReader};
 use kneelog_schema::prost::Message;
 use kneelog_schema::{Alignment, FusedRow, GoniometerSample, KneeAngle};
 use serde::Serialize;
@@ -468,8 +468,58 @@ fn alignment_results(reader: &SessionReader) -> Result<(Vec<SegmentResult>, Opti
     Ok((alignment, residual))
 }
 
+/// Visits each message of the topics it names during [`evaluate_session_with`]'s pass.
+pub type Visit<'a> = (&'a [&'a str], &'a mut dyn FnMut(&RawMessage) -> Result<()>);
+
+/// The gait cycles and the day summary, in one pass over the channels both read (and those
+/// `also` visits).
+fn gait_and_day(
+    reader: &SessionReader,
+    windows: &[(String, u64, u64)],
+    whole: bool,
+    also: Visit<'_>,
+) -> Result<(Vec<crate::gait::GaitTrial>, Option<crate::day::Day>)> {
+    let mut gait = crate::gait::GaitCollector::new(windows, whole);
+    let mut day = reader
+        .channel(derived::FRAMES)
+        .is_some()
+        .then(crate::day::DayCollector::default);
+    let mut want: Vec<&str> = Vec::new();
+    if !gait.is_empty() {
+        want.extend(crate::gait::GaitCollector::TOPICS);
+    }
+    if day.is_some() {
+        want.extend(crate::day::DayCollector::TOPICS);
+    }
+    want.extend(also.0);
+    want.sort_unstable();
+    want.dedup();
+    if !want.is_empty() {
+        for m in reader.messages(&Filter::topics(want))? {
+            let m = m?;
+            gait.push(&m)?;
+            if let Some(d) = day.as_mut() {
+                d.push(&m)?;
+            }
+            if also.0.contains(&m.channel.topic.as_str()) {
+                (also.1)(&m)?;
+            }
+        }
+    }
+    Ok((
+        gait.finish()?,
+        day.and_then(crate::day::DayCollector::finish),
+    ))
+}
+
 /// Evaluates one fused session.
 pub fn evaluate_session(path: &Path) -> Result<SessionEval> {
+    evaluate_session_with(path, (&[], &mut |_| Ok(())))
+}
+
+/// [`evaluate_session`], visiting the messages of more topics on its gait-and-day pass (the
+/// report's statistics), so a caller reading them needs no pass of its own.
+pub fn evaluate_session_with(path: &Path, also: Visit<'_>) -> Result<SessionEval> {
     let reader =
         SessionReader::open(path).with_context(|| format!("opening {}", path.display()))?;
     let subject = reader
@@ -486,8 +536,7 @@ pub fn evaluate_session(path: &Path) -> Result<SessionEval> {
         )));
     }
     let whole = windows.len() == 1 && windows[0].0 == WHOLE_SESSION;
-    let gait = crate::gait::gait_session(path, &windows, whole)?;
-    let day = crate::day::day_of_session(&reader)?;
+    let (gait, day) = gait_and_day(&reader, &windows, whole, also)?;
     let mut sums = TrialSums::new(windows);
     join_rows(&reader, &mut sums)?;
     let trials = sums.trials(has(kneelog_mcap::topics::TRUTH_KNEE_ANGLE));

@@ -3,9 +3,9 @@
 //! session. Rendering them (HTML, SVG) is the caller's.
 //!
 //! The file is streamed once for the angles, innovations and health windows (every series
-//! is kept as min/max per bin, so memory does not grow with the session's length), once
-//! more by [`evaluate_session`] for the RMSE figures and once by the doctor for integrity
-//! errors.
+//! is kept as min/max per bin, so memory does not grow with the session's length) together
+//! with the evaluation's gait cycles and day summary ([`evaluate_session_with`]), once more
+//! by the evaluation for the RMSE figures and once by the doctor for integrity errors.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -15,7 +15,7 @@ use kneelog_mcap::{EventKind, Filter, SessionReader, meta, topics};
 use kneelog_schema::prost::Message;
 use kneelog_schema::{Alignment, FusedFrames, FusedRow, KneeAngle, Misalignment};
 
-use crate::eval::{SessionEval, SessionTrial, evaluate_session};
+use crate::eval::{SessionEval, SessionTrial, evaluate_session_with};
 use crate::{Context, Error, ErrorKind, Result, derived, labels};
 
 /// Default [`ReportOptions::max_tilt_deg`].
@@ -580,16 +580,23 @@ pub fn analyse(path: &Path, options: &ReportOptions) -> Result<ReportData> {
         .and_then(|s| s.parse::<f64>().ok())
         .filter(|r| r.is_finite() && *r > 0.0)
         .unwrap_or(100.0);
-    let (trials, open) = trial_windows(&reader, (1e9 / rate_hz).round().max(1.0) as u64)?;
+    let period_ns = (1e9 / rate_hz).round().max(1.0) as u64;
+    let (trials, open) = trial_windows(&reader, period_ns)?;
     let mut pass = Pass::new(trials, rate_hz, options.max_tilt_deg);
-    pass.run(&reader)?;
-
     let mut warnings = Vec::new();
-    // RMSE per trial (a second streamed pass, shared with `kneelog eval`).
-    let eval = match evaluate_session(path) {
+    // The evaluation's gait-and-day pass carries this one; its RMSE join is a pass of its own.
+    let eval = {
+        let mut visit = |m: &kneelog_mcap::RawMessage| pass.visit(m);
+        evaluate_session_with(path, (&Pass::TOPICS, &mut visit))
+    };
+    let eval = match eval {
         Ok(e) => Some(e),
         Err(e) => {
             warnings.push(Warning::EvalUnavailable(e.to_string()));
+            // The pass may have stopped part-way: run it alone, from the start.
+            let (trials, _) = trial_windows(&reader, period_ns)?;
+            pass = Pass::new(trials, rate_hz, options.max_tilt_deg);
+            pass.run(&reader)?;
             None
         }
     };
@@ -736,40 +743,47 @@ impl Pass {
             .position(|w| t >= w.start_ns && t < w.end_ns)
     }
 
+    /// The channels [`Pass::visit`] reads.
+    const TOPICS: [&'static str; 4] = [
+        derived::THETA_HY,
+        derived::FRAMES,
+        derived::MISALIGNMENT,
+        derived::ALIGNMENT,
+    ];
+
     fn run(&mut self, reader: &SessionReader) -> Result<()> {
-        let want = [
-            derived::THETA_HY,
-            derived::FRAMES,
-            derived::MISALIGNMENT,
-            derived::ALIGNMENT,
-        ];
-        for m in reader.messages(&Filter::topics(want))? {
-            let m = m?;
-            let t = m.log_time_ns;
-            let topic = m.channel.topic.as_str();
-            let ctx = || format!("decoding {topic} at {t} ns");
-            self.first_ns.get_or_insert(t);
-            self.last_ns = Some(self.last_ns.map_or(t, |l| l.max(t)));
-            let data = m.data.as_slice();
-            match topic {
-                x if x == derived::FRAMES => {
-                    let block = FusedFrames::decode(data).with_context(ctx)?;
-                    let rows = block
-                        .rows()
-                        .map_err(|e| Error::msg(format!("{topic} at {t} ns: {e}")))?;
-                    self.frames(rows);
-                }
-                x if x == derived::MISALIGNMENT => {
-                    self.misalignment(t, &Misalignment::decode(data).with_context(ctx)?);
-                }
-                x if x == derived::ALIGNMENT => {
-                    self.alignment = Some(Alignment::decode(data).with_context(ctx)?);
-                }
-                x if x == derived::THETA_HY => {
-                    self.angle(t, &KneeAngle::decode(data).with_context(ctx)?);
-                }
-                _ => {}
+        for m in reader.messages(&Filter::topics(Self::TOPICS))? {
+            self.visit(&m?)?;
+        }
+        Ok(())
+    }
+
+    /// One message, in log-time order; other topics are ignored.
+    fn visit(&mut self, m: &kneelog_mcap::RawMessage) -> Result<()> {
+        let t = m.log_time_ns;
+        let topic = m.channel.topic.as_str();
+        let ctx = || format!("decoding {topic} at {t} ns");
+        self.first_ns.get_or_insert(t);
+        self.last_ns = Some(self.last_ns.map_or(t, |l| l.max(t)));
+        let data = m.data.as_slice();
+        match topic {
+            x if x == derived::FRAMES => {
+                let block = FusedFrames::decode(data).with_context(ctx)?;
+                let rows = block
+                    .rows()
+                    .map_err(|e| Error::msg(format!("{topic} at {t} ns: {e}")))?;
+                self.frames(rows);
             }
+            x if x == derived::MISALIGNMENT => {
+                self.misalignment(t, &Misalignment::decode(data).with_context(ctx)?);
+            }
+            x if x == derived::ALIGNMENT => {
+                self.alignment = Some(Alignment::decode(data).with_context(ctx)?);
+            }
+            x if x == derived::THETA_HY => {
+                self.angle(t, &KneeAngle::decode(data).with_context(ctx)?);
+            }
+            _ => {}
         }
         Ok(())
     }

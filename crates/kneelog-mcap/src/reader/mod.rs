@@ -434,6 +434,14 @@ impl SessionReader {
         self.len
     }
 
+    /// First and last log time of the messages, ns, from the chunk index (no chunk is
+    /// read): what a reader plans by before it streams the file.
+    pub fn log_time_range(&self) -> Option<(u64, u64)> {
+        let start = self.blocks.iter().map(|b| b.start_ns).min()?;
+        let end = self.blocks.iter().map(|b| b.end_ns).max()?;
+        Some((start, end))
+    }
+
     /// Message count the summary's statistics claim, when there is one.
     pub fn summary_message_count(&self) -> Option<u64> {
         self.summary_message_count
