@@ -17,6 +17,7 @@ mod load;
 pub mod log;
 pub use log::gait;
 pub mod model;
+pub mod prereduce;
 pub mod session;
 pub mod synth;
 
@@ -196,7 +197,7 @@ pub fn open_stream(
 
 /// Loads `path`, sends it to `sink` with `opts`, flushes, and returns what was sent.
 pub fn view_file(path: &Path, sink: &Sink, opts: &ViewOptions) -> Result<LogSummary, ViewError> {
-    let data = load_session(path, &LoadOptions::default())?;
+    let data = prereduce::load_for_view(path, opts)?;
     let window = resolve_window(&data, opts)?;
     let name = path.file_name().map_or_else(
         || "session".to_owned(),

@@ -18,6 +18,9 @@ use crate::session::{AlignmentInfo, Event, EventKind, Series, SessionData, innov
 pub struct LoadOptions {
     /// Skip messages that fail to decode instead of failing (counted in the log).
     pub skip_bad_messages: bool,
+    /// Reduce the series to the overview while reading (a long session; see
+    /// [`crate::prereduce`]).
+    pub reduce: Option<crate::prereduce::Plan>,
 }
 
 /// Every topic the viewer reads.
@@ -74,6 +77,7 @@ pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<SessionData, View
     let mut origin: Option<u64> = None;
     let mut last = 0_i64;
     let mut raw_alignment: Option<(u64, u64, Alignment)> = None;
+    let mut reducer = opts.reduce.map(crate::prereduce::Prereducer::new);
     for m in reader.messages(&filter).map_err(read_err)? {
         let m = m.map_err(read_err)?;
         let o = *origin.get_or_insert(m.log_time_ns);
@@ -93,6 +97,12 @@ pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<SessionData, View
             Err(ViewError::Decode { .. } | ViewError::Frames { .. }) if opts.skip_bad_messages => {}
             Err(e) => return Err(e),
         }
+        if let Some(r) = reducer.as_mut() {
+            r.advance(&mut d, t);
+        }
+    }
+    if let Some(r) = reducer {
+        r.finish(&mut d);
     }
     let origin = origin.ok_or(ViewError::Empty)?;
     d.origin_ns = origin;

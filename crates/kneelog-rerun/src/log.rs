@@ -203,6 +203,8 @@ pub struct LogOptions {
     pub overview_bins: i64,
     /// Pose rate of the 3D model outside `window` when decimating, Hz.
     pub overview_pose_hz: f64,
+    /// Most poses per entity outside `window` when decimating (a lower rate on long sessions).
+    pub max_overview_poses: i64,
     /// Scale of the accelerometer arrows, m per m/s^2.
     pub arrow_scale: f64,
 }
@@ -214,6 +216,7 @@ impl Default for LogOptions {
             full_rate_limit_ns: 10 * 60 * 1_000_000_000,
             overview_bins: 4000,
             overview_pose_hz: 10.0,
+            max_overview_poses: 100_000,
             arrow_scale: 0.02,
         }
     }
@@ -338,14 +341,28 @@ struct Reducer {
     keep: Option<(i64, i64)>,
 }
 
+/// The min/max bin width and the pose step of a session of `duration_ns` when it is
+/// decimated (`None`: sent at full rate). Poses are at most `max_overview_poses` per entity,
+/// so a day costs what a few hours do.
+pub(crate) fn overview_steps(duration_ns: i64, opts: &LogOptions) -> Option<(i64, i64)> {
+    if duration_ns <= opts.full_rate_limit_ns {
+        return None;
+    }
+    let bin_ns = (duration_ns / opts.overview_bins.max(1)).max(1);
+    let pose_ns = (1e9 / opts.overview_pose_hz.max(0.01)) as i64;
+    Some((
+        bin_ns,
+        pose_ns.max(duration_ns / opts.max_overview_poses.max(1)),
+    ))
+}
+
 impl Reducer {
     fn new(data: &SessionData, opts: &LogOptions) -> Self {
-        let decimate = data.duration_ns > opts.full_rate_limit_ns;
-        let bins = opts.overview_bins.max(1);
+        let steps = overview_steps(data.duration_ns, opts);
         Self {
-            decimate,
-            bin_ns: (data.duration_ns / bins).max(1),
-            pose_step_ns: (1e9 / opts.overview_pose_hz.max(0.01)) as i64,
+            decimate: steps.is_some(),
+            bin_ns: steps.map_or(1, |s| s.0),
+            pose_step_ns: steps.map_or(1, |s| s.1),
             keep: opts.window,
         }
     }
