@@ -105,7 +105,7 @@ fn plan_for(path: &Path, opts: &ViewOptions) -> Result<Option<(Plan, u64, i64)>,
 }
 
 /// The series of [`SessionData`] with their roles, in a fixed order.
-fn series_mut(d: &mut SessionData) -> [(Role, &mut Series); 15] {
+fn series_mut(d: &mut SessionData) -> [(Role, &mut Series); 16] {
     [
         (Role::MinMax, &mut d.delta_r),
         (Role::Both, &mut d.thigh_accel),
@@ -122,6 +122,8 @@ fn series_mut(d: &mut SessionData) -> [(Role, &mut Series); 15] {
         (Role::MinMax, &mut d.acc_weight),
         (Role::MinMax, &mut d.misalignment),
         (Role::Pose, &mut d.thigh_segment),
+        // Not sent (the shank's pose is drawn from theta_hy), but read: reduced like the rest.
+        (Role::MinMax, &mut d.shank_segment),
     ]
 }
 
