@@ -15,8 +15,8 @@ use kneelog_fusion::params::Params;
 use kneelog_fusion::pipeline::{Fuser, SensorFrame, align_with};
 use kneelog_mcap::{AlignOptions, Aligner, EventKind, Frame, Sample, labels, meta};
 
+use crate::fuse::read::to_sensor_frame;
 use crate::fuse::two_point_calibration;
-use crate::fuse::windows::to_sensor_frame;
 
 /// Frames kept while waiting for the windows (10 min at 100 Hz, about 10 MB): a window
 /// longer than that is aligned on its last part.

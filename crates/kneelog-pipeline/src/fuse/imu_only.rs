@@ -13,7 +13,8 @@ use kneelog_mcap::{AlignOptions, Aligner, Clock, Filter, SessionReader, meta};
 use kneelog_schema as schema;
 
 use super::derived_writer::DerivedWriter;
-use super::windows::{FUSION_WARNING_LABEL, to_sensor_frame};
+use super::read::to_sensor_frame;
+use super::windows::FUSION_WARNING_LABEL;
 use super::{
     FuseOptions, FuseSummary, ReferenceS, copy_attachments, copy_session_records, create_output,
     format_matrix, parse_matrix, sha256_file,

@@ -28,16 +28,16 @@ use crate::{Context, Error, ErrorKind, Result, derived};
 mod derived_writer;
 mod foxglove;
 mod imu_only;
-mod pose;
-mod read;
+pub(crate) mod read;
 mod step;
 pub mod windows;
 
 use derived_writer::DerivedWriter;
+use read::to_sensor_frame;
 use read::{PreparedChunk, ReadItem};
 use step::{SlipWatch, Step, static_only_alignment};
 pub use windows::FUSION_WARNING_LABEL;
-use windows::{Windows, to_sensor_frame};
+use windows::Windows;
 
 /// Options of one fuse job (what the CLI flags become).
 #[derive(Debug, Clone)]

@@ -5,10 +5,9 @@ use std::collections::BTreeSet;
 use std::sync::mpsc::SyncSender;
 
 use kneelog_fusion::pipeline::SensorFrame;
-use kneelog_mcap::{AlignOptions, Aligner, Sample, SampleDecoder, SessionReader};
+use kneelog_mcap::{AlignOptions, Aligner, Frame, Sample, SampleDecoder, SessionReader};
 
 use super::ChannelPlan;
-use super::windows::to_sensor_frame;
 use crate::Result;
 
 /// Chunks per hand-over from the reading thread to the fusing one; at most three batches
@@ -184,4 +183,18 @@ pub(super) fn window_samples(
         }
     }
     Ok(())
+}
+
+/// The fusion's view of an aligned frame.
+pub fn to_sensor_frame(f: &Frame) -> SensorFrame {
+    SensorFrame {
+        t_ns: f.t_ns,
+        delta_r: f.delta_r.unwrap_or(f64::NAN),
+        acc_thigh: f.thigh_acc,
+        acc_shank: f.shank_acc,
+        q_thigh: f.thigh_q,
+        q_shank: f.shank_q,
+        gyro_thigh: f.thigh_gyro,
+        gyro_shank: f.shank_gyro,
+    }
 }

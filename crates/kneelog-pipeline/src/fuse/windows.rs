@@ -14,22 +14,9 @@ use kneelog_mcap::{AlignOptions, Aligner, EventKind, Filter, Frame, SessionReade
 use kneelog_schema as schema;
 
 use super::FuseOptions;
-use super::pose;
+use super::read::to_sensor_frame;
+mod pose;
 use crate::{Context, Error, ErrorKind, Result};
-
-/// The fusion's view of an aligned frame.
-pub fn to_sensor_frame(f: &Frame) -> SensorFrame {
-    SensorFrame {
-        t_ns: f.t_ns,
-        delta_r: f.delta_r.unwrap_or(f64::NAN),
-        acc_thigh: f.thigh_acc,
-        acc_shank: f.shank_acc,
-        q_thigh: f.thigh_q,
-        q_shank: f.shank_q,
-        gyro_thigh: f.thigh_gyro,
-        gyro_shank: f.shank_gyro,
-    }
-}
 
 /// Frames of `[start, end)` ns, aligned in time (with a margin so edges interpolate).
 pub(crate) fn frames_in(reader: &SessionReader, start: u64, end: u64) -> Result<Vec<SensorFrame>> {

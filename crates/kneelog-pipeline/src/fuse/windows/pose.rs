@@ -7,7 +7,7 @@
 //! stretch of the best pose rank within [`TIE_REL`] of the quietest, disjoint from the
 //! ones already taken (quietest first, at most [`MAX_POSES`]), goes into the pose instead.
 
-use super::windows::{Quiet, window_end, window_quiet};
+use super::{Quiet, window_end, window_quiet};
 
 /// Stretches whose spread is within this fraction above the quietest one's are near ties.
 pub(super) const TIE_REL: f64 = 0.2;
@@ -65,7 +65,7 @@ pub(super) fn pick_disjoint(
 
 #[cfg(test)]
 mod tests {
-    use super::super::windows::{prefix_sums, quietest};
+    use super::super::{prefix_sums, quietest};
     use super::*;
     use kneelog_fusion::goniometer::Coefficients;
     use kneelog_fusion::pipeline::SensorFrame;
