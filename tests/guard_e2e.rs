@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use kneelog_tests::{arg as p, eval_json, kneelog_ok, record_sim};
+use kneelog_tests::{arg as p, eval_json, kneelog_ok, record_sim, trials_vs_truth};
 
 /// Per trial (name, hy, g, mean weight, fraction below 0.5) from `eval --json`.
 fn trials(fused: &Path) -> Vec<(String, f64, f64, f64, f64)> {
@@ -86,24 +86,6 @@ fn a_wrong_alignment_falls_back_on_the_goniometer_and_the_weight_says_so() {
         .map(|(_, hy, g, _, _)| hy - g)
         .fold(f64::MIN, f64::max);
     assert!(worst > 10.0, "unguarded worst hy - g {worst:.2}");
-}
-
-/// Per trial (name, hy, g) against the simulator's truth: after a slip the reference
-/// orientations keep the pre-slip mounting, so `theta_r` is no longer the knee angle.
-fn trials_vs_truth(fused: &Path) -> Vec<(String, f64, f64)> {
-    let v: serde_json::Value = eval_json(fused);
-    v["trials"]
-        .as_array()
-        .expect("trials")
-        .iter()
-        .map(|t| {
-            (
-                t["name"].as_str().expect("name").to_string(),
-                t["rmse_truth"]["hy"].as_f64().expect("hy"),
-                t["rmse_truth"]["g"].as_f64().expect("g"),
-            )
-        })
-        .collect()
 }
 
 #[test]

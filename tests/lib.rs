@@ -71,6 +71,24 @@ pub fn eval_json(fused: &Path) -> serde_json::Value {
     serde_json::from_str(&kneelog_ok(&["eval", "--json", arg(fused)])).expect("eval json")
 }
 
+/// Per trial (name, hy, g) against the simulator's truth: after a slip the reference
+/// orientations keep the pre-slip mounting, so `theta_r` is no longer the knee angle.
+pub fn trials_vs_truth(fused: &Path) -> Vec<(String, f64, f64)> {
+    let v: serde_json::Value = eval_json(fused);
+    v["trials"]
+        .as_array()
+        .expect("trials")
+        .iter()
+        .map(|t| {
+            (
+                t["name"].as_str().expect("name").to_string(),
+                t["rmse_truth"]["hy"].as_f64().expect("hy"),
+                t["rmse_truth"]["g"].as_f64().expect("g"),
+            )
+        })
+        .collect()
+}
+
 /// `kneelog record sim --duration <seconds>s` into `dir/sim.mcap`: a session to replay.
 pub fn sim_session(dir: &Path, seconds: u32) -> PathBuf {
     let p = dir.join("sim.mcap");

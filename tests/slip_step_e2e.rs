@@ -3,32 +3,7 @@
 //! sees it; the fused angle must then keep the pre-slip calibration instead of following
 //! the slipped accelerometer below the goniometer.
 
-use std::path::Path;
-
-use kneelog_tests::kneelog_ok;
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("utf-8 path")
-}
-
-/// Per trial (name, hy, g) against the simulator's truth: after a slip the reference
-/// orientations keep the pre-slip mounting, so `theta_r` is no longer the knee angle.
-fn trials_vs_truth(fused: &Path) -> Vec<(String, f64, f64)> {
-    let v: serde_json::Value =
-        serde_json::from_str(&kneelog_ok(&["eval", "--json", p(fused)])).expect("eval json");
-    v["trials"]
-        .as_array()
-        .expect("trials")
-        .iter()
-        .map(|t| {
-            (
-                t["name"].as_str().expect("name").to_string(),
-                t["rmse_truth"]["hy"].as_f64().expect("hy"),
-                t["rmse_truth"]["g"].as_f64().expect("g"),
-            )
-        })
-        .collect()
-}
+use kneelog_tests::{arg as p, kneelog_ok, trials_vs_truth};
 
 #[test]
 fn a_slip_about_the_long_axis_of_the_shank_latches_and_the_angle_keeps_the_pre_slip_calibration() {

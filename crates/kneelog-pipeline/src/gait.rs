@@ -412,27 +412,7 @@ fn trial_of(w: &Window, corridor: &Corridor) -> Option<GaitTrial> {
 mod tests {
     use super::*;
 
-    /// A knee-like stride: 5 deg at contact, an 18 deg loading peak, 60 deg in swing.
-    fn knee_at(ph: f64) -> f64 {
-        let pts = [
-            (0.0, 5.0),
-            (12.0, 18.0),
-            (40.0, 7.0),
-            (60.0, 38.0),
-            (72.0, 60.0),
-            (90.0, 15.0),
-            (97.0, 3.0),
-            (100.0, 5.0),
-        ];
-        let x = ph.rem_euclid(1.0) * 100.0;
-        let k = pts
-            .windows(2)
-            .position(|w| x <= w[1].0)
-            .unwrap_or(pts.len() - 2);
-        let (a, b) = (pts[k], pts[k + 1]);
-        let u = (x - a.0) / (b.0 - a.0);
-        a.1 + (b.1 - a.1) * 0.5 * (1.0 - (std::f64::consts::PI * u).cos())
-    }
+    use kneelog_fusion::gait::synthetic_stride_deg as knee_at;
 
     /// Feeds `secs` of walking at 100 Hz (stride 1.1 s, wobbling) to a window, as the file
     /// streams (log time = sample time); returns the window and the most samples it held.

@@ -21,7 +21,8 @@ use kneelog_fusion::params::Params;
 use kneelog_fusion::pipeline::{self, FusedFrame, SensorFrame};
 use kneelog_mcap::{AlignOptions, Aligner, EventKind, Filter, Frame, SessionReader, meta};
 use kneelog_pipeline::fuse::calibration_records;
-use kneelog_pipeline::fuse::windows::{event_window, to_sensor_frame};
+use kneelog_pipeline::fuse::read::to_sensor_frame;
+use kneelog_pipeline::fuse::windows::event_window;
 use nalgebra::Matrix3;
 use rayon::prelude::*;
 

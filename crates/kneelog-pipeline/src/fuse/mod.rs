@@ -28,7 +28,7 @@ use crate::{Context, Error, ErrorKind, Result, derived};
 mod derived_writer;
 mod foxglove;
 mod imu_only;
-pub(crate) mod read;
+pub mod read;
 mod step;
 pub mod windows;
 
