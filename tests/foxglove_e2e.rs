@@ -505,10 +505,13 @@ fn rerun_imports_the_fused_session_as_transforms_series_points_and_a_log() {
 
 /// What `rerun rrd print` must list for the fused sample: a non-empty 3D scene, plots and log.
 fn rerun_expectations(printed: &str) {
+    // `rrd print` names a chunk's entity as ` - ENTITY - `: matched whole, so `/fusion/tf`
+    // is not satisfied by `/fusion/tf_static`.
     let has = |entity: &str, component: &str| {
+        let name = format!(" - {entity} - ");
         printed
             .lines()
-            .any(|l| l.contains(entity) && l.contains(component))
+            .any(|l| l.contains(&name) && l.contains(component))
     };
     for (entity, component) in [
         ("/fusion/tf", "Transform3D"),
