@@ -6,11 +6,10 @@ use std::path::Path;
 
 use kneelog_fusion::day::{DayAccumulator, DayParams, DaySummary};
 use kneelog_mcap::{Filter, Sample, SessionReader, topics};
-use kneelog_schema::FusedFrames;
-use kneelog_schema::prost::Message;
+
 use serde::Serialize;
 
-use crate::{Context, Error, Result, derived};
+use crate::{Context, Result, derived};
 
 /// The summary with the instant its hours count from.
 #[derive(Debug, Clone, Serialize)]
@@ -73,10 +72,7 @@ impl DayCollector {
         let t_log = m.log_time_ns;
         let ctx = || format!("decoding {topic} at {t_log} ns");
         if topic == derived::FRAMES {
-            let block = FusedFrames::decode(m.data.as_slice()).with_context(ctx)?;
-            let rows = block
-                .rows()
-                .map_err(|e| Error::msg(format!("{topic} at {t_log} ns: {e}")))?;
+            let rows = crate::frames::block_rows(m.data.as_slice(), t_log)?;
             for r in rows {
                 self.acc.push_knee(rel(r.t_ns), r.theta_hy_deg);
             }

@@ -95,6 +95,18 @@ impl Iterator for FrameRows<'_> {
     }
 }
 
+/// The rows of one `/fusion/frames` message logged at `t_log` ns; decoding and ragged-block
+/// errors name the topic and that time (the passes of eval, report, gait and day share it).
+pub fn block_rows(data: &[u8], t_log: u64) -> Result<Vec<FusedRow>> {
+    let topic = derived::FRAMES;
+    let block =
+        FusedFrames::decode(data).with_context(|| format!("decoding {topic} at {t_log} ns"))?;
+    let rows = block
+        .rows()
+        .map_err(|e| Error::msg(format!("{topic} at {t_log} ns: {e}")))?;
+    Ok(rows.collect())
+}
+
 /// A `/fusion/frames` block cut to its frames with `lo_ns <= t <= hi_ns`: `None` when no
 /// frame is inside, the payload unchanged when every frame is, else the frames inside
 /// re-encoded as a new block whose log time is its first frame's (the format's rule). A window

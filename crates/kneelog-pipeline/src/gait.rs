@@ -8,8 +8,8 @@ use kneelog_fusion::gait::{
     self, AccSeries, Characteristics, Corridor, CycleStats, GaitParams, Series, Stride, Variability,
 };
 use kneelog_mcap::{Sample, topics};
+use kneelog_schema::KneeAngle;
 use kneelog_schema::prost::Message;
-use kneelog_schema::{FusedFrames, KneeAngle};
 use serde::Serialize;
 
 use crate::{Context, Error, Result, derived};
@@ -293,10 +293,7 @@ impl GaitCollector {
         let t_log = m.log_time_ns;
         let ctx = || format!("decoding {topic} at {t_log} ns");
         if topic == derived::FRAMES {
-            let block = FusedFrames::decode(m.data.as_slice()).with_context(ctx)?;
-            let rows = block
-                .rows()
-                .map_err(|e| Error::msg(format!("{topic} at {t_log} ns: {e}")))?;
+            let rows = crate::frames::block_rows(m.data.as_slice(), t_log)?;
             for r in rows {
                 let Some(w) = find(&mut self.windows, r.t_ns) else {
                     continue;

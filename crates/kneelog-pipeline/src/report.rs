@@ -13,7 +13,7 @@ use std::path::Path;
 use kneelog_mcap::doctor::{DoctorOptions, Severity, doctor};
 use kneelog_mcap::{EventKind, Filter, SessionReader, meta, topics};
 use kneelog_schema::prost::Message;
-use kneelog_schema::{Alignment, FusedFrames, FusedRow, KneeAngle, Misalignment};
+use kneelog_schema::{Alignment, FusedRow, KneeAngle, Misalignment};
 
 use crate::eval::{SessionEval, SessionTrial, evaluate_session_with};
 use crate::{Context, Error, ErrorKind, Result, derived, labels};
@@ -770,11 +770,8 @@ impl Pass {
         let data = m.data.as_slice();
         match topic {
             x if x == derived::FRAMES => {
-                let block = FusedFrames::decode(data).with_context(ctx)?;
-                let rows = block
-                    .rows()
-                    .map_err(|e| Error::msg(format!("{topic} at {t} ns: {e}")))?;
-                self.frames(rows);
+                let rows = crate::frames::block_rows(data, t)?;
+                self.frames(rows.into_iter());
             }
             x if x == derived::MISALIGNMENT => {
                 self.misalignment(t, &Misalignment::decode(data).with_context(ctx)?);
